@@ -1,0 +1,178 @@
+"""The `enkmp` command line. Exit 0 on success, 2 on bad input (one line on stderr), nothing written then."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported in one line, exit code 2."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
+def _option(text: str) -> tuple[str, object]:
+    """KEY=VALUE, the value read as JSON when it parses (numbers, true/false), else as text."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def write_json_atomic(path: str | os.PathLike, data) -> None:
+    """Write `data` as JSON to `path` all at once: a temporary file renamed into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _writable_target(path: str, flag: str = "--json") -> None:
+    parent = Path(path).resolve().parent
+    if Path(path).is_dir():
+        raise UsageError(f"{flag}: {path} is a directory")
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK):
+        raise UsageError(f"{flag}: cannot write to {parent}")
+
+
+def _summary_text(summary: dict) -> str:
+    rows = [
+        ("planner", summary["planner"]),
+        ("scenario", f"{summary['scenario']}  (H = {summary['horizon']}, seed = {summary['seed']}, {summary['steps']} steps)"),
+        ("total cost", f"{summary['total_cost']:,.1f}"),
+        ("solve time / step", f"mean {summary['mean_solve_time_s'] * 1e3:.1f} ms, median {summary['median_solve_time_s'] * 1e3:.1f} ms, "
+                              f"p95 {summary['p95_solve_time_s'] * 1e3:.1f} ms, max {summary['max_solve_time_s'] * 1e3:.1f} ms"),
+        ("closest approach", "no obstacles" if summary["min_obstacle_distance_m"] is None
+         else f"{summary['min_obstacle_distance_m']:.2f} m between footprints"),
+        ("collisions", summary["collisions"]),
+        ("margin violations", f"{summary['margin_violations']} steps closer than d_min"),
+        ("off road", f"{summary['off_road']} steps"),
+        ("max violation", f"{summary['max_violation']:.3f} m"),
+        ("failures", f"{summary['failures']} fallback steps, {summary['not_ok']} steps not 'ok'"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def cmd_run(args) -> int:
+    import scenarios
+    import solvers
+    from enkmp import closed_loop, metrics
+
+    if args.json:
+        _writable_target(args.json)
+    options = dict(args.option)
+    if args.ensemble is not None:
+        options["ensemble"] = args.ensemble
+    try:  # everything the user chose is checked before the first step runs
+        scenario = scenarios.load(args.scenario)
+        planner = solvers.make(args.planner, **options)
+        scenario.problem_at(0, scenario.x0, args.horizon)
+    except (ValueError, TypeError) as exc:
+        raise UsageError(str(exc)) from None
+    episode = closed_loop(scenario, planner, steps=args.steps, seed=args.seed, horizon=args.horizon,
+                          time_limit=args.time_limit, progress=not args.quiet)
+    summary = metrics.summarize(episode)
+    summary["ensemble"] = args.ensemble if args.ensemble is not None else options.get("ensemble")
+    summary["options"] = {k: v for k, v in options.items() if k != "ensemble"}
+    summary["scenario_source"] = scenario.source
+    print(_summary_text(summary))
+    if args.json:
+        write_json_atomic(args.json, summary)
+    return 0
+
+
+def cmd_train_model(args) -> int:
+    from scenarios.nn_model import accuracy, train
+
+    if args.out:
+        _writable_target(args.out, "--out")
+    model = train(path=args.out, seed=args.seed, samples=args.samples, epochs=args.epochs,
+                  log=None if args.quiet else print)
+    report = accuracy(model)
+    print(f"wrote {args.out or 'the shipped weights file'}")
+    rel = ", ".join(f"{v * 100:.2f} %" for v in report["one_step_rel"])
+    print(f"one-step error (RMSE / spread of the increment) on [px, py, psi, v]: {rel}")
+    for L in (40, 60):
+        print(f"position drift over {L} steps: mean {report[f'drift_mean_m_{L}']:.2f} m, max {report[f'drift_max_m_{L}']:.2f} m")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="enkmp", description="NMPC motion planning benchmarks over a neural-network vehicle model.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run one planner in closed loop on one scenario")
+    run.add_argument("--scenario", default="overtake", help="built-in name or TOML file (default: overtake)")
+    run.add_argument("--planner", default="random_shooting", help="registry name (see solvers.available())")
+    run.add_argument("--horizon", type=_positive_int, default=None, help="H (default: the scenario's)")
+    run.add_argument("--ensemble", type=_positive_int, default=None, help="N samples / particles / ensemble members")
+    run.add_argument("--steps", type=_positive_int, default=None, help="episode length (default: the scenario's)")
+    run.add_argument("--seed", type=_nonneg_int, default=0)
+    run.add_argument("--option", "-o", type=_option, action="append", default=[], metavar="KEY=VALUE",
+                     help="any other planner option, repeatable (e.g. -o penalty=1e5)")
+    run.add_argument("--time-limit", type=float, default=None, help="seconds; a slower plan counts as failed")
+    run.add_argument("--json", default=None, help="write the summary as JSON here")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=cmd_run)
+
+    tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
+    tm.add_argument("--seed", type=_nonneg_int, default=0)
+    tm.add_argument("--samples", type=_positive_int, default=200_000)
+    tm.add_argument("--epochs", type=_positive_int, default=60)
+    tm.add_argument("--out", default=None, help="weights file (default: the one shipped in the package)")
+    tm.add_argument("--quiet", action="store_true")
+    tm.set_defaults(func=cmd_train_model)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)  # argparse itself exits 2 on a malformed command line
+    if getattr(args, "time_limit", None) is not None and not args.time_limit > 0:
+        parser.exit(2, f"enkmp: error: --time-limit: {args.time_limit} must be > 0\n")
+    try:
+        return args.func(args)
+    except UsageError as exc:
+        message = " ".join(str(exc).split())
+        print(f"enkmp: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

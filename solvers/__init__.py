@@ -1,0 +1,61 @@
+"""Planners for NMPC problems, behind one contract (`solvers.base`) and one registry.
+
+    planner = solvers.make("random_shooting", ensemble=200)
+    planner.reset(seed=0)
+    plan = planner.plan(problem)
+
+`make` imports a planner's module only when it is asked for, so a heavy optional
+dependency (CasADi, torch) is needed only by the planner that uses it.
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+
+from .base import Constraint, Model, Plan, Planner, Problem, shift
+
+__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make", "available", "register", "planner_id"]
+
+# name -> "module:Class". A planner that does not work yet is not listed here.
+_REGISTRY: dict[str, str] = {
+    "random_shooting": "solvers.random_shooting:RandomShooting",
+}
+
+
+def register(name: str, target: str | type) -> None:
+    """Add a planner under `name`: a class, or "module:Class" imported on first use."""
+    _REGISTRY[name] = target
+
+
+def available() -> list[str]:
+    """Names `make` accepts."""
+    return sorted(_REGISTRY)
+
+
+def _resolve(name: str) -> type:
+    if name not in _REGISTRY:
+        raise ValueError(f"planner: unknown name {name!r}; available: {', '.join(available())}")
+    target = _REGISTRY[name]
+    if isinstance(target, str):
+        module, cls = target.split(":")
+        target = getattr(importlib.import_module(module), cls)
+    return target
+
+
+def make(name: str, **options) -> Planner:
+    """A new planner `name` configured by keyword `options` (the same names across planners)."""
+    cls = _resolve(name)
+    params = inspect.signature(cls).parameters
+    for key in options:
+        if key not in params:
+            known = ", ".join(p for p in params if p != "self")
+            raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
+    return cls(**options)
+
+
+def planner_id(base: str, options: dict, always: tuple[str, ...] = ()) -> str:
+    """A stable id such as ``enks[ensemble=200]``: `always` keys, then the others, sorted."""
+    keys = [k for k in always if k in options] + sorted(k for k in options if k not in always)
+    if not keys:
+        return base
+    return base + "[" + ",".join(f"{k}={options[k]}" for k in keys) + "]"

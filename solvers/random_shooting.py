@@ -1,0 +1,65 @@
+"""Random-shooting MPC: the simplest sampling planner, a floor every other must beat."""
+from __future__ import annotations
+
+import numpy as np
+
+from . import planner_id
+from .base import Plan, Problem
+
+
+class RandomShooting:
+    """Random-shooting MPC (Nagabandi, Kahn, Fearing and Levine, ICRA 2018, sec. IV-C).
+
+    Draws `ensemble` control sequences uniformly within the bounds, adds the shifted
+    previous plan (``problem.warm_start``) as one more candidate, rolls them all out
+    through ``problem.model`` in one batch and returns the one with the lowest
+
+        score = problem.cost(states, controls) + penalty * problem.violation(states, controls).
+
+    The status is "infeasible" when even the best candidate violates a constraint.
+
+    ensemble: N, the number of random sequences (>= 1).
+    penalty:  weight on the largest constraint violation (cost units per unit of g).
+    seed:     seeds the generator until `reset` reseeds it.
+    """
+
+    def __init__(self, ensemble: int = 200, penalty: float = 1e6, seed: int = 0):
+        if not isinstance(ensemble, (int, np.integer)) or ensemble < 1:
+            raise ValueError(f"random_shooting: ensemble must be an integer >= 1, got {ensemble!r}")
+        if not np.isfinite(penalty) or penalty < 0:
+            raise ValueError(f"random_shooting: penalty must be finite and >= 0, got {penalty!r}")
+        self.ensemble, self.penalty = int(ensemble), float(penalty)
+        options = {"ensemble": self.ensemble}
+        if self.penalty != 1e6:
+            options["penalty"] = self.penalty
+        self.name = planner_id("random_shooting", options, always=("ensemble",))
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def plan(self, problem: Problem) -> Plan:
+        H, nu = problem.horizon, problem.nu
+        controls = self._rng.uniform(problem.u_min, problem.u_max, size=(self.ensemble, H + 1, nu))
+        if problem.warm_start is not None:
+            controls = np.concatenate([problem.warm_start[None], controls], axis=0)
+        states = problem.rollout(controls)
+        violation = problem.violation(states, controls)
+        score = problem.cost(states, controls) + self.penalty * violation
+        score = np.where(np.isfinite(score), score, np.inf)
+        best = int(np.argmin(score))
+        status = "ok" if violation[best] <= 0 else "infeasible"
+        if not np.isfinite(score[best]):
+            status = "nan"
+        return Plan(
+            u=controls[best, 0].copy(),
+            controls=controls[best],
+            states=states[best],
+            cost=float(problem.cost(states[best], controls[best])),
+            status=status,
+            info={
+                "violation": float(violation[best]),
+                "chose_warm_start": problem.warm_start is not None and best == 0,
+                "candidates": int(controls.shape[0]),
+            },
+        )
