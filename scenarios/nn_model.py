@@ -206,6 +206,7 @@ def train(path: str | os.PathLike | None = None, seed: int = 0, samples: int = 2
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; the weights are package data
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)

@@ -140,7 +140,7 @@ def _fill(table: dict, schema: dict, where: str, source: str) -> dict:
     out = {}
     for key in table:
         if key not in schema:
-            raise ScenarioError(f"scenario {source}: unknown field {where}{key!r}; known: {', '.join(schema)}")
+            raise ScenarioError(f"scenario {source}: field {where}{key} is unknown; known fields here: {', '.join(schema)}")
     for key, (default, check) in schema.items():
         value = table.get(key, copy.deepcopy(default))
         if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):

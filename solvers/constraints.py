@@ -58,7 +58,7 @@ class StepDataConstraint:
 
         key = (x.dtype, x.device)
         if key not in self._torch:
-            self._torch[key] = torch.as_tensor(self.data, dtype=x.dtype, device=x.device)
+            self._torch[key] = torch.tensor(self.data.copy(), dtype=x.dtype, device=x.device)
         xp = torch_ops()
         theta = components(self._torch[key][t], xp)
         return xp.stack(self.expression(components(x, xp), components(u, xp), theta, xp))

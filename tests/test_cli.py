@@ -1,0 +1,55 @@
+"""The `enkmp` command line: a good run writes its JSON; bad input exits 2 and writes nothing."""
+import json
+import subprocess
+import sys
+
+REQUIRED = {"total_cost", "mean_solve_time_s", "p95_solve_time_s", "min_obstacle_distance_m", "collisions",
+            "max_violation", "failures", "steps", "planner", "horizon", "ensemble", "seed"}
+
+
+def enkmp(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "enkmp", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_run_writes_the_summary(tmp_path):
+    out = tmp_path / "sub" / "out.json"
+    r = enkmp("run", "--scenario", "overtake", "--planner", "random_shooting", "--horizon", "20", "--ensemble", "30",
+              "--steps", "5", "--seed", "0", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert REQUIRED <= set(data)
+    assert data["steps"] == 5 and data["horizon"] == 20 and data["ensemble"] == 30 and data["seed"] == 0
+    assert "total cost" in r.stdout
+    assert [p.name for p in out.parent.iterdir()] == ["out.json"]  # no temporary file left behind
+
+
+def _assert_rejected(r, out, *words):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    line = r.stderr.strip().splitlines()[-1]
+    for w in words:
+        assert w in line, line
+    assert not out.exists()
+
+
+def test_bad_scenario_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[road]\nlane_width = -2\n")
+    out = tmp_path / "out.json"
+    _assert_rejected(enkmp("run", "--scenario", str(bad), "--steps", "2", "--json", str(out)), out, "road.lane_width", "-2")
+
+
+def test_bad_options(tmp_path):
+    out = tmp_path / "out.json"
+    _assert_rejected(enkmp("run", "--ensemble", "-4", "--json", str(out)), out, "--ensemble")
+    _assert_rejected(enkmp("run", "--planner", "nope", "--json", str(out)), out, "nope")
+    _assert_rejected(enkmp("run", "-o", "penalty=-1", "--steps", "2", "--json", str(out)), out, "penalty")
+    _assert_rejected(enkmp("run", "-o", "colour=red", "--steps", "2", "--json", str(out)), out, "colour")
+    _assert_rejected(enkmp("run", "--scenario", "nowhere", "--json", str(out)), out, "nowhere")
+    _assert_rejected(enkmp("run", "--time-limit", "0", "--json", str(out)), out, "--time-limit")
+
+
+def test_train_model_to_a_file(tmp_path):
+    out = tmp_path / "w.npz"
+    r = enkmp("train-model", "--samples", "1000", "--epochs", "1", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert out.exists() and "position drift over 40 steps" in r.stdout

@@ -1,0 +1,108 @@
+"""Road geometry, the constraints in their three forms, and the footprint distance."""
+import numpy as np
+import pytest
+
+from scenarios.constraints import CollisionConstraint, RoadBoundaryConstraint, superellipse_axes
+from scenarios.geometry import rectangle_gap
+from scenarios.road import Road, lateral_offset
+
+
+@pytest.fixture
+def road():
+    return Road(((50.0, 0.0), (100.0, 80.0), (60.0, -120.0), (50.0, 0.0)), lane_width=3.5, lanes=2)
+
+
+def test_project_inverts_point(road):
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0, road.length, 200)
+    e = rng.uniform(-3, 3, 200)
+    p, _ = road.point(s, e)
+    s2, e2 = road.project(p)
+    np.testing.assert_allclose(s2, s, atol=1e-9)
+    np.testing.assert_allclose(e2, e, atol=1e-9)
+
+
+def test_heading_and_continuity(road):
+    s = np.linspace(0, road.length, 5001)
+    p, th = road.point(s)
+    step = np.diff(p, axis=0)
+    np.testing.assert_allclose(np.hypot(*step.T), np.diff(s), rtol=1e-6)  # unit speed: continuous, arc-length parametrised
+    np.testing.assert_allclose(np.arctan2(step[:, 1], step[:, 0]), (th[1:] + th[:-1]) / 2, atol=5e-4)  # steps across a junction
+    assert th[-1] == pytest.approx(100 / 80 - 60 / 120)
+
+
+def test_lateral_offset_of_an_arc_is_radial_distance():
+    R = 80.0
+    rng = np.random.default_rng(1)
+    ang, rad = rng.uniform(-1, 2, 100), rng.uniform(60, 100, 100)
+    px, py = rad * np.sin(ang), R - rad * np.cos(ang)  # circle centred at (0, R), start at origin heading +x
+    np.testing.assert_allclose(lateral_offset(px, py, (0.0, 0.0, 1.0, 0.0, 1 / R)), R - rad, atol=1e-9)
+    np.testing.assert_allclose(lateral_offset(px, py, (0.0, 0.0, 1.0, 0.0, 0.0)), py, atol=1e-12)
+
+
+def _three_forms(c, x, u, t):
+    import casadi as ca
+    import torch
+
+    xs, us = ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+    f = ca.Function("g", [xs, us], [c.casadi(xs, us, t)])
+    cas = np.array([np.array(f(xi, ui)).ravel() for xi, ui in zip(x, u)])
+    tor = c.torch(torch.as_tensor(x), torch.as_tensor(u), t).numpy()
+    return c(x, u, t), cas, tor
+
+
+def test_constraint_forms_agree(road):
+    rng = np.random.default_rng(2)
+    H = 6
+    poses = rng.normal(size=(H + 1, 2, 3)) * [10, 3, 0.2]
+    axes = np.array([[6.0, 3.0], [5.0, 2.5]])
+    x = np.column_stack([rng.normal(size=(30, 2)) * 8, rng.normal(size=30), rng.uniform(0, 20, 30)])
+    u = rng.normal(size=(30, 2))
+    anchors = road.anchor(rng.uniform(0, road.length, H + 1))
+    for c in (CollisionConstraint(poses, axes), RoadBoundaryConstraint(anchors, 2.6)):
+        for t in (0, 4):
+            npy, cas, tor = _three_forms(c, x, u, t)
+            assert npy.shape == (30, c.ng)
+            np.testing.assert_allclose(cas, npy, atol=1e-9)
+            np.testing.assert_allclose(tor, npy, atol=1e-9)
+        # all steps at once: x (N, H+1, nx) with t = arange(H+1)
+        X = np.broadcast_to(x[:, None], (30, H + 1, 4))
+        U = np.broadcast_to(u[:, None], (30, H + 1, 2))
+        allt = c(X, U, np.arange(H + 1))
+        np.testing.assert_allclose(allt[:, 4], c(x, u, 4), atol=1e-12)
+
+
+def test_superellipse_contains_the_grown_footprints():
+    hl, hw, d = 4.5, 1.8, 1.0
+    A, B = superellipse_axes(hl, hw, d)
+    # points just outside the rectangle grown by d (rounded corners) are outside the superellipse's interior bound
+    phi = np.linspace(0, np.pi / 2, 50)
+    corner = np.column_stack([hl + d * np.cos(phi), hw + d * np.sin(phi)])
+    assert np.all((corner[:, 0] / A) ** 4 + (corner[:, 1] / B) ** 4 <= 1 + 1e-9)
+    # and it is tight: some corner point lies on it
+    assert np.max((corner[:, 0] / A) ** 4 + (corner[:, 1] / B) ** 4) > 0.999
+    # a car centred in the next 3.7 m lane is outside it
+    assert (0 / A) ** 4 + (3.7 / B) ** 4 > 1
+
+
+def test_collision_constraint_sign():
+    poses = np.zeros((1, 1, 3))
+    c = CollisionConstraint(poses, np.array([[6.0, 3.0]]))
+    inside, outside = np.array([1.0, 0.5, 0, 10]), np.array([0.0, 3.5, 0, 10])
+    assert c(inside, np.zeros(2), 0)[0] > 0 > c(outside, np.zeros(2), 0)[0]
+    # about 1 per metre across the lane at the boundary
+    a = c(np.array([0.0, 3.0, 0, 0]), np.zeros(2), 0)[0]
+    b = c(np.array([0.0, 3.01, 0, 0]), np.zeros(2), 0)[0]
+    assert (a - b) / 0.01 == pytest.approx(1.0, rel=0.02)
+
+
+def test_rectangle_gap():
+    assert rectangle_gap((0, 0), 0, 4, 2, (10, 0), 0, 4, 2) == pytest.approx(6.0)
+    assert rectangle_gap((0, 0), 0, 4, 2, (0, 5), 0, 4, 2) == pytest.approx(3.0)
+    assert rectangle_gap((0, 0), 0, 4, 2, (3, 1), 0, 4, 2) == 0.0
+    # a cross: overlapping although no corner lies inside the other
+    assert rectangle_gap((0, 0), 0, 10, 1, (0, 0), np.pi / 2, 10, 1) == 0.0
+    # corner to corner along the diagonal
+    assert rectangle_gap((0, 0), 0, 2, 2, (3, 3), 0, 2, 2) == pytest.approx(np.sqrt(2))
+    rot = rectangle_gap((0, 0), 0, 2, 2, (4, 0), np.pi / 4, 2, 2)
+    assert rot == pytest.approx(4 - 1 - np.sqrt(2))

@@ -1,0 +1,114 @@
+"""Scenarios: the built-in overtake, TOML files, and rejection of bad fields."""
+import shutil
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import scenarios
+from scenarios import ScenarioError
+
+BUILTIN_FILE = Path(str(resources.files("scenarios") / "data" / "overtake.toml"))
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return path
+
+
+def _edited(tmp_path, old, new):
+    text = BUILTIN_FILE.read_text()
+    assert old in text
+    return _write(tmp_path, text.replace(old, new, 1))
+
+
+def test_overtake_is_the_papers_setting(overtake):
+    assert overtake.steps == 500 and overtake.dt == 0.1 and len(overtake.vehicles) == 2
+    # the ego starts behind both obstacle vehicles, in their lane, faster than they are
+    s_ego, e_ego = overtake.road.project(overtake.x0[:2])
+    for v in overtake.vehicles:
+        assert v.lane == overtake.config["ego"]["lane"] and v.s > s_ego and v.speed < overtake.reference_speed
+    # the road curves
+    assert any(seg[1] != 0 for seg in overtake.road.segments)
+
+
+def test_a_copy_of_the_builtin_file_loads_the_same(tmp_path, overtake):
+    copy = tmp_path / "mine.toml"
+    shutil.copy(BUILTIN_FILE, copy)
+    mine = scenarios.load(copy)
+    assert mine.config == overtake.config and mine.source == str(copy)
+    np.testing.assert_array_equal(mine.x0, overtake.x0)
+
+
+def test_problem_at(overtake):
+    p = overtake.problem_at(10, overtake.x0, horizon=60)
+    assert p.horizon == 60 and p.reference.shape == (61, 4) and p.ng == 2 + 2
+    assert np.all(p.reference[:, 3] == overtake.reference_speed)
+    # waypoints are spaced by the reference speed along the road
+    s, _ = overtake.road.project(p.reference[:, :2])
+    np.testing.assert_allclose(np.diff(s), overtake.reference_speed * overtake.dt, atol=1e-9)
+    with pytest.raises(ValueError, match="horizon"):
+        overtake.problem_at(0, overtake.x0, horizon=0)
+    with pytest.raises(ValueError, match="finite"):
+        overtake.problem_at(0, np.array([0, 0, np.nan, 1.0]))
+
+
+def test_obstacles_keep_lane_and_speed(overtake):
+    obs = overtake.obstacles_at(np.arange(0, 300, 10))
+    s, e = overtake.road.project(obs[..., :2])
+    speeds = np.array([v.speed for v in overtake.vehicles])
+    np.testing.assert_allclose(np.diff(s, axis=0), np.broadcast_to(speeds * 1.0, (29, 2)), atol=1e-6)  # 10 steps = 1 s
+    np.testing.assert_allclose(e, overtake.road.lane_offset(0), atol=1e-9)
+
+
+def test_reference_changes_lane_to_pass(overtake):
+    ref = overtake.reference_at(0, overtake.x0, 60)
+    _, e = overtake.road.project(ref[:, :2])
+    lanes = set(np.round(e / overtake.road.lane_width + 0.5).astype(int))
+    assert lanes == {1}  # passing lane while the first vehicle is near
+    far = overtake.reference_at(400, overtake.road.point(700.0, -1.85)[0].tolist() + [0.0, 14.0], 10)
+    _, e_far = overtake.road.project(far[:, :2])
+    np.testing.assert_allclose(e_far, -1.85, atol=1e-9)  # home lane once everything is passed
+
+
+@pytest.mark.parametrize("old, new, field", [
+    ("lane_width = 3.7", "lane_width = -1.0", "road.lane_width"),
+    ("lane_width = 3.7", "lane_widht = 3.7", "road.lane_widht"),
+    ("steps = 500", "steps = 2.5", "steps"),
+    ("steps = 500", "steps = 500\nbogus = 1", "bogus"),
+    ("d_min = 1.0", "d_min = -1.0", "safety.d_min"),
+    ("u_min = [-5.0, -0.5]", "u_min = [-5.0]", "bounds.u_min"),
+    ("u_min = [-5.0, -0.5]", "u_min = [-5.0, 0.9]", "bounds.u_min[1]"),
+    ("u_max = [3.0, 0.5]", "u_max = [3.0, 0.9]", "bounds.u_max[1]"),  # outside the NN training range
+    ("state = [1.0, 1.0, 5.0, 1.0]", "state = [1.0, -1.0, 5.0, 1.0]", "weights.state"),
+    ("s = 40.0\nlane = 0", "s = 40.0\nlane = 5", "obstacles[0].lane"),
+    ("speed = 9.0", "speed = 'fast'", "obstacles[1].speed"),
+    ("[400.0, 0.0]]", "[1.0, 0.0]]", "road.segments"),
+    ("[100.0, 0.0], [250.0, 200.0]", "[100.0, 0.0], [250.0, 2.0]", "road.segments"),
+    ("model = \"nn\"", "model = \"missing.npz\"", "model"),
+])
+def test_bad_fields_are_rejected_by_name(tmp_path, old, new, field):
+    with pytest.raises(ScenarioError, match=rf"field {re_escape(field)}"):
+        scenarios.load(_edited(tmp_path, old, new))
+
+
+def re_escape(text):
+    import re
+
+    return re.escape(text)
+
+
+def test_not_toml_and_missing(tmp_path):
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        scenarios.load(_write(tmp_path, "this is = = not toml"))
+    with pytest.raises(ScenarioError, match="no such built-in scenario"):
+        scenarios.load("nowhere")
+
+
+def test_defaults_fill_a_minimal_file(tmp_path):
+    sc = scenarios.load(_write(tmp_path, 'name = "empty road"\nsteps = 20\n'))
+    assert sc.steps == 20 and sc.vehicles == () and sc.problem_at(0, sc.x0).ng == 2
+    assert tomllib.loads(BUILTIN_FILE.read_text())["name"] == "overtake"
