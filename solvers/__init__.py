@@ -18,6 +18,7 @@ __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make",
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
+    "enks": "solvers.enks:EnKS",
     "random_shooting": "solvers.random_shooting:RandomShooting",
 }
 
