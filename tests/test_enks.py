@@ -1,0 +1,214 @@
+"""The EnKS planner against exact answers: Theorem 1, a Kalman update, and constraints."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import enkmp
+import scenarios
+import solvers
+from conftest import LinearModel, double_integrator
+from solvers import Problem
+from solvers.enks import ensemble_update
+
+
+def _linear_problem(H=15, u_box=1e3):
+    ref = np.zeros((H + 1, 2))
+    ref[:, 0] = 1.0
+    return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
+                   input_weight=np.array([[0.5]]), u_min=np.array([-u_box]), u_max=np.array([u_box]))
+
+
+def _qp_optimum(p):
+    """The exact optimum of eq. (7) for a linear model without constraints, by cvxpy with OSQP."""
+    import cvxpy as cp
+
+    H, A, B = p.horizon, p.model.A, p.model.B
+    U, X = cp.Variable((H + 1, p.nu)), cp.Variable((H + 1, p.nx))
+    cons = [X[0] == p.x0] + [X[t + 1] == A @ X[t] + B @ U[t] for t in range(H)]
+    obj = sum(cp.quad_form(X[t] - p.reference[t], p.state_weight) + cp.quad_form(U[t], p.input_weight) for t in range(H + 1))
+    cp.Problem(cp.Minimize(obj), cons).solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000)
+    return U.value
+
+
+def _least_squares_optimum(p):
+    """The same optimum in closed form: states are affine in the controls."""
+    H, nx, nu = p.horizon, p.nx, p.nu
+    G = np.zeros((H + 1, nx, H + 1, nu))
+    for t in range(1, H + 1):
+        G[t] = np.einsum("ij,jtk->itk", p.model.A, G[t - 1])
+        G[t, :, t - 1] += p.model.B
+    G = G.reshape((H + 1) * nx, (H + 1) * nu)
+    free = np.array([np.linalg.matrix_power(p.model.A, t) @ p.x0 for t in range(H + 1)]).ravel()
+    Rb, Qb = np.kron(np.eye(H + 1), p.state_weight), np.kron(np.eye(H + 1), p.input_weight)
+    rhs = G.T @ Rb @ (p.reference.ravel() - free)
+    return np.linalg.solve(G.T @ Rb @ G + Qb, rhs).reshape(H + 1, nu)
+
+
+def _rms_error(N, p, u_exact, seeds=5):
+    errors = []
+    for seed in range(seeds):
+        planner = solvers.make("enks", ensemble=N, bound_barrier=False)
+        planner.reset(seed)
+        errors.append(np.sqrt(np.mean((planner.plan(p).controls - u_exact) ** 2)))
+    return float(np.mean(errors))
+
+
+def test_theorem1_linear_gaussian_matches_the_exact_optimum():
+    p = _linear_problem()
+    u_qp = _qp_optimum(p)
+    np.testing.assert_allclose(u_qp, _least_squares_optimum(p), atol=1e-6)  # two independent exact answers
+    err_1k, err_10k = _rms_error(1000, p, u_qp), _rms_error(10_000, p, u_qp)
+    scale = np.sqrt(np.mean(u_qp ** 2))
+    # Monte-Carlo error: shrinks like N^(-1/2), a factor ~3.2 from N = 1000 to 10000
+    assert err_1k < 0.5 * scale and err_10k < 0.15 * scale, (err_1k, err_10k, scale)
+    assert err_10k < err_1k / 2
+    planner = solvers.make("enks", ensemble=10_000, bound_barrier=False)
+    plan = planner.plan(p)
+    best = float(p.cost(p.rollout(u_qp), u_qp))
+    assert best <= plan.cost < 1.01 * best
+
+
+def test_one_update_matches_filterpy_and_the_kalman_update():
+    from filterpy.kalman import EnsembleKalmanFilter
+
+    rng = np.random.default_rng(0)
+    N, mean = 40_000, np.array([1.0, -2.0, 0.5])
+    L = np.array([[1.0, 0, 0], [0.5, 0.8, 0], [-0.3, 0.2, 0.6]])
+    P = L @ L.T
+    Hm = np.array([[1.0, 0.0, 1.0], [0.0, 2.0, 0.0]])
+    Rv = np.diag([0.3, 0.5])
+    y = np.array([2.0, -3.0])
+    prior = mean + rng.standard_normal((N, 3)) @ L.T
+
+    ours = prior.copy()
+    predicted = ours @ Hm.T + rng.standard_normal((N, 2)) @ np.linalg.cholesky(Rv).T
+    ensemble_update(ours, predicted, y)
+
+    np.random.seed(1)  # filterpy draws its perturbations from numpy's global generator
+    kf = EnsembleKalmanFilter(x=mean, P=P, dim_z=2, dt=0.1, N=N, hx=lambda x: Hm @ x, fx=lambda x, dt: x)
+    kf.sigmas = prior.copy()
+    kf.R = Rv
+    kf.update(y)
+
+    K = P @ Hm.T @ np.linalg.inv(Hm @ P @ Hm.T + Rv)
+    exact_mean, exact_cov = mean + K @ (y - Hm @ mean), P - K @ Hm @ P
+    tol = 4 * np.sqrt(np.diag(exact_cov) / N) + 0.01  # a few Monte-Carlo standard errors (+ prior sampling error)
+    for m, c in ((ours.mean(0), np.cov(ours, rowvar=False)), (kf.x, kf.P)):
+        np.testing.assert_allclose(m, exact_mean, atol=tol.max() * 2)
+        np.testing.assert_allclose(c, exact_cov, atol=0.03)
+    np.testing.assert_allclose(ours.mean(0), kf.x, atol=tol.max() * 2)
+    np.testing.assert_allclose(np.cov(ours, rowvar=False), kf.P, atol=0.03)
+
+
+def test_control_box_bites():
+    loose, tight = _linear_problem(u_box=1e3), _linear_problem(u_box=0.5)
+    free = solvers.make("enks", ensemble=400, bound_barrier=False).plan(tight).info["raw_controls"]
+    assert free.max() > 0.9  # the unconstrained plan wants more than the box gives
+    planner = solvers.make("enks", ensemble=400, beta=20.0)
+    plan = planner.plan(tight)
+    raw = plan.info["raw_controls"]
+    assert raw.max() < 0.5 + 0.1 and raw.min() > -0.5 - 0.1, raw.ravel()
+    assert plan.cost < solvers.make("enks", ensemble=400).plan(loose).cost * 3
+
+
+class WithoutConstraints:
+    """A planner shown the problem without its collision and road constraints."""
+
+    def __init__(self, planner):
+        self.planner, self.name = planner, planner.name + "[unconstrained]"
+
+    def reset(self, seed):
+        self.planner.reset(seed)
+
+    def plan(self, problem):
+        return self.planner.plan(dataclasses.replace(problem, constraints=()))
+
+
+def test_obstacle_on_the_reference_path_bites(overtake):
+    """The reference never leaves the home lane, so it runs through the slow vehicle ahead:
+    in closed loop the constraints alone make the ego keep its distance."""
+    cfg = dict(overtake.config, lane_change=dict(overtake.config["lane_change"], ahead=0.0, behind=0.0))
+    sc = scenarios.Scenario(cfg, overtake.source)
+    blind = enkmp.metrics.summarize(enkmp.closed_loop(sc, WithoutConstraints(solvers.make("enks", ensemble=200)), steps=100))
+    assert blind["collisions"] > 0
+    m = enkmp.metrics.summarize(enkmp.closed_loop(sc, solvers.make("enks", ensemble=200), steps=100))
+    assert m["collisions"] == 0 and m["margin_violations"] == 0 and m["off_road"] == 0, m
+
+
+@pytest.mark.parametrize("H", [40, 60])
+@pytest.mark.parametrize("N", [50, 100, 200])
+def test_closed_loop_overtake(N, H, overtake):
+    ep = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=N), steps=120, horizon=H, seed=0)
+    m = enkmp.metrics.summarize(ep)
+    assert m["collisions"] == 0 and m["off_road"] == 0 and m["failures"] == 0, m
+    s, _ = overtake.road.project(ep.states[-1, :2])
+    assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]  # it has passed the first vehicle
+
+
+def test_closed_loop_is_deterministic_for_a_seed(overtake):
+    a = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=4)
+    b = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=4)
+    c = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=5)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert not np.array_equal(a.controls, c.controls)
+
+
+def test_float32_plans_like_float64(overtake):
+    problem = overtake.problem_at(0, overtake.x0)
+    p64 = solvers.make("enks", ensemble=200).plan(problem)
+    p32 = solvers.make("enks", ensemble=200, dtype="float32").plan(problem)
+    assert p32.info["control_spread"].dtype == np.float64
+    # different arithmetic, same draws: the plans agree far better than the ensemble spread
+    assert np.abs(p32.controls - p64.controls).max() < 0.05
+
+
+def test_covariance_only_when_asked(overtake):
+    problem = overtake.problem_at(0, overtake.x0, horizon=10)
+    fast = solvers.make("enks", ensemble=100).plan(problem)
+    assert "covariance" not in fast.info
+    full = solvers.make("enks", ensemble=100, return_covariance=True).plan(problem)
+    P = full.info["covariance"]
+    assert P.shape == (11 * 6, 11 * 6) and np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > -1e-9
+    assert full.info["prediction_covariance"].shape == (11, 6, 6)
+    # the shortcut is exact: the same draws give the same plan with and without the full update
+    np.testing.assert_allclose(full.controls, fast.controls, atol=1e-9)
+
+
+def test_warm_start_uses_the_previous_ensemble(overtake):
+    planner = solvers.make("enks", ensemble=100)
+    p0 = overtake.problem_at(0, overtake.x0)
+    plan = planner.plan(p0)
+    x1 = overtake.plant_step(overtake.x0, plan.u)
+    p1 = overtake.problem_at(1, x1, warm_start=solvers.shift(plan.controls))
+    u0 = planner._first_controls(p1, np.zeros((100, 2)))
+    np.testing.assert_allclose(u0.mean(axis=0), p1.warm_start[0], atol=1e-12)
+    np.testing.assert_allclose(u0.std(axis=0, ddof=1), plan.info["control_spread"][1], rtol=1e-9)
+
+
+class NaNModel(LinearModel):
+    def step(self, x, u):
+        out = super().step(x, u)
+        out[0, 0] = np.nan
+        return out
+
+
+def test_degenerate_input():
+    with pytest.raises(ValueError, match="ensemble"):
+        solvers.make("enks", ensemble=1)
+    with pytest.raises(ValueError, match="beta"):
+        solvers.make("enks", beta=0.0)
+    with pytest.raises(ValueError, match="x0"):
+        dataclasses.replace(_linear_problem(), x0=np.array([np.nan, 0.0]))
+    p = dataclasses.replace(_linear_problem(), model=NaNModel([[1, 0.1], [0, 1]], [[0.005], [0.1]]))
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        solvers.make("enks", ensemble=20).plan(p)
+    with pytest.raises(ValueError, match="input_weight"):
+        solvers.make("enks").plan(dataclasses.replace(_linear_problem(), input_weight=np.zeros((1, 1))))
+
+
+def test_singular_state_weight_is_not_measured():
+    p = dataclasses.replace(_linear_problem(), state_weight=np.diag([1.0, 0.0]))
+    plan = solvers.make("enks", ensemble=2000, bound_barrier=False).plan(p)
+    assert plan.info["measurements"] == 1
+    assert np.all(np.isfinite(plan.controls)) and plan.cost < p.cost(p.rollout(np.zeros((16, 1))), np.zeros((16, 1)))
