@@ -1,13 +1,20 @@
-"""The driving constraints of the paper, eq. (3) and (4), as `solvers.Constraint` objects."""
+"""The driving constraints of the paper, eq. (3) and (4), as `solvers.Constraint` objects.
+
+Both depend on the ego position only through quantities affine in it (its coordinates
+in an obstacle's frame, in a road segment's frame), so both are
+`solvers.constraints.AffineFeatureConstraint`s: the affine maps are precomputed per
+horizon step and the nonlinear rest is written once for numpy, CasADi and torch.
+"""
 from __future__ import annotations
 
 import numpy as np
 
-from solvers.constraints import StepDataConstraint
+from solvers.constraints import AffineFeatureConstraint
 
-from .road import lateral_offset
+from .road import offset_from_local
 
 SUPERELLIPSE_ORDER = 4
+NX, NU = 4, 2  # the vehicle's state [px, py, psi, v] and input [a, delta]
 
 
 def superellipse_axes(half_length: float, half_width: float, margin: float, order: int = SUPERELLIPSE_ORDER):
@@ -21,7 +28,14 @@ def superellipse_axes(half_length: float, half_width: float, margin: float, orde
     return A0 * scale, B0 * scale
 
 
-class CollisionConstraint(StepDataConstraint):
+def _position_map(Wx, Wy, w):
+    """F (H+1, NX+NU, q), f (H+1, q) for features Wx px + Wy py + w, each (H+1, q)."""
+    F = np.zeros(Wx.shape[:1] + (NX + NU, Wx.shape[1]))
+    F[:, 0], F[:, 1] = Wx, Wy
+    return F, w
+
+
+class CollisionConstraint(AffineFeatureConstraint):
     """Eq. (3), d(EV, OV_i) >= d_min, one output per obstacle vehicle i:
 
         g_i = (B_i / n) (1 - (l / A_i)^n - (w / B_i)^n) <= 0,   n = 4,
@@ -37,39 +51,46 @@ class CollisionConstraint(StepDataConstraint):
 
     def __init__(self, poses: np.ndarray, axes: np.ndarray):
         poses, axes = np.asarray(poses, dtype=float), np.asarray(axes, dtype=float)
-        M = poses.shape[1]
-        data = np.concatenate([poses[..., :2], np.cos(poses[..., 2:3]), np.sin(poses[..., 2:3])], axis=-1)
-        super().__init__(data.reshape(poses.shape[0], 4 * M))
+        ox, oy, c, s = poses[..., 0], poses[..., 1], np.cos(poses[..., 2]), np.sin(poses[..., 2])
+        A, B = axes[:, 0], axes[:, 1]
+        # features [l_1 / A_1 .. l_M / A_M, w_1 / B_1 .. w_M / B_M]:
+        # l = c dx + s dy and w = c dy - s dx, with (dx, dy) = p - o
+        Wx, Wy = np.concatenate([c / A, -s / B], -1), np.concatenate([s / A, c / B], -1)
+        w = np.concatenate([-(c * ox + s * oy) / A, (s * ox - c * oy) / B], -1)
+        super().__init__(*_position_map(Wx, Wy, w), nx=NX)
         self.axes = axes
-        self.ng = M
+        self.ng = len(axes)
+        self._scale = axes[:, 1] / SUPERELLIPSE_ORDER
 
-    def expression(self, x, u, theta, xp):
-        px, py = x[0], x[1]
-        out = []
-        for i, (A, B) in enumerate(self.axes):
-            ox, oy, c, s = theta[4 * i:4 * i + 4]
-            dx, dy = px - ox, py - oy
-            lon, lat = (c * dx + s * dy) / A, (c * dy - s * dx) / B
-            n = SUPERELLIPSE_ORDER
-            out.append(B / n * (1 - (lon * lon) ** (n // 2) - (lat * lat) ** (n // 2)))
-        return out
+    def from_features(self, q, xp):
+        M = self.ng
+        q4 = q * q
+        q4 = q4 * q4
+        return (1 - xp.part(q4, 0, M) - xp.part(q4, M, 2 * M)) * xp.const(self._scale, q)
 
 
-class RoadBoundaryConstraint(StepDataConstraint):
+class RoadBoundaryConstraint(AffineFeatureConstraint):
     """Eq. (4), d_B(x) <= L: the ego centre's lateral offset e from the road centre line
     stays within +-(half road width - half ego width). Two outputs: e - e_max, -e_max - e.
 
-    anchors: (H+1, 5) the `scenarios.road.lateral_offset` anchor of the road segment
-             that holds the reference waypoint at each step t = 0..H.
+    anchors: (H+1, 5) the `scenarios.road.Road.anchor` (x0, y0, cos th0, sin th0, kappa)
+             of the road segment that holds the reference waypoint at each step t = 0..H.
     e_max:   the largest allowed |e| (m).
     """
 
     ng = 2
 
     def __init__(self, anchors: np.ndarray, e_max: float):
-        super().__init__(anchors)
+        anchors = np.asarray(anchors, dtype=float)
+        x0, y0, c, s, kappa = anchors.T
+        # features [a, b, kappa]: across (a = c dy - s dx) and along (b = c dx + s dy) the
+        # segment's start tangent, and its curvature as a constant feature
+        zero = np.zeros_like(c)
+        Wx, Wy = np.stack([-s, c, zero], -1), np.stack([c, s, zero], -1)
+        w = np.stack([s * x0 - c * y0, -(c * x0 + s * y0), kappa], -1)
+        super().__init__(*_position_map(Wx, Wy, w), nx=NX)
         self.e_max = float(e_max)
 
-    def expression(self, x, u, theta, xp):
-        e = lateral_offset(x[0], x[1], theta, xp)
-        return [e - self.e_max, -self.e_max - e]
+    def from_features(self, q, xp):
+        e = offset_from_local(xp.part(q, 0, 1), xp.part(q, 1, 2), xp.part(q, 2, 3), xp)
+        return xp.join([e - self.e_max, -self.e_max - e])

@@ -19,16 +19,21 @@ import numpy as np
 from solvers.backend import numpy_ops
 
 
+def offset_from_local(a, b, kappa, xp=numpy_ops):
+    """The signed offset e from (a, b), a point's coordinates across (left) and along a
+    segment's start tangent, and the segment's curvature kappa. With n = 2a - kappa (a^2 + b^2),
+    (1 - kappa a)^2 + (kappa b)^2 = 1 - kappa n, so e = n / (1 + sqrt(1 - kappa n))."""
+    n = 2 * a - kappa * (a * a + b * b)
+    return n / (1 + xp.sqrt(1 - kappa * n))
+
+
 def lateral_offset(px, py, anchor, xp=numpy_ops):
     """Signed offset (m, > 0 left) of (px, py) from the centre line of a constant-curvature
     segment. anchor = (x0, y0, cos theta0, sin theta0, kappa): its start point, tangent
     direction and curvature (1/m). Entries may be arrays that broadcast with px, py."""
     x0, y0, c, s, kappa = anchor
     dx, dy = px - x0, py - y0
-    b = c * dx + s * dy  # along the tangent
-    a = c * dy - s * dx  # across it, to the left
-    q = (1 - kappa * a) ** 2 + (kappa * b) ** 2
-    return (2 * a - kappa * (a * a + b * b)) / (1 + xp.sqrt(q))
+    return offset_from_local(c * dy - s * dx, c * dx + s * dy, kappa, xp)
 
 
 @dataclass(frozen=True)

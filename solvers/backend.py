@@ -5,9 +5,12 @@ namespace ``xp``; the numpy, CasADi and torch forms of the contract call the sam
 function with a different namespace. This keeps the three forms of a map equal
 by construction rather than by three hand-written copies.
 
-Each namespace offers the elementwise functions the built-in models need and
+Each namespace offers the elementwise functions the built-in models need,
 ``stack(parts)``, which joins scalar-per-sample expressions along a new last axis
-(numpy, torch) or into a column (CasADi).
+(numpy, torch) or into a column (CasADi), ``part(q, a, b)``, which takes entries a..b
+of a feature block in that same layout, ``join(blocks)``, which joins such blocks, and
+``const(values, like)``, a constant vector
+that combines elementwise with such a block.
 """
 from __future__ import annotations
 
@@ -26,6 +29,18 @@ class _Numpy:
     def stack(parts):
         return np.stack(np.broadcast_arrays(*parts), axis=-1)
 
+    @staticmethod
+    def part(q, start, stop):
+        return q[..., start:stop]
+
+    @staticmethod
+    def join(blocks):
+        return np.concatenate(blocks, axis=-1)
+
+    @staticmethod
+    def const(values, like):
+        return np.asarray(values)
+
 
 class _Casadi:
     def __init__(self):
@@ -37,6 +52,16 @@ class _Casadi:
 
     def stack(self, parts):
         return self._ca.vertcat(*parts)
+
+    @staticmethod
+    def part(q, start, stop):
+        return q[start:stop]
+
+    def join(self, blocks):
+        return self._ca.vertcat(*blocks)
+
+    def const(self, values, like):
+        return self._ca.DM(np.asarray(values, dtype=float).reshape(-1, 1))
 
 
 class _Torch:
@@ -52,6 +77,16 @@ class _Torch:
         ref = next(p for p in parts if isinstance(p, torch.Tensor))
         parts = [p if isinstance(p, torch.Tensor) else torch.as_tensor(p, dtype=ref.dtype) for p in parts]
         return torch.stack(torch.broadcast_tensors(*parts), dim=-1)
+
+    @staticmethod
+    def part(q, start, stop):
+        return q[..., start:stop]
+
+    def join(self, blocks):
+        return self._torch.cat(blocks, dim=-1)
+
+    def const(self, values, like):
+        return self._torch.as_tensor(np.asarray(values), dtype=like.dtype, device=like.device)
 
 
 numpy_ops = _Numpy()

@@ -17,12 +17,27 @@ from __future__ import annotations
 
 import numpy as np
 
+from .backend import numpy_ops
 from .base import Problem
+from .constraints import AffineFeatureConstraint
+
+
+SOFTPLUS_CUT = 36.0  # beyond it ln(1 + e^z) equals z to double precision
+
+
+def softplus(z, out=None):
+    """ln(1 + e^z) without overflow: max(ln(1 + e^min(z, 36)), z), since ln(1 + e^z) > z
+    everywhere and equals z to double precision beyond 36. Four cheap ufuncs: about 2.5x
+    faster than np.logaddexp(0, z) on the small blocks the planners evaluate."""
+    tmp = np.minimum(z, SOFTPLUS_CUT)
+    np.exp(tmp, out=tmp)
+    np.log1p(tmp, out=tmp)
+    return np.maximum(tmp, z, out=out)
 
 
 def softplus_barrier(s, alpha: float, beta: float):
-    """phi(s) = ln(1 + exp(beta s)) / alpha, computed without overflow for large beta s."""
-    return np.logaddexp(0.0, beta * s) / alpha
+    """phi(s) = ln(1 + exp(beta s)) / alpha (eq. 10)."""
+    return softplus(beta * np.asarray(s)) / alpha
 
 
 def whitening(weight: np.ndarray, tol: float = 1e-12) -> np.ndarray:
@@ -35,10 +50,14 @@ def whitening(weight: np.ndarray, tol: float = 1e-12) -> np.ndarray:
 class VirtualSystem:
     """The virtual measurement model of one `Problem`.
 
-    Measurements at step t, m = rank(R) + sum(ng) + 2 nu (bounds included when
-    `bound_barrier`), observed as ``observation(t)``:
+    Measurements at step t, m = rank(R) + 2 nu (bounds, when `bound_barrier`) + sum(ng),
+    observed as ``observations[t]``:
 
-        h(x_t, u_t, t) = [C x_t;  phi(g_1(x_t, u_t, t)); ...;  phi(u_t - u_max); phi(u_min - u_t)]
+        h(x_t, u_t, t) = [C x_t;  phi(u_t - u_max); phi(u_min - u_t);  phi(g_1(x_t, u_t, t)); ...]
+
+    Everything affine in [x; u] (the reference map, the bounds, and the features of every
+    `AffineFeatureConstraint`) comes from one matrix product per step; only the
+    constraints' nonlinear rest and the barrier are evaluated after it.
 
     noise_std: (m,) standard deviation of each measurement's noise (1 for the whitened
                reference, sqrt(r_eta) for the barriers).
@@ -48,46 +67,62 @@ class VirtualSystem:
     def __init__(self, problem: Problem, alpha: float, beta: float, r_eta: float, bound_barrier: bool = True,
                  dtype=np.float64):
         self.problem, self.alpha, self.beta = problem, float(alpha), float(beta)
-        self.dtype = np.dtype(dtype).type
-        self.C = whitening(problem.state_weight).astype(self.dtype)
-        self.reference_size = self.C.shape[0]
-        self.bound_barrier = bound_barrier
-        self.barrier_size = problem.ng + (2 * problem.nu if bound_barrier else 0)
-        self.size = self.reference_size + self.barrier_size
-        self.noise_std = np.concatenate([np.ones(self.reference_size), np.full(self.barrier_size, np.sqrt(r_eta))]).astype(self.dtype)
-        y = np.zeros((problem.horizon + 1, self.size))
-        y[:, :self.reference_size] = problem.reference @ self.C.T.astype(np.float64)
-        self.observations = y.astype(self.dtype)
+        self.dtype = dtype = np.dtype(dtype).type
+        nx, nu, H = problem.nx, problem.nu, problem.horizon
+        C = whitening(problem.state_weight)
+        r = self.reference_size = C.shape[0]
+        nb = 2 * nu if bound_barrier else 0
+        self.affine = [c for c in problem.constraints if isinstance(c, AffineFeatureConstraint)]
+        self.other = [c for c in problem.constraints if not isinstance(c, AffineFeatureConstraint)]
+        q_total = sum(c.features for c in self.affine)
+        # the affine map: [C x | u - u_max | u_min - u | features of each affine constraint]
+        F = np.zeros((H + 1, nx + nu, r + nb + q_total))
+        f = np.zeros((H + 1, r + nb + q_total))
+        F[:, :nx, :r] = C.T
+        if bound_barrier:
+            F[:, nx:, r:r + nu], f[:, r:r + nu] = np.eye(nu), -problem.u_max
+            F[:, nx:, r + nu:r + nb], f[:, r + nu:r + nb] = -np.eye(nu), problem.u_min
+        col = r + nb
+        for c in self.affine:
+            F[:, :, col:col + c.features], f[:, col:col + c.features] = c.F, c.f
+            col += c.features
+        self._F, self._f = F.astype(dtype), f.astype(dtype)
+        self._direct = r + nb  # measurements that are the affine map itself
+        self.barrier_size = nb + problem.ng
+        self.size = r + self.barrier_size
+        self.noise_std = np.concatenate([np.ones(r), np.full(self.barrier_size, np.sqrt(r_eta))]).astype(dtype)
+        y = np.zeros((H + 1, self.size))
+        y[:, :r] = problem.reference @ C.T
+        self.observations = y.astype(dtype)
         try:
-            self.control_chol = np.linalg.cholesky(np.linalg.inv(problem.input_weight)).astype(self.dtype)
+            self.control_chol = np.linalg.cholesky(np.linalg.inv(problem.input_weight)).astype(dtype)
         except np.linalg.LinAlgError:
             raise ValueError("input_weight must be positive definite here: the control prior is N(0, Q^-1)") from None
-        self._u_min = problem.u_min.astype(self.dtype)
-        self._u_max = problem.u_max.astype(self.dtype)
 
-    def constraint_values(self, x, u, t: int, out) -> None:
-        """Write g(x, u, t) of every constraint, then the bound constraints, into out (N, barrier_size)."""
-        col = 0
-        for c in self.problem.constraints:
-            out[:, col:col + c.ng] = c(x, u, t)
-            col += c.ng
-        if self.bound_barrier:
-            nu = self.problem.nu
-            np.subtract(u, self._u_max, out=out[:, col:col + nu])
-            np.subtract(self._u_min, u, out=out[:, col + nu:col + 2 * nu])
-
-    def predict(self, x, u, t: int, out=None):
-        """h(x, u, t) for a batch: x (N, nx), u (N, nu) -> (N, m), into `out` when given."""
+    def predict(self, xu, t: int, out=None):
+        """h for a batch of augmented states xu = [x, u] (N, nx+nu) -> (N, m), into `out` when given."""
         if out is None:
-            out = np.empty((x.shape[0], self.size), dtype=self.dtype)
-        np.matmul(x, self.C.T, out=out[:, :self.reference_size])
+            out = np.empty((xu.shape[0], self.size), dtype=self.dtype)
+        lin = xu @ self._F[t]
+        lin += self._f[t]
+        k = self._direct
+        out[:, :k] = lin[:, :k]
+        col, fcol = k, k
+        for c in self.affine:
+            out[:, col:col + c.ng] = c.from_features(lin[:, fcol:fcol + c.features], numpy_ops)
+            col, fcol = col + c.ng, fcol + c.features
+        if self.other:
+            nx = self.problem.nx
+            for c in self.other:
+                out[:, col:col + c.ng] = c(xu[:, :nx], xu[:, nx:], t)
+                col += c.ng
         barrier = out[:, self.reference_size:]
-        self.constraint_values(x, u, t, barrier)
-        np.logaddexp(0.0, self.dtype(self.beta) * barrier, out=barrier)
+        barrier *= self.dtype(self.beta)
+        softplus(barrier, out=barrier)  # phi, eq. (10)
         barrier *= self.dtype(1.0 / self.alpha)
         return out
 
-    def log_likelihood(self, x, u, t: int):
-        """log p(observation(t) | x, u) up to a constant: -1/2 sum_j ((y_j - h_j) / std_j)^2. (N,)"""
-        r = (self.observations[t] - self.predict(x, u, t)) / self.noise_std
+    def log_likelihood(self, xu, t: int):
+        """log p(observations[t] | x, u) up to a constant: -1/2 sum_j ((y_j - h_j) / std_j)^2. (N,)"""
+        r = (self.observations[t] - self.predict(xu, t)) / self.noise_std
         return -0.5 * np.einsum("ij,ij->i", r, r)

@@ -158,7 +158,7 @@ def test_float32_plans_like_float64(overtake):
     problem = overtake.problem_at(0, overtake.x0)
     p64 = solvers.make("enks", ensemble=200).plan(problem)
     p32 = solvers.make("enks", ensemble=200, dtype="float32").plan(problem)
-    assert p32.info["control_spread"].dtype == np.float64
+    assert p32.info["u0_spread"].dtype == np.float64
     # different arithmetic, same draws: the plans agree far better than the ensemble spread
     assert np.abs(p32.controls - p64.controls).max() < 0.05
 
@@ -172,7 +172,9 @@ def test_covariance_only_when_asked(overtake):
     assert P.shape == (11 * 6, 11 * 6) and np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > -1e-9
     assert full.info["prediction_covariance"].shape == (11, 6, 6)
     # the shortcut is exact: the same draws give the same plan with and without the full update
-    np.testing.assert_allclose(full.controls, fast.controls, atol=1e-9)
+    np.testing.assert_allclose(full.info["raw_controls"], fast.info["raw_controls"], atol=1e-9)
+    np.testing.assert_allclose(full.info["u0_spread"], fast.info["u0_spread"], rtol=1e-9)
+    assert full.info["control_spread"].shape == (11, 2)
 
 
 def test_warm_start_uses_the_previous_ensemble(overtake):
@@ -183,7 +185,12 @@ def test_warm_start_uses_the_previous_ensemble(overtake):
     p1 = overtake.problem_at(1, x1, warm_start=solvers.shift(plan.controls))
     u0 = planner._first_controls(p1, np.zeros((100, 2)))
     np.testing.assert_allclose(u0.mean(axis=0), p1.warm_start[0], atol=1e-12)
-    np.testing.assert_allclose(u0.std(axis=0, ddof=1), plan.info["control_spread"][1], rtol=1e-9)
+    smoothed_u1 = planner._previous
+    np.testing.assert_allclose(smoothed_u1.mean(axis=0), plan.info["raw_controls"][1], atol=1e-9)
+    np.testing.assert_allclose(u0.std(axis=0, ddof=1), smoothed_u1.std(axis=0, ddof=1), rtol=1e-9)
+    # without a warm start the previous ensemble is not used
+    cold = planner._first_controls(overtake.problem_at(1, x1), np.zeros((100, 2)))
+    np.testing.assert_array_equal(cold, 0.0)
 
 
 class NaNModel(LinearModel):

@@ -1,0 +1,18 @@
+"""Fixed inputs the benchmarks share, so every planner is timed on the same problem."""
+from __future__ import annotations
+
+import numpy as np
+
+import scenarios
+
+MID_EPISODE_STEP = 40
+
+
+def mid_episode_problem(horizon: int, scenario_name: str = "overtake"):
+    """The overtake problem at step 40, with the ego 12 m behind the first slow vehicle,
+    in the passing lane at the reference speed: every constraint is active in the horizon."""
+    sc = scenarios.load(scenario_name)
+    s_obstacle = sc.obstacle_arc(MID_EPISODE_STEP)[0]
+    p, heading = sc.road.point(s_obstacle - 12.0, sc.road.lane_offset(sc.lane_change["passing_lane"]))
+    x = np.array([p[0], p[1], heading, sc.reference_speed])
+    return sc, sc.problem_at(MID_EPISODE_STEP, x, horizon=horizon)
