@@ -24,6 +24,7 @@ class Episode:
     obstacle_gap:   (T+1, M) distance between the ego footprint and each obstacle's (m).
     road_excess:    (T+1,) how far the ego sticks out beyond the road edge (m).
     failed:         (T,) True where the fallback was applied instead of a plan.
+    plan_info:      (T,) the scalar entries of each plan's ``info`` (iterations, ...); {} on failure.
     """
 
     scenario: str
@@ -42,6 +43,7 @@ class Episode:
     obstacle_gap: np.ndarray
     road_excess: np.ndarray
     failed: np.ndarray
+    plan_info: tuple
 
     @property
     def steps(self) -> int:
@@ -70,9 +72,10 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     At step k: build ``scenario.problem_at(k, x, horizon, warm_start)`` with the previous
     plan shifted as warm start, time ``planner.plan``, apply ``plan.u`` (clipped to the
     bounds, as an actuator would) to the plant. A planner that raises, returns a
-    non-finite or misshapen plan, or (with `time_limit` seconds) takes too long, is
-    recorded as a failed step and the scenario's fallback (brake, wheel straight) is
-    applied; the episode goes on.
+    non-finite or misshapen plan or a status other than "ok", or (with `time_limit`
+    seconds) takes too long, is recorded as a failed step ("failed: <why>") and the
+    scenario's fallback (brake, wheel straight) is applied; the episode goes on.
+    A planner's optional ``prepare(problem)`` runs once, untimed, before the first step.
 
     steps:   episode length (default: the scenario's).
     seed:    passed to ``planner.reset`` before the first step (untimed).
@@ -85,12 +88,14 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     if not isinstance(H, (int, np.integer)) or H < 1:
         raise ValueError(f"closed_loop: horizon must be an integer >= 1, got {H!r}")
     planner.reset(seed)
+    if hasattr(planner, "prepare"):  # untimed set-up that depends on the problem's structure
+        planner.prepare(scenario.problem_at(0, np.asarray(scenario.x0, dtype=float), H))
     nx, nu, M = scenario.plant.nx, scenario.plant.nu, len(scenario.vehicles)
     states = np.empty((steps + 1, nx))
     controls, references = np.empty((steps, nu)), np.empty((steps, nx))
     stage_cost, planned_cost, plan_violation, solve_time = (np.full(steps, np.nan) for _ in range(4))
     gaps, excess = np.empty((steps + 1, M)), np.empty(steps + 1)
-    status, failed = [], np.zeros(steps, dtype=bool)
+    status, failed, plan_info = [], np.zeros(steps, dtype=bool), []
 
     x, warm = np.array(scenario.x0, dtype=float), None
     states[0], gaps[0], excess[0] = x, scenario.footprint_gaps(x, 0), scenario.road_excess(x)
@@ -110,6 +115,12 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
         solve_time[k] = time.perf_counter() - start
         if why is None and time_limit is not None and solve_time[k] > time_limit:
             why = f"timeout ({solve_time[k]:.3g} s > {time_limit:g} s)"
+        if why is None and plan.status != "ok":
+            why = f"status {plan.status}"
+        scalars = {}
+        if plan is not None and isinstance(getattr(plan, "info", None), dict):
+            scalars = {key: v for key, v in plan.info.items() if isinstance(v, (bool, int, float, str, np.number))}
+        plan_info.append(scalars)
         if why is None:
             u = np.clip(np.asarray(plan.u, dtype=float), problem.u_min, problem.u_max)
             status.append(str(plan.status))
@@ -135,4 +146,5 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     return Episode(scenario=scenario.name, planner=planner.name, horizon=int(H), seed=int(seed), d_min=scenario.d_min,
                    states=states, controls=controls, references=references, stage_cost=stage_cost,
                    planned_cost=planned_cost, plan_violation=plan_violation, solve_time=solve_time,
-                   status=tuple(status), obstacle_gap=gaps, road_excess=excess, failed=failed)
+                   status=tuple(status), obstacle_gap=gaps, road_excess=excess, failed=failed,
+                   plan_info=tuple(plan_info))

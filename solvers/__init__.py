@@ -19,6 +19,8 @@ __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make",
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
     "enks": "solvers.enks:EnKS",
+    "ipopt": "solvers.ipopt:Ipopt",
+    "mppi": "solvers.mppi:MPPI",
     "random_shooting": "solvers.random_shooting:RandomShooting",
 }
 

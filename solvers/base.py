@@ -227,7 +227,13 @@ class Plan:
 
 @runtime_checkable
 class Planner(Protocol):
-    """A planner: ``reset`` builds and seeds (untimed), ``plan`` solves one `Problem` (timed)."""
+    """A planner: ``reset`` builds and seeds (untimed), ``plan`` solves one `Problem` (timed).
+
+    A planner may also define ``prepare(problem) -> None``: untimed work that depends only on
+    a problem's structure (an NLP graph, compiled code). The closed loop calls it once
+    before the first step. A plan is applied only when its status is "ok"; any other
+    status says why not, and the caller falls back.
+    """
 
     name: str
 

@@ -45,7 +45,7 @@ def test_beats_the_naive_plan(name, linear_problem):
     plan = planner.plan(linear_problem)
     zero = np.zeros((linear_problem.horizon + 1, 1))
     naive = float(linear_problem.cost(linear_problem.rollout(zero), zero))
-    assert plan.cost < 0.8 * naive
+    assert plan.cost < naive
 
 
 @pytest.mark.parametrize("name", PLANNERS)

@@ -1,0 +1,120 @@
+"""MPPI through the pytorch_mppi package: a thin adapter, the library does the algorithm."""
+from __future__ import annotations
+
+import numpy as np
+
+from . import planner_id
+from .base import Plan, Problem
+
+
+class MPPI:
+    """Model Predictive Path Integral control (Williams et al., "Information Theoretic MPC
+    for Model-Based Reinforcement Learning", ICRA 2017), as implemented by the
+    ``pytorch_mppi`` package (0.9.1), over ``problem.model.torch_step`` and
+    ``Constraint.torch``.
+
+    The running cost of the step into x_{t+1} under u_t is the problem's stage cost
+    (x_{t+1} - r_{t+1})' R (x_{t+1} - r_{t+1}) + u_t' Q u_t plus `penalty` times the sum of
+    the positive parts of every constraint at t+1; the library clamps the controls to the
+    bounds and adds its own control-perturbation cost. The plan's u_H (which only the cost
+    sees) is 0, and its states and cost come from ``problem.rollout`` and ``problem.cost``
+    like every other planner's. Consecutive solves keep the library's controller, so its
+    own shift warm-starts them; a problem without a warm start starts from zero controls.
+    pytorch_mppi draws from torch's global generator: each solve runs inside
+    ``torch.random.fork_rng`` seeded from this planner's numpy generator, so it is
+    deterministic for a seed and leaves the caller's torch state alone.
+
+    ensemble:    K, the number of sampled control sequences.
+    temperature: the library's lambda_.
+    noise:       std of the control perturbations, as a fraction of each input's range
+                 (u_max - u_min); a number or one per input.
+    penalty:     weight on constraint violation in the running cost.
+    dtype:       "float32" (default, the library's usual) or "float64".
+    seed:        seeds the generator until `reset` reseeds it.
+    """
+
+    def __init__(self, ensemble: int = 200, temperature: float = 1.0, noise=0.03, penalty: float = 1e4,
+                 dtype: str = "float32", seed: int = 0):
+        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or ensemble < 1:
+            raise ValueError(f"mppi: ensemble must be an integer >= 1, got {ensemble!r}")
+        for key, value in (("temperature", temperature), ("penalty", penalty)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise ValueError(f"mppi: {key} must be a finite number >= 0, got {value!r}")
+        if temperature <= 0:
+            raise ValueError(f"mppi: temperature must be > 0, got {temperature!r}")
+        noise_arr = np.atleast_1d(np.asarray(noise, dtype=float))
+        if not np.all(np.isfinite(noise_arr)) or np.any(noise_arr <= 0):
+            raise ValueError(f"mppi: noise must be > 0, got {noise!r}")
+        if dtype not in ("float32", "float64"):
+            raise ValueError(f"mppi: dtype must be 'float32' or 'float64', got {dtype!r}")
+        self.ensemble, self.temperature, self.noise = int(ensemble), float(temperature), noise
+        self.penalty, self.dtype = float(penalty), dtype
+        defaults = dict(temperature=1.0, noise=0.03, penalty=1e4, dtype="float32")
+        options = {"ensemble": self.ensemble}
+        options.update({k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
+        self.name = planner_id("mppi", options, always=("ensemble",))
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._ctrl = None
+        self._key = None
+
+    def _controller(self, problem: Problem, torch):
+        from pytorch_mppi import MPPI as Library
+
+        dtype = getattr(torch, self.dtype)
+        H, nu = problem.horizon, problem.nu
+        span = problem.u_max - problem.u_min
+        std = np.broadcast_to(np.atleast_1d(np.asarray(self.noise, dtype=float)), (nu,)) * span
+        state = {"problem": problem}
+
+        def dynamics(x, u):
+            return problem.model.torch_step(x, u)
+
+        def running_cost(x, u, t):
+            p = state["problem"]
+            tensors = state["tensors"]
+            e = x - tensors["reference"][t + 1]
+            cost = ((e @ tensors["R"]) * e).sum(-1) + ((u @ tensors["Q"]) * u).sum(-1)
+            for c in p.constraints:
+                cost = cost + self.penalty * torch.clamp(c.torch(x, u, t + 1), min=0).sum(-1)
+            return cost
+
+        ctrl = Library(dynamics, running_cost, problem.nx, noise_sigma=torch.diag(torch.as_tensor(std ** 2, dtype=dtype)),
+                       num_samples=self.ensemble, horizon=H, lambda_=self.temperature,
+                       u_min=torch.tensor(problem.u_min, dtype=dtype), u_max=torch.tensor(problem.u_max, dtype=dtype),
+                       U_init=torch.zeros(H, nu, dtype=dtype), step_dependent_dynamics=True)
+        # pytorch_mppi 0.9.1 passes t to the running cost only with step_dependent_dynamics;
+        # the dynamics themselves do not depend on t
+        ctrl._dynamics_fn = lambda x, u, t: dynamics(x, u)
+        ctrl._running_cost_fn = running_cost
+        return ctrl, state
+
+    def plan(self, problem: Problem) -> Plan:
+        import torch
+
+        dtype = getattr(torch, self.dtype)
+        key = (id(problem.model), problem.horizon, problem.nu)
+        if self._ctrl is None or self._key != key:
+            self._ctrl, self._state = self._controller(problem, torch)
+            self._key = key
+            fresh = True
+        else:
+            fresh = False
+        ctrl, state = self._ctrl, self._state
+        state["problem"] = problem
+        state["tensors"] = {"reference": torch.as_tensor(problem.reference, dtype=dtype),
+                            "R": torch.as_tensor(problem.state_weight, dtype=dtype),
+                            "Q": torch.as_tensor(problem.input_weight, dtype=dtype)}
+        shift = problem.warm_start is not None and not fresh
+        if problem.warm_start is None:
+            ctrl.U = torch.zeros(problem.horizon, problem.nu, dtype=dtype)
+        elif fresh:
+            ctrl.U = torch.as_tensor(problem.warm_start[:problem.horizon], dtype=dtype).clone()
+        with torch.random.fork_rng(), torch.no_grad():
+            torch.manual_seed(int(self._rng.integers(2 ** 62)))
+            ctrl.command(torch.as_tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=shift)
+        U = ctrl.U.detach().to(torch.float64).numpy()
+        controls = np.clip(np.vstack([U, np.zeros((1, problem.nu))]), problem.u_min, problem.u_max)
+        return Plan.from_controls(problem, controls, samples=self.ensemble)
