@@ -21,6 +21,7 @@ _REGISTRY: dict[str, str] = {
     "enks": "solvers.enks:EnKS",
     "ipopt": "solvers.ipopt:Ipopt",
     "mppi": "solvers.mppi:MPPI",
+    "particle": "solvers.particle:ParticlePlanner",
     "random_shooting": "solvers.random_shooting:RandomShooting",
 }
 

@@ -70,6 +70,7 @@ class VirtualSystem:
         self.dtype = dtype = np.dtype(dtype).type
         nx, nu, H = problem.nx, problem.nu, problem.horizon
         C = whitening(problem.state_weight)
+        self.C = C.astype(dtype)  # (rank R, nx) with C' C = R
         r = self.reference_size = C.shape[0]
         nb = 2 * nu if bound_barrier else 0
         self.affine = [c for c in problem.constraints if isinstance(c, AffineFeatureConstraint)]

@@ -1,0 +1,96 @@
+"""The particle filter/smoother planner: exact references, log-domain weights, closed loop."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import enkmp
+import solvers
+from conftest import double_integrator
+from solvers import Problem
+from solvers.particle import normalise_log, systematic_resample
+
+
+def _linear_problem(H=8):
+    ref = np.zeros((H + 1, 2))
+    ref[:, 0] = 1.0
+    return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
+                   input_weight=np.array([[0.5]]), u_min=np.array([-1e3]), u_max=np.array([1e3]))
+
+
+def _kalman_smoother_controls(p):
+    """The exact posterior mean of the controls (= the QP optimum, Theorem 1), from the
+    stacked Gaussian: x = G u + free, u ~ N(0, Q^-1), r ~ N(x, R^-1)."""
+    H, nx, nu = p.horizon, p.nx, p.nu
+    G = np.zeros((H + 1, nx, H + 1, nu))
+    for t in range(1, H + 1):
+        G[t] = np.einsum("ij,jtk->itk", p.model.A, G[t - 1])
+        G[t, :, t - 1] += p.model.B
+    G = G.reshape((H + 1) * nx, (H + 1) * nu)
+    free = np.array([np.linalg.matrix_power(p.model.A, t) @ p.x0 for t in range(H + 1)]).ravel()
+    Rb, Qb = np.kron(np.eye(H + 1), p.state_weight), np.kron(np.eye(H + 1), p.input_weight)
+    return np.linalg.solve(G.T @ Rb @ G + Qb, G.T @ Rb @ (p.reference.ravel() - free)).reshape(H + 1, nu)
+
+
+@pytest.mark.parametrize("smoother", ["ffbs", "backward_simulation"])
+def test_linear_gaussian_smoothed_means_match_the_exact_smoother(smoother):
+    p = _linear_problem()
+    exact = _kalman_smoother_controls(p)
+    errors = {}
+    for N in (500, 2000):
+        e = []
+        for seed in range(3):
+            planner = solvers.make("particle", ensemble=N, bound_barrier=False, smoother=smoother)
+            planner.reset(seed)
+            e.append(np.sqrt(np.mean((planner.plan(p).info["raw_controls"] - exact) ** 2)))
+        errors[N] = float(np.mean(e))
+    scale = np.sqrt(np.mean(exact ** 2))
+    # Monte-Carlo error ~ N^(-1/2): measured 34 % and 12 % (FFBS), 43 % and 18 % (backward
+    # simulation) of the controls' size at N = 500 and 2000
+    assert errors[2000] < 0.2 * scale, (errors, scale)
+    assert errors[2000] < errors[500] / 1.4, (errors, scale)
+
+
+def test_weights_normalise_without_underflow():
+    logw = np.array([-1e6, -1e6 - 1.0, -1e6 - 50.0])
+    w = normalise_log(logw)
+    assert np.isclose(w.sum(), 1.0) and np.all(np.isfinite(w)) and w[0] > w[1] > w[2] > 0
+    # a problem whose residuals are enormous: every likelihood underflows in the linear domain
+    p = dataclasses.replace(_linear_problem(), reference=np.full((9, 2), 1e4))
+    plan = solvers.make("particle", ensemble=200, bound_barrier=False).plan(p)
+    assert np.all(np.isfinite(plan.controls)) and np.all(plan.info["ess"] >= 1.0 - 1e-9)
+
+
+def test_systematic_resampling():
+    rng = np.random.default_rng(0)
+    w = np.array([0.5, 0.25, 0.125, 0.125])
+    counts = np.bincount(systematic_resample(w, rng), minlength=4)
+    np.testing.assert_array_equal(counts, [2, 1, 0, 1] if counts[2] == 0 else [2, 1, 1, 0])
+    big = rng.dirichlet(np.ones(50))
+    idx = systematic_resample(big, rng)
+    # systematic resampling keeps each count within one of N w_i
+    assert np.all(np.abs(np.bincount(idx, minlength=50) - 50 * big) < 1.0 + 1e-9)
+
+
+def test_ess_is_reported(overtake):
+    plan = solvers.make("particle", ensemble=100).plan(overtake.problem_at(0, overtake.x0))
+    ess = plan.info["ess"]
+    assert ess.shape == (41,) and np.all((ess >= 1 - 1e-9) & (ess <= 100 + 1e-9))
+    assert plan.info["min_ess"] == pytest.approx(ess.min())
+
+
+def test_closed_loop_overtake(overtake):
+    ep = enkmp.closed_loop(overtake, solvers.make("particle", ensemble=200), steps=120, horizon=40)
+    m = enkmp.metrics.summarize(ep)
+    assert m["collisions"] == 0 and m["off_road"] == 0 and m["failures"] == 0, m
+    s, _ = overtake.road.project(ep.states[-1, :2])
+    assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]
+
+
+def test_options():
+    with pytest.raises(ValueError, match="smoother"):
+        solvers.make("particle", smoother="rts")
+    with pytest.raises(ValueError, match="resample_threshold"):
+        solvers.make("particle", resample_threshold=2.0)
+    assert solvers.make("particle", ensemble=50, smoother="backward_simulation").name == \
+        "particle[ensemble=50,smoother=backward_simulation]"
