@@ -57,8 +57,7 @@ class MPPI:
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
-        self._ctrl = None
-        self._key = None
+        self._ctrl, self._key, self._fresh = None, None, True
 
     def _controller(self, problem: Problem, torch):
         from pytorch_mppi import MPPI as Library
@@ -91,17 +90,30 @@ class MPPI:
         ctrl._running_cost_fn = running_cost
         return ctrl, state
 
+    def prepare(self, problem: Problem) -> None:
+        """Build the library's controller and warm torch up on the model (untimed)."""
+        import torch
+
+        self._ensure(problem, torch)
+        x = torch.zeros(self.ensemble, problem.nx, dtype=getattr(torch, self.dtype))
+        with torch.no_grad():
+            problem.model.torch_step(x, torch.zeros(self.ensemble, problem.nu, dtype=x.dtype))
+
+    def _ensure(self, problem: Problem, torch) -> bool:
+        """The controller for this problem's structure; True when it was just built."""
+        key = (id(problem.model), problem.horizon, problem.nu)
+        if self._ctrl is not None and self._key == key:
+            return False
+        self._ctrl, self._state = self._controller(problem, torch)
+        self._key, self._fresh = key, True
+        return True
+
     def plan(self, problem: Problem) -> Plan:
         import torch
 
         dtype = getattr(torch, self.dtype)
-        key = (id(problem.model), problem.horizon, problem.nu)
-        if self._ctrl is None or self._key != key:
-            self._ctrl, self._state = self._controller(problem, torch)
-            self._key = key
-            fresh = True
-        else:
-            fresh = False
+        self._ensure(problem, torch)
+        fresh, self._fresh = self._fresh, False
         ctrl, state = self._ctrl, self._state
         state["problem"] = problem
         state["tensors"] = {"reference": torch.as_tensor(problem.reference, dtype=dtype),
