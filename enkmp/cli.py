@@ -134,6 +134,39 @@ def cmd_train_model(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .store import ResultsStore, StoreError
+    from .sweep import SweepError, load_sweep, pending, run_sweep, summary_table
+
+    try:
+        specs = load_sweep(args.file)
+        store = ResultsStore(args.db)
+    except (SweepError, StoreError) as exc:
+        raise UsageError(str(exc)) from None
+    with store:
+        if args.status:
+            left = len(pending(specs, store))
+            print(f"{len(specs) - left} of {len(specs)} runs done, {left} to go ({args.db})")
+            return 0
+        if not args.summary:
+            try:
+                ran = run_sweep(specs, store, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+            except SweepError as exc:
+                raise UsageError(str(exc)) from None
+            print(f"ran {ran} runs; {len(specs)} in the sweep are in {args.db}")
+        keys = {s.key for s in specs}
+        rows = summary_table([r for r in store.runs() if r["key"] in keys])
+        if rows:
+            head = f"{'planner':<32} {'runs':>4} {'collide':>8} {'violate':>8} {'fail':>5} {'cost median [p10, p90]':>28} {'time median / p90':>20}"
+            print(head)
+            for r in rows:
+                cost = f"{r['cost_median']:,.1f} [{r['cost_p10']:,.1f}, {r['cost_p90']:,.1f}]"
+                tm = f"{r['time_median_s'] * 1e3:.1f} / {r['time_p90_s'] * 1e3:.1f} ms"
+                print(f"{r['planner']:<32} {r['runs']:>4} {r['collision_rate']:>8.0%} {r['violation_rate']:>8.0%} "
+                      f"{r['failures']:>5} {cost:>28} {tm:>20}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enkmp", description="NMPC motion planning benchmarks over a neural-network vehicle model.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -151,6 +184,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", default=None, help="write the summary as JSON here")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+
+    sw = sub.add_parser("sweep", help="run a grid of scenarios x planners x H x N x seeds into the results store")
+    sw.add_argument("file", help="sweep file (TOML)")
+    sw.add_argument("--db", default="results.db", help="results store (default: results.db)")
+    sw.add_argument("--workers", type=_positive_int, default=2, help="local processes (default: 2)")
+    sw.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run on this Dask scheduler instead")
+    sw.add_argument("--status", action="store_true", help="say how many runs are done, run nothing")
+    sw.add_argument("--summary", action="store_true", help="print the per-planner summary, run nothing")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
 
     tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
     tm.add_argument("--seed", type=_nonneg_int, default=0)

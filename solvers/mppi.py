@@ -116,17 +116,17 @@ class MPPI:
         fresh, self._fresh = self._fresh, False
         ctrl, state = self._ctrl, self._state
         state["problem"] = problem
-        state["tensors"] = {"reference": torch.as_tensor(problem.reference, dtype=dtype),
-                            "R": torch.as_tensor(problem.state_weight, dtype=dtype),
-                            "Q": torch.as_tensor(problem.input_weight, dtype=dtype)}
+        state["tensors"] = {"reference": torch.tensor(problem.reference, dtype=dtype),  # copies: the problem's
+                            "R": torch.tensor(problem.state_weight, dtype=dtype),   # arrays are read-only
+                            "Q": torch.tensor(problem.input_weight, dtype=dtype)}
         shift = problem.warm_start is not None and not fresh
         if problem.warm_start is None:
             ctrl.U = torch.zeros(problem.horizon, problem.nu, dtype=dtype)
         elif fresh:
-            ctrl.U = torch.as_tensor(problem.warm_start[:problem.horizon], dtype=dtype).clone()
+            ctrl.U = torch.tensor(problem.warm_start[:problem.horizon], dtype=dtype)
         with torch.random.fork_rng(), torch.no_grad():
             torch.manual_seed(int(self._rng.integers(2 ** 62)))
-            ctrl.command(torch.as_tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=shift)
+            ctrl.command(torch.tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=shift)
         U = ctrl.U.detach().to(torch.float64).numpy()
         controls = np.clip(np.vstack([U, np.zeros((1, problem.nu))]), problem.u_min, problem.u_max)
         return Plan.from_controls(problem, controls, samples=self.ensemble)

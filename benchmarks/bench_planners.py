@@ -1,0 +1,102 @@
+"""asv benchmarks: one planning step of every planner, and closed-loop quality.
+
+Parameters are strings, as asv shows them. ENKMP_BENCH_FULL=1 runs the closed loop over
+the paper's 500 steps (default 50); ENKMP_BENCH_SMOKE=1 shrinks the grid to one point per
+class for a quick check that everything runs (CI uses it).
+"""
+import os
+
+import solvers
+from benchmarks.common import mid_episode_problem
+
+SMOKE = os.environ.get("ENKMP_BENCH_SMOKE") == "1"
+FULL = os.environ.get("ENKMP_BENCH_FULL") == "1"
+SAMPLING = [p for p in ("enks", "particle", "mppi", "random_shooting") if p in solvers.available()]
+HORIZONS = ["40"] if SMOKE else ["40", "60"]
+ENSEMBLES = ["50"] if SMOKE else ["50", "100", "200"]
+STEPS = 10 if SMOKE else (500 if FULL else 50)
+
+
+def _planner(name, horizon, ensemble=None):
+    planner = solvers.make(name, ensemble=int(ensemble)) if ensemble else solvers.make(name)
+    _, problem = mid_episode_problem(int(horizon))
+    planner.reset(0)
+    if hasattr(planner, "prepare"):
+        planner.prepare(problem)
+    planner.plan(problem)  # warm-up: caches, first-call costs
+    return planner, problem
+
+
+class SamplingPlanStep:
+    """One planning step from the fixed mid-episode state of `overtake`."""
+
+    params = (SAMPLING, HORIZONS, ENSEMBLES)
+    param_names = ["planner", "horizon", "ensemble"]
+    number = 1
+    repeat = (3, 10, 30.0)
+    timeout = 300
+
+    def setup(self, planner, horizon, ensemble):
+        self.planner, self.problem = _planner(planner, horizon, ensemble)
+
+    def time_plan_step(self, planner, horizon, ensemble):
+        self.planner.plan(self.problem)
+
+    def peakmem_plan_step(self, planner, horizon, ensemble):
+        self.planner.plan(self.problem)
+
+
+class IpoptPlanStep:
+    """One Ipopt solve from the same state, cold (no warm start), NLP built in setup."""
+
+    params = (HORIZONS,)
+    param_names = ["horizon"]
+    number = 1
+    repeat = (2, 5, 60.0)
+    timeout = 600
+
+    def setup(self, horizon):
+        if "ipopt" not in solvers.available():
+            raise NotImplementedError("ipopt is not registered")
+        self.planner, self.problem = _planner("ipopt", horizon)
+
+    def time_plan_step(self, horizon):
+        self.planner.plan(self.problem)
+
+    def peakmem_plan_step(self, horizon):
+        self.planner.plan(self.problem)
+
+
+class ClosedLoop:
+    """Closed-loop quality on `overtake` over STEPS steps (seed 0); larger is worse."""
+
+    params = (SAMPLING + ["ipopt"], HORIZONS, ENSEMBLES)
+    param_names = ["planner", "horizon", "ensemble"]
+    timeout = 3600
+
+    def setup(self, planner, horizon, ensemble):
+        import enkmp
+        import scenarios
+
+        if planner == "ipopt" and ensemble != ENSEMBLES[0]:
+            raise NotImplementedError("ipopt has no ensemble size: it runs under the first N only")
+        if planner not in solvers.available():
+            raise NotImplementedError(f"{planner} is not registered")
+        made = solvers.make(planner) if planner == "ipopt" else solvers.make(planner, ensemble=int(ensemble))
+        episode = enkmp.closed_loop(scenarios.load("overtake"), made, steps=STEPS, seed=0, horizon=int(horizon))
+        self.summary = enkmp.metrics.summarize(episode)
+
+    def track_total_cost(self, planner, horizon, ensemble):
+        return self.summary["total_cost"]
+
+    track_total_cost.unit = "cost"
+
+    def track_failures(self, planner, horizon, ensemble):
+        return self.summary["failures"]
+
+    track_failures.unit = "steps"
+
+    def track_collisions(self, planner, horizon, ensemble):
+        return self.summary["collisions"]
+
+    track_collisions.unit = "steps"

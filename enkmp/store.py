@@ -1,0 +1,155 @@
+"""The results store: one SQLite file, one row per run keyed by its full configuration.
+
+Each run is committed in one transaction (its metrics row and its per-step series), so a
+crash never leaves half a run, and a sweep that restarts skips every key already there.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "enkmp-results"
+SCHEMA = "1"
+METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
+    "total_cost": "REAL", "mean_solve_time_s": "REAL", "median_solve_time_s": "REAL", "p95_solve_time_s": "REAL",
+    "max_solve_time_s": "REAL", "min_obstacle_distance_m": "REAL", "collisions": "INTEGER",
+    "margin_violations": "INTEGER", "off_road": "INTEGER", "max_violation": "REAL", "max_plan_violation": "REAL",
+    "failures": "INTEGER", "not_ok": "INTEGER",
+}
+SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
+          "obstacle_gap", "road_excess", "failed", "status")
+
+
+class StoreError(ValueError):
+    """A file that is not an enkmp results store, or one that cannot be read."""
+
+
+def run_key(config: dict) -> str:
+    """sha256 of the configuration as canonical JSON: the same run, the same key."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=_plain)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _plain(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+def _pack(episode) -> bytes:
+    arrays = {name: np.asarray(getattr(episode, name)) for name in SERIES}
+    arrays["status"] = np.asarray(episode.status, dtype=str)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+class ResultsStore:
+    """Runs and their per-step series in one SQLite file (default ``results.db``).
+
+    ``put(config, summary, episode)`` writes a run in one transaction; ``has(key)``,
+    ``keys()``, ``runs(**equal)`` (tidy records for figures and tables) and ``series(key)``
+    read it back. A file that is not an enkmp store (or not SQLite at all) raises
+    `StoreError` naming it; nothing is written to it.
+    """
+
+    def __init__(self, path: str | Path = "results.db"):
+        self.path = Path(path)
+        if self.path.is_dir():
+            raise StoreError(f"results store {self.path}: is a directory")
+        existed = self.path.exists() and self.path.stat().st_size > 0
+        try:
+            self._db = sqlite3.connect(self.path, timeout=30)
+            if existed:
+                self._check()
+            else:
+                self._create()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"results store {self.path}: not an SQLite database ({exc})") from None
+
+    def _check(self) -> None:
+        tables = {row[0] for row in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not {"meta", "runs", "series"} <= tables:
+            raise StoreError(f"results store {self.path}: an SQLite file, but not an enkmp results store")
+        meta = dict(self._db.execute("SELECT key, value FROM meta"))
+        if meta.get("format") != FORMAT:
+            raise StoreError(f"results store {self.path}: format {meta.get('format')!r} is not {FORMAT!r}")
+        if meta.get("schema") != SCHEMA:
+            raise StoreError(f"results store {self.path}: schema {meta.get('schema')!r}, this enkmp reads {SCHEMA!r}")
+
+    def _create(self) -> None:
+        columns = ", ".join(f"{name} {kind}" for name, kind in METRICS.items())
+        with self._db:
+            self._db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
+            self._db.executemany("INSERT INTO meta VALUES (?, ?)", [("format", FORMAT), ("schema", SCHEMA)])
+            self._db.execute(
+                "CREATE TABLE runs (key TEXT PRIMARY KEY, scenario TEXT, planner TEXT, horizon INTEGER, "
+                f"ensemble INTEGER, seed INTEGER, steps INTEGER, version TEXT, created REAL, config TEXT, {columns})")
+            self._db.execute("CREATE TABLE series (key TEXT PRIMARY KEY REFERENCES runs(key), data BLOB)")
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- writing ---------------------------------------------------------------------------
+    def put(self, config: dict, summary: dict, episode) -> str:
+        """Store one finished run (a no-op when its key is already there); returns its key."""
+        key = run_key(config)
+        row = {"key": key, "scenario": config["scenario_name"], "planner": summary["planner"],
+               "horizon": config["horizon"], "ensemble": config.get("ensemble"), "seed": config["seed"],
+               "steps": summary["steps"], "version": config["version"], "created": time.time(),
+               "config": json.dumps(config, sort_keys=True, default=_plain)}
+        row.update({name: summary.get(name) for name in METRICS})
+        names = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        with self._db:  # one transaction: the row and its series, or neither
+            cursor = self._db.execute(f"INSERT OR IGNORE INTO runs ({names}) VALUES ({marks})", tuple(row.values()))
+            if cursor.rowcount:
+                self._db.execute("INSERT INTO series VALUES (?, ?)", (key, _pack(episode)))
+        return key
+
+    # --- reading ---------------------------------------------------------------------------
+    def has(self, key: str) -> bool:
+        return self._db.execute("SELECT 1 FROM runs WHERE key = ?", (key,)).fetchone() is not None
+
+    def keys(self) -> set[str]:
+        return {row[0] for row in self._db.execute("SELECT key FROM runs")}
+
+    def runs(self, **equal) -> list[dict]:
+        """Tidy records (one dict per run: the columns, and ``config`` decoded), filtered by
+        equality on any column, e.g. ``runs(planner="enks[ensemble=200]", horizon=40)``."""
+        allowed = {"key", "scenario", "planner", "horizon", "ensemble", "seed", "steps", "version", *METRICS}
+        for name in equal:
+            if name not in allowed:
+                raise ValueError(f"ResultsStore.runs: unknown column {name!r}")
+        where = " AND ".join(f"{name} IS ?" for name in equal)
+        query = "SELECT * FROM runs" + (f" WHERE {where}" if where else "") + " ORDER BY created"
+        cursor = self._db.execute(query, tuple(equal.values()))
+        names = [d[0] for d in cursor.description]
+        records = []
+        for values in cursor:
+            record = dict(zip(names, values))
+            record["config"] = json.loads(record["config"])
+            records.append(record)
+        return records
+
+    def series(self, key: str) -> dict:
+        """The per-step arrays of one run (the `Episode` fields named in `SERIES`)."""
+        row = self._db.execute("SELECT data FROM series WHERE key = ?", (key,)).fetchone()
+        if row is None:
+            raise KeyError(f"results store {self.path}: no run {key}")
+        with np.load(io.BytesIO(row[0]), allow_pickle=False) as data:
+            return {name: data[name] for name in data.files}

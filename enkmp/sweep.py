@@ -1,0 +1,270 @@
+"""Sweeps: the grid of scenarios x planners x H x N x seeds, run through the one closed loop.
+
+Runs go to local processes by default, or to a Dask cluster given its scheduler address;
+either way each run is a pure function of its `RunSpec` and the main process alone writes
+the results store, one transaction per run as it arrives. A sweep that is killed and
+started again skips every run already stored: at most the runs in flight are lost.
+"""
+from __future__ import annotations
+
+import copy
+import inspect
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .store import ResultsStore, run_key
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot be used; the message names the field."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop run. `scenario` is the validated scenario config (all fields)."""
+
+    scenario_name: str
+    scenario: dict
+    source: str
+    planner: str
+    options: dict = field(default_factory=dict)
+    horizon: int = 40
+    ensemble: int | None = None
+    seed: int = 0
+    steps: int | None = None
+
+    def config(self) -> dict:
+        """Everything that determines the run's result: its key in the store."""
+        from . import __version__
+
+        return {"scenario_name": self.scenario_name, "scenario": self.scenario, "planner": self.planner,
+                "options": self.options, "horizon": self.horizon, "ensemble": self.ensemble, "seed": self.seed,
+                "steps": self.steps if self.steps is not None else self.scenario["steps"], "version": __version__}
+
+    @property
+    def key(self) -> str:
+        return run_key(self.config())
+
+
+def execute(spec: RunSpec):
+    """Run one spec: (config, summary, episode). Runs in a worker process or on a Dask worker."""
+    import scenarios
+    import solvers
+
+    from .closed_loop import closed_loop
+    from .metrics import summarize
+
+    scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
+    options = dict(spec.options)
+    if spec.ensemble is not None:
+        options["ensemble"] = spec.ensemble
+    planner = solvers.make(spec.planner, **options)
+    episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
+    summary = summarize(episode)
+    summary["scenario"] = spec.scenario_name
+    return spec.config(), summary, episode
+
+
+# --- sweep files -----------------------------------------------------------------------------
+TOP = {"scenarios", "planners", "horizons", "ensembles", "seeds", "steps", "options", "families"}
+FAMILY = {"base", "count", "seed", "ranges"}
+
+
+def _int_list(name, value, low):
+    if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool) and v >= low
+                                                          for v in value):
+        raise SweepError(f"sweep field {name} = {value!r} must be a non-empty list of integers >= {low}")
+    return value
+
+
+def _set_path(config: dict, path: str, value, where: str) -> None:
+    node, parts = config, path.split(".")
+    try:
+        for part in parts[:-1]:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        last = parts[-1]
+        if isinstance(node, list):
+            node[int(last)] = value
+        elif last in node:
+            node[last] = value
+        else:
+            raise KeyError(last)
+    except (KeyError, IndexError, ValueError, TypeError):
+        raise SweepError(f"sweep field {where}: {path!r} names no scenario field") from None
+
+
+def family_variants(base, count: int, seed: int, ranges: dict, where: str) -> list:
+    """`count` scenarios drawn from `base` with each field in `ranges` ("a.b.0": [low, high])
+    uniform in its range, from a generator seeded with `seed`; each is validated again."""
+    import scenarios
+
+    rng = np.random.default_rng(seed)
+    variants = []
+    for i in range(count):
+        config = copy.deepcopy(base.config)
+        for path in sorted(ranges):
+            low, high = ranges[path]
+            _set_path(config, path, float(rng.uniform(low, high)), f"{where}.ranges")
+        name = f"{base.name}~{seed}.{i}"
+        config["name"] = name
+        try:
+            parsed = scenarios.parse(config, f"{base.source} ({where} #{i})")
+        except scenarios.ScenarioError as exc:
+            raise SweepError(str(exc)) from None
+        variants.append((name, parsed, base.source))
+    return variants
+
+
+def load_sweep(path: str | Path) -> list[RunSpec]:
+    """The runs a sweep file asks for (see the README for the format)."""
+    import scenarios
+    import solvers
+
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"sweep file {path}: does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SweepError(f"sweep file {path}: not valid TOML ({exc})") from None
+    unknown = set(raw) - TOP
+    if unknown:
+        raise SweepError(f"sweep field {sorted(unknown)[0]} is unknown; known: {', '.join(sorted(TOP))}")
+    planners = raw.get("planners")
+    if not isinstance(planners, list) or not planners or not all(isinstance(p, str) for p in planners):
+        raise SweepError(f"sweep field planners = {planners!r} must be a non-empty list of names")
+    for p in planners:
+        if p not in solvers.available():
+            raise SweepError(f"sweep field planners: {p!r} is not one of {', '.join(solvers.available())}")
+    horizons = _int_list("horizons", raw.get("horizons", [40]), 1)
+    ensembles = _int_list("ensembles", raw.get("ensembles", [200]), 1)
+    seeds = _int_list("seeds", raw.get("seeds", [0]), 0)
+    steps = raw.get("steps")
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
+        raise SweepError(f"sweep field steps = {steps!r} must be an integer >= 1")
+    options = raw.get("options", {})
+    if not isinstance(options, dict) or not all(k in planners and isinstance(v, dict) for k, v in options.items()):
+        raise SweepError(f"sweep field options must be tables [options.<planner>] for planners in the sweep")
+
+    scenario_list = []
+    names = raw.get("scenarios", ["overtake"] if "families" not in raw else [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise SweepError(f"sweep field scenarios = {names!r} must be a list of names or paths")
+    for name in names:
+        target = name if name in scenarios.BUILTIN else str((path.parent / name).resolve())
+        try:
+            sc = scenarios.load(target)
+        except scenarios.ScenarioError as exc:
+            raise SweepError(f"sweep field scenarios: {exc}") from None
+        scenario_list.append((sc.name, sc.config, sc.source))
+    for i, fam in enumerate(raw.get("families", [])):
+        where = f"families[{i}]"
+        if not isinstance(fam, dict) or set(fam) - FAMILY:
+            raise SweepError(f"sweep field {where}: must be a table with {', '.join(sorted(FAMILY))}")
+        count, fseed, ranges = fam.get("count", 1), fam.get("seed", 0), fam.get("ranges", {})
+        _int_list(f"{where}.count", [count], 1)
+        _int_list(f"{where}.seed", [fseed], 0)
+        if not isinstance(ranges, dict) or not all(
+                isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
+                and v[0] <= v[1] for v in ranges.values()):
+            raise SweepError(f"sweep field {where}.ranges must map field paths to [low, high]")
+        try:
+            base = scenarios.load(fam.get("base", "overtake"))
+        except scenarios.ScenarioError as exc:
+            raise SweepError(f"sweep field {where}.base: {exc}") from None
+        scenario_list.extend(family_variants(base, count, fseed, ranges, where))
+    if not scenario_list:
+        raise SweepError("sweep: no scenarios (give scenarios or families)")
+
+    specs = []
+    for name, config, source in scenario_list:
+        for planner in planners:
+            takes_ensemble = "ensemble" in inspect.signature(solvers._resolve(planner)).parameters
+            for H in horizons:
+                for N in (ensembles if takes_ensemble else [None]):
+                    for seed in seeds:
+                        specs.append(RunSpec(name, config, source, planner, dict(options.get(planner, {})),
+                                             H, N, seed, steps))
+    for spec in specs:  # bad planner options fail here, before anything runs
+        try:
+            solvers.make(spec.planner, **dict(spec.options, **({"ensemble": spec.ensemble} if spec.ensemble else {})))
+        except (ValueError, TypeError) as exc:
+            raise SweepError(f"sweep field options.{spec.planner}: {exc}") from None
+    return specs
+
+
+# --- running ---------------------------------------------------------------------------------
+def pending(specs: list[RunSpec], store: ResultsStore) -> list[RunSpec]:
+    done = store.keys()
+    return [s for s in specs if s.key not in done]
+
+
+def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, scheduler: str | None = None,
+              progress: bool = True) -> int:
+    """Run every spec not yet in `store`; returns how many ran. Parallel on `workers` local
+    processes, or on the Dask cluster at `scheduler` (needs the `dask` extra)."""
+    todo = pending(specs, store)
+    if not todo:
+        return 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="sweep", unit="run", dynamic_ncols=True)
+
+    def record(result):
+        config, summary, episode = result
+        store.put(config, summary, episode)
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        if scheduler:
+            try:
+                from dask.distributed import Client, as_completed
+            except ImportError:
+                raise SweepError("--scheduler needs dask.distributed: pip install 'enkmp[dask]'") from None
+            with Client(scheduler) as client:
+                futures = [client.submit(execute, spec, pure=False) for spec in todo]
+                for future in as_completed(futures):
+                    record(future.result())
+        elif workers <= 1:
+            for spec in todo:
+                record(execute(spec))
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed as done
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(execute, spec) for spec in todo]
+                for future in done(futures):
+                    record(future.result())
+    finally:
+        if bar is not None:
+            bar.close()
+    return len(todo)
+
+
+def summary_table(records: list[dict]) -> list[dict]:
+    """Per planner: runs, collision rate, violation rate, failures, cost and time distribution."""
+    by_planner: dict[str, list[dict]] = {}
+    for r in records:
+        by_planner.setdefault(r["planner"], []).append(r)
+    rows = []
+    for planner, rs in sorted(by_planner.items()):
+        cost = np.array([r["total_cost"] for r in rs])
+        t = np.array([r["mean_solve_time_s"] for r in rs])
+        rows.append({
+            "planner": planner, "runs": len(rs),
+            "collision_rate": float(np.mean([r["collisions"] > 0 for r in rs])),
+            "violation_rate": float(np.mean([r["margin_violations"] > 0 or r["off_road"] > 0 for r in rs])),
+            "failures": int(sum(r["failures"] for r in rs)),
+            "cost_median": float(np.median(cost)), "cost_p10": float(np.percentile(cost, 10)),
+            "cost_p90": float(np.percentile(cost, 90)),
+            "time_median_s": float(np.median(t)), "time_p90_s": float(np.percentile(t, 90)),
+        })
+    return rows

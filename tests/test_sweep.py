@@ -1,0 +1,156 @@
+"""Results store and sweeps: atomic runs, resume after a kill, Dask gives the same rows."""
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from enkmp.store import ResultsStore, StoreError
+from enkmp.sweep import SweepError, load_sweep, run_sweep
+
+SWEEP = """
+planners = ["enks", "random_shooting"]
+horizons = [15]
+ensembles = [20, 40]
+seeds = [0, 1]
+steps = {steps}
+[[families]]
+base = "overtake"
+count = 1
+seed = 3
+ranges = {{ "obstacles.0.speed" = [5.0, 9.0], "road.segments.1.1" = [150.0, 300.0] }}
+"""
+
+COMPARED = ("total_cost", "collisions", "margin_violations", "off_road", "failures", "min_obstacle_distance_m",
+            "planner", "horizon", "ensemble", "seed", "steps", "scenario")
+
+
+def _sweep_file(tmp_path, steps=8, name="sweep.toml"):
+    path = tmp_path / name
+    path.write_text(SWEEP.format(steps=steps))
+    return path
+
+
+def _rows(db):
+    with ResultsStore(db) as store:
+        return {r["key"]: {k: r[k] for k in COMPARED} for r in store.runs()}
+
+
+def test_grid_and_families(tmp_path):
+    specs = load_sweep(_sweep_file(tmp_path))
+    assert len(specs) == 1 * 2 * 1 * 2 * 2  # scenarios x planners x H x N x seeds
+    assert len({s.key for s in specs}) == len(specs)
+    speed = specs[0].scenario["obstacles"][0]["speed"]
+    assert 5.0 <= speed <= 9.0 and speed != 7.0
+    assert load_sweep(_sweep_file(tmp_path))[0].scenario == specs[0].scenario  # seeded: the same draw again
+
+
+@pytest.mark.parametrize("text, field", [
+    ("planners = ['nope']", "planners"),
+    ("planners = ['enks']\nhorizons = [0]", "horizons"),
+    ("planners = ['enks']\ncolour = 1", "colour"),
+    ("planners = ['enks']\n[options.enks]\nbeta = -1.0", "options.enks"),
+    ("planners = ['enks']\n[[families]]\nranges = { 'nothing.here' = [0, 1] }", "families[0].ranges"),
+    ("planners = ['enks']\n[[families]]\nranges = { 'road.lane_width' = [-5.0, -4.0] }", "road.lane_width"),
+])
+def test_bad_sweep_files_name_the_field(tmp_path, text, field):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SweepError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        load_sweep(path)
+
+
+def test_store_round_trip_and_resume(tmp_path):
+    specs = load_sweep(_sweep_file(tmp_path))
+    db = tmp_path / "r.db"
+    with ResultsStore(db) as store:
+        assert run_sweep(specs[:3], store, workers=1, progress=False) == 3
+        assert run_sweep(specs, store, workers=1, progress=False) == len(specs) - 3  # the first three are skipped
+        assert run_sweep(specs, store, workers=1, progress=False) == 0
+        records = store.runs(planner="enks[ensemble=20]")
+        assert len(records) == 2 and {r["seed"] for r in records} == {0, 1}
+        series = store.series(records[0]["key"])
+        assert series["states"].shape == (9, 4) and series["status"].shape == (8,)
+        np.testing.assert_allclose(series["stage_cost"].sum(), records[0]["total_cost"])
+    with pytest.raises(ValueError, match="unknown column"):
+        ResultsStore(db).runs(colour="red")
+
+
+def test_store_rejects_corrupt_and_foreign_files(tmp_path):
+    garbage = tmp_path / "garbage.db"
+    garbage.write_bytes(b"this is not a database at all" * 40)
+    with pytest.raises(StoreError, match="not an SQLite database"):
+        ResultsStore(garbage)
+    foreign = tmp_path / "foreign.db"
+    with sqlite3.connect(foreign) as db:
+        db.execute("CREATE TABLE people (name TEXT)")
+    with pytest.raises(StoreError, match="not an enkmp results store"):
+        ResultsStore(foreign)
+    assert garbage.read_bytes().startswith(b"this is not")  # untouched
+
+
+def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
+    path = _sweep_file(tmp_path, steps=150)
+    db = tmp_path / "kill.db"
+    cmd = [sys.executable, "-m", "enkmp", "sweep", str(path), "--db", str(db), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    done = 0
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        if db.exists():
+            try:
+                with sqlite3.connect(db, timeout=5) as con:
+                    done = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+            except sqlite3.OperationalError:
+                continue
+            if done >= 2:
+                break
+    assert proc.poll() is None, "the sweep finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)  # the process and its workers, no goodbye
+    proc.wait()
+    before = _rows(db)
+    assert len(before) >= 2
+    specs = load_sweep(path)
+    assert len(before) < len(specs)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    after = _rows(db)
+    assert set(after) == {s.key for s in specs}  # every run, once (the key is the primary key)
+    assert all(after[k] == v for k, v in before.items())  # nothing finished before the kill was lost or redone
+    with sqlite3.connect(db) as con:
+        assert con.execute("SELECT COUNT(*) FROM series").fetchone()[0] == len(specs)
+
+
+def test_dask_gives_the_same_rows_as_local_processes(tmp_path):
+    distributed = pytest.importorskip("dask.distributed", reason="the dask extra is not installed")
+    specs = load_sweep(_sweep_file(tmp_path))
+    local_db, dask_db = tmp_path / "local.db", tmp_path / "dask.db"
+    with ResultsStore(local_db) as store:
+        run_sweep(specs, store, workers=2, progress=False)
+    with distributed.LocalCluster(host="127.0.0.1", n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        with ResultsStore(dask_db) as store:
+            run_sweep(specs, store, scheduler=cluster.scheduler_address, progress=False)
+    assert _rows(local_db) == _rows(dask_db)
+
+
+def test_cli_sweep_status_summary_and_bad_input(tmp_path):
+    path = _sweep_file(tmp_path, steps=4)
+    db = tmp_path / "cli.db"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "enkmp", "sweep", str(path), "--db", str(db), *a],  # noqa: E731
+                                    capture_output=True, text=True, timeout=600)
+    assert "0 of 8 runs done" in run("--status").stdout
+    r = run("--workers", "1", "--quiet")
+    assert r.returncode == 0 and "enks[ensemble=20]" in r.stdout and "collide" in r.stdout
+    assert "8 of 8 runs done" in run("--status").stdout
+    assert "random_shooting[ensemble=40]" in run("--summary").stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text("planners = ['nope']")
+    r = subprocess.run([sys.executable, "-m", "enkmp", "sweep", str(bad), "--db", str(tmp_path / "x.db")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "planners" in r.stderr and not (tmp_path / "x.db").exists()
