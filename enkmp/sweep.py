@@ -148,7 +148,7 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
         raise SweepError(f"sweep field steps = {steps!r} must be an integer >= 1")
     options = raw.get("options", {})
     if not isinstance(options, dict) or not all(k in planners and isinstance(v, dict) for k, v in options.items()):
-        raise SweepError(f"sweep field options must be tables [options.<planner>] for planners in the sweep")
+        raise SweepError("sweep field options must be tables [options.<planner>] for planners in the sweep")
 
     scenario_list = []
     names = raw.get("scenarios", ["overtake"] if "families" not in raw else [])

@@ -34,13 +34,46 @@ def double_integrator(dt=0.1):
     return LinearModel([[1, dt], [0, 1]], [[0.5 * dt * dt], [dt]], dt)
 
 
-@pytest.fixture
-def linear_problem():
-    """A double integrator asked to move from 0 to 1 m: the zero plan is poor."""
+def tracking_problem(H=15, box=1e3, input_weight=0.5):
+    """A double integrator asked to move from 0 to 1 m, controls in [-box, box]."""
     from solvers import Problem
 
-    H = 20
     ref = np.zeros((H + 1, 2))
     ref[:, 0] = 1.0
     return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
-                   input_weight=np.array([[0.01]]), u_min=np.array([-2.0]), u_max=np.array([2.0]))
+                   input_weight=np.array([[input_weight]]), u_min=np.array([-box]), u_max=np.array([box]))
+
+
+def qp_optimum(p, bounded=False):
+    """The exact optimum of eq. (7) for a linear model (with the control box when `bounded`),
+    by cvxpy with OSQP at tight tolerances."""
+    import cvxpy as cp
+
+    H, A, B = p.horizon, p.model.A, p.model.B
+    U, X = cp.Variable((H + 1, p.nu)), cp.Variable((H + 1, p.nx))
+    cons = [X[0] == p.x0] + [X[t + 1] == A @ X[t] + B @ U[t] for t in range(H)]
+    if bounded:
+        cons += [U >= p.u_min, U <= p.u_max]
+    obj = sum(cp.quad_form(X[t] - p.reference[t], p.state_weight) + cp.quad_form(U[t], p.input_weight) for t in range(H + 1))
+    cp.Problem(cp.Minimize(obj), cons).solve(solver=cp.OSQP, eps_abs=1e-12, eps_rel=1e-12, max_iter=1_000_000, polish=True)
+    return U.value
+
+
+def gaussian_optimum(p):
+    """The same unconstrained optimum in closed form, which is also the exact posterior mean of
+    the controls (Theorem 1): x = G u + free, u ~ N(0, Q^-1), r ~ N(x, R^-1)."""
+    H, nx, nu = p.horizon, p.nx, p.nu
+    G = np.zeros((H + 1, nx, H + 1, nu))
+    for t in range(1, H + 1):
+        G[t] = np.einsum("ij,jtk->itk", p.model.A, G[t - 1])
+        G[t, :, t - 1] += p.model.B
+    G = G.reshape((H + 1) * nx, (H + 1) * nu)
+    free = np.array([np.linalg.matrix_power(p.model.A, t) @ p.x0 for t in range(H + 1)]).ravel()
+    Rb, Qb = np.kron(np.eye(H + 1), p.state_weight), np.kron(np.eye(H + 1), p.input_weight)
+    return np.linalg.solve(G.T @ Rb @ G + Qb, G.T @ Rb @ (p.reference.ravel() - free)).reshape(H + 1, nu)
+
+
+@pytest.fixture
+def linear_problem():
+    """The tracking problem with a box of +-2: the zero plan is poor."""
+    return tracking_problem(H=20, box=2.0, input_weight=0.01)

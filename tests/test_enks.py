@@ -7,42 +7,12 @@ import pytest
 import enkmp
 import scenarios
 import solvers
-from conftest import LinearModel, double_integrator
-from solvers import Problem
+from conftest import LinearModel, gaussian_optimum, qp_optimum, tracking_problem
 from solvers.enks import ensemble_update
 
 
 def _linear_problem(H=15, u_box=1e3):
-    ref = np.zeros((H + 1, 2))
-    ref[:, 0] = 1.0
-    return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
-                   input_weight=np.array([[0.5]]), u_min=np.array([-u_box]), u_max=np.array([u_box]))
-
-
-def _qp_optimum(p):
-    """The exact optimum of eq. (7) for a linear model without constraints, by cvxpy with OSQP."""
-    import cvxpy as cp
-
-    H, A, B = p.horizon, p.model.A, p.model.B
-    U, X = cp.Variable((H + 1, p.nu)), cp.Variable((H + 1, p.nx))
-    cons = [X[0] == p.x0] + [X[t + 1] == A @ X[t] + B @ U[t] for t in range(H)]
-    obj = sum(cp.quad_form(X[t] - p.reference[t], p.state_weight) + cp.quad_form(U[t], p.input_weight) for t in range(H + 1))
-    cp.Problem(cp.Minimize(obj), cons).solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000)
-    return U.value
-
-
-def _least_squares_optimum(p):
-    """The same optimum in closed form: states are affine in the controls."""
-    H, nx, nu = p.horizon, p.nx, p.nu
-    G = np.zeros((H + 1, nx, H + 1, nu))
-    for t in range(1, H + 1):
-        G[t] = np.einsum("ij,jtk->itk", p.model.A, G[t - 1])
-        G[t, :, t - 1] += p.model.B
-    G = G.reshape((H + 1) * nx, (H + 1) * nu)
-    free = np.array([np.linalg.matrix_power(p.model.A, t) @ p.x0 for t in range(H + 1)]).ravel()
-    Rb, Qb = np.kron(np.eye(H + 1), p.state_weight), np.kron(np.eye(H + 1), p.input_weight)
-    rhs = G.T @ Rb @ (p.reference.ravel() - free)
-    return np.linalg.solve(G.T @ Rb @ G + Qb, rhs).reshape(H + 1, nu)
+    return tracking_problem(H, u_box)
 
 
 def _rms_error(N, p, u_exact, seeds=5):
@@ -56,8 +26,8 @@ def _rms_error(N, p, u_exact, seeds=5):
 
 def test_theorem1_linear_gaussian_matches_the_exact_optimum():
     p = _linear_problem()
-    u_qp = _qp_optimum(p)
-    np.testing.assert_allclose(u_qp, _least_squares_optimum(p), atol=1e-6)  # two independent exact answers
+    u_qp = qp_optimum(p)
+    np.testing.assert_allclose(u_qp, gaussian_optimum(p), atol=1e-6)  # two independent exact answers
     err_1k, err_10k = _rms_error(1000, p, u_qp), _rms_error(10_000, p, u_qp)
     scale = np.sqrt(np.mean(u_qp ** 2))
     # Monte-Carlo error: shrinks like N^(-1/2), a factor ~3.2 from N = 1000 to 10000

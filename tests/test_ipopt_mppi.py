@@ -7,32 +7,17 @@ import pytest
 import enkmp
 import scenarios
 import solvers
-from conftest import double_integrator
-from solvers import Problem
+from conftest import qp_optimum, tracking_problem
 from solvers.constraints import AffineFeatureConstraint
 
 
 def _lq_problem(H=20, box=0.5):
-    ref = np.zeros((H + 1, 2))
-    ref[:, 0] = 1.0
-    return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
-                   input_weight=np.array([[0.01]]), u_min=np.array([-box]), u_max=np.array([box]))
-
-
-def _qp(p):
-    import cvxpy as cp
-
-    H, A, B = p.horizon, p.model.A, p.model.B
-    U, X = cp.Variable((H + 1, p.nu)), cp.Variable((H + 1, p.nx))
-    cons = [X[0] == p.x0, U >= p.u_min, U <= p.u_max] + [X[t + 1] == A @ X[t] + B @ U[t] for t in range(H)]
-    obj = sum(cp.quad_form(X[t] - p.reference[t], p.state_weight) + cp.quad_form(U[t], p.input_weight) for t in range(H + 1))
-    cp.Problem(cp.Minimize(obj), cons).solve(solver=cp.OSQP, eps_abs=1e-12, eps_rel=1e-12, max_iter=1_000_000, polish=True)
-    return U.value
+    return tracking_problem(H, box, input_weight=0.01)
 
 
 def test_ipopt_matches_the_qp_with_box_bounds():
     p = _lq_problem()
-    u_qp = _qp(p)
+    u_qp = qp_optimum(p, bounded=True)
     assert np.isclose(u_qp.max(), 0.5, atol=1e-6)  # the box is active
     plan = solvers.make("ipopt", tol=1e-10).plan(p)
     assert plan.status == "ok" and plan.info["iterations"] > 0

@@ -6,36 +6,18 @@ import pytest
 
 import enkmp
 import solvers
-from conftest import double_integrator
-from solvers import Problem
+from conftest import gaussian_optimum, tracking_problem
 from solvers.particle import normalise_log, systematic_resample
 
 
 def _linear_problem(H=8):
-    ref = np.zeros((H + 1, 2))
-    ref[:, 0] = 1.0
-    return Problem(model=double_integrator(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.1]),
-                   input_weight=np.array([[0.5]]), u_min=np.array([-1e3]), u_max=np.array([1e3]))
-
-
-def _kalman_smoother_controls(p):
-    """The exact posterior mean of the controls (= the QP optimum, Theorem 1), from the
-    stacked Gaussian: x = G u + free, u ~ N(0, Q^-1), r ~ N(x, R^-1)."""
-    H, nx, nu = p.horizon, p.nx, p.nu
-    G = np.zeros((H + 1, nx, H + 1, nu))
-    for t in range(1, H + 1):
-        G[t] = np.einsum("ij,jtk->itk", p.model.A, G[t - 1])
-        G[t, :, t - 1] += p.model.B
-    G = G.reshape((H + 1) * nx, (H + 1) * nu)
-    free = np.array([np.linalg.matrix_power(p.model.A, t) @ p.x0 for t in range(H + 1)]).ravel()
-    Rb, Qb = np.kron(np.eye(H + 1), p.state_weight), np.kron(np.eye(H + 1), p.input_weight)
-    return np.linalg.solve(G.T @ Rb @ G + Qb, G.T @ Rb @ (p.reference.ravel() - free)).reshape(H + 1, nu)
+    return tracking_problem(H)
 
 
 @pytest.mark.parametrize("smoother", ["ffbs", "backward_simulation"])
 def test_linear_gaussian_smoothed_means_match_the_exact_smoother(smoother):
     p = _linear_problem()
-    exact = _kalman_smoother_controls(p)
+    exact = gaussian_optimum(p)
     errors = {}
     for N in (500, 2000):
         e = []
