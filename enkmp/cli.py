@@ -162,6 +162,73 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def _names(text: str) -> list[str]:
+    return [t for t in text.replace(" ", "").split(",") if t]
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(t) for t in _names(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must list integers >= 1")
+    return values
+
+
+def _figures(args, names, **grid) -> list:
+    import importlib
+    import inspect
+
+    import paper_figures
+
+    from .store import ResultsStore, StoreError
+
+    unknown = [n for n in names if n not in paper_figures.FIGURES]
+    if unknown:
+        raise UsageError(f"figures: unknown figure {unknown[0]!r}; known: {', '.join(paper_figures.FIGURES)}")
+    try:
+        store = ResultsStore(args.db)
+    except StoreError as exc:
+        raise UsageError(str(exc)) from None
+    written = []
+    with store:
+        for name in names:
+            module = importlib.import_module(f"paper_figures.{name}")
+            params = inspect.signature(module.make).parameters
+            takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
+            kw = {k: v for k, v in grid.items() if takes_any or k in params}
+            written += module.make(store, args.out, steps=args.steps, workers=args.workers, progress=not args.quiet, **kw)
+    return written
+
+
+def cmd_compare(args) -> int:
+    import solvers
+
+
+    for name in args.planners:
+        if name not in solvers.available():
+            raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")
+    grid = dict(horizons=tuple(args.horizons), ensembles=tuple(args.ensembles), planners=tuple(args.planners))
+    figure_grid = dict(horizons=grid["horizons"], ensembles=grid["ensembles"], horizon=grid["horizons"][0])
+    written = _figures(args, ["table1"], **grid)
+    print(Path(written[0]).read_text())
+    if "ipopt" in args.planners and "enks" in args.planners:
+        written += _figures(args, ["fig1_trajectories", "fig2_controls", "fig3_cost", "uncertainty"],
+                            ensemble=max(args.ensembles), **figure_grid)
+    written += _figures(args, ["pareto"], **grid)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def cmd_figures(args) -> int:
+    import paper_figures
+
+    written = _figures(args, args.names or list(paper_figures.FIGURES))
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enkmp", description="NMPC motion planning benchmarks over a neural-network vehicle model.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -189,6 +256,29 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--summary", action="store_true", help="print the per-planner summary, run nothing")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=cmd_sweep)
+
+    cmp = sub.add_parser("compare", help="the paper's comparison on overtake: Table I and the figures")
+    cmp.add_argument("--steps", type=_positive_int, default=500, help="episode length (default: 500, the paper's)")
+    cmp.add_argument("--horizons", type=_ints, default=[40, 60], help="comma-separated H (default: 40,60)")
+    cmp.add_argument("--ensembles", type=_ints, default=[50, 100, 200], help="comma-separated N (default: 50,100,200)")
+    cmp.add_argument("--planners", type=_names, default=["ipopt", "enks", "particle", "mppi", "random_shooting"],
+                     help="comma-separated planners (default: all five)")
+    cmp.add_argument("--db", default="results.db", help="results store (default: results.db)")
+    cmp.add_argument("--out", default="out/compare", help="folder for the table and figures (default: out/compare)")
+    cmp.add_argument("--workers", type=_positive_int, default=1,
+                     help="local processes for missing runs (default 1: parallel runs share cores and skew the times)")
+    cmp.add_argument("--quiet", action="store_true", help="no progress bar")
+    cmp.set_defaults(func=cmd_compare)
+
+    fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
+    fig.add_argument("names", nargs="*", help="which (default: all): table1, fig1_trajectories, fig2_controls, "
+                                              "fig3_cost, pareto, uncertainty")
+    fig.add_argument("--steps", type=_positive_int, default=500, help="episode length of the runs to draw")
+    fig.add_argument("--db", default="results.db")
+    fig.add_argument("--out", default="out/figures")
+    fig.add_argument("--workers", type=_positive_int, default=1)
+    fig.add_argument("--quiet", action="store_true")
+    fig.set_defaults(func=cmd_figures)
 
     tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
     tm.add_argument("--seed", type=_nonneg_int, default=0)

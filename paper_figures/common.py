@@ -1,0 +1,80 @@
+"""What the figure scripts share: which runs they need, fetching them, labels, saving."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+PAPER_ENSEMBLES = (50, 100, 200)
+PAPER_HORIZONS = (40, 60)
+EXTRA_PLANNERS = ("particle", "mppi", "random_shooting")
+EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:brown")
+
+
+def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake"):
+    """The RunSpec of one run of the comparison (ensemble None for ipopt)."""
+    import scenarios
+    from enkmp.sweep import RunSpec
+
+    sc = scenarios.load(scenario)
+    return RunSpec(sc.name, sc.config, sc.source, planner, {}, int(horizon),
+                   None if planner == "ipopt" else ensemble, int(seed), int(steps))
+
+
+def ensure(store, specs, workers: int = 1, progress: bool = True) -> list[dict]:
+    """The store's records for `specs`, in order, running (and storing) the missing ones first."""
+    from enkmp.sweep import run_sweep
+
+    run_sweep(specs, store, workers=workers, progress=progress)
+    by_key = {r["key"]: r for r in store.runs()}
+    return [by_key[s.key] for s in specs]
+
+
+def label(record: dict) -> str:
+    """The paper's names: "Optimization" for Ipopt, "EnKS (N = 200)", and ours beside them."""
+    planner, N = record["config"]["planner"], record["ensemble"]
+    names = {"ipopt": "Optimization (Ipopt)", "enks": "EnKS", "particle": "Particle", "mppi": "MPPI",
+             "random_shooting": "Random shooting"}
+    name = names.get(planner, planner)
+    return name if N is None else f"{name} (N = {N})"
+
+
+def scenario_of(record: dict):
+    import scenarios
+
+    return scenarios.Scenario(scenarios.parse(record["config"]["scenario"], "store"), "store")
+
+
+def save(fig, out: str | Path, name: str) -> list[Path]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{name}.png", out / f"{name}.pdf"]
+    for path in paths:
+        fig.savefig(path, dpi=150, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return paths
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--db", default="results.db", help="results store (default: results.db)")
+    p.add_argument("--out", default="out/figures", help="folder for the PNG and PDF files")
+    p.add_argument("--steps", type=int, default=500, help="episode length of the runs to draw (default: 500)")
+    p.add_argument("--workers", type=int, default=1, help="processes for runs that are missing")
+    return p
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def time_axis(n: int, dt: float) -> np.ndarray:
+    return np.arange(n) * dt

@@ -1,0 +1,63 @@
+"""paper_figures: every script runs on a tiny store and writes non-empty PNG and PDF; the
+table's numbers are the store's."""
+import subprocess
+import sys
+
+import pytest
+
+from enkmp.store import ResultsStore
+from paper_figures import FIGURES, table1
+
+GRID = dict(horizons=(10,), ensembles=(20,))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("figs") / "tiny.db"
+    with ResultsStore(path) as s:
+        yield s
+
+
+@pytest.mark.parametrize("name", [f for f in FIGURES if f != "table1"])
+def test_every_figure_writes_png_and_pdf(name, store, tmp_path):
+    import importlib
+
+    module = importlib.import_module(f"paper_figures.{name}")
+    assert module.__doc__ and "paper" in module.__doc__.lower()  # says what it redraws and what differs
+    kw = {"fig1_trajectories": dict(horizon=10, ensemble=20), "fig2_controls": dict(horizon=10, ensembles=(20,)),
+          "fig3_cost": dict(horizons=(10,), ensembles=(20,)), "pareto": dict(GRID, planners=("ipopt", "enks", "mppi")),
+          "uncertainty": dict(horizon=10, ensemble=20)}[name]
+    paths = module.make(store, tmp_path, steps=5, progress=False, **kw)
+    assert {p.suffix for p in paths} == {".png", ".pdf"}
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_table1_numbers_are_the_stores(store, tmp_path):
+    paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks", "random_shooting"), **GRID)
+    text = paths[0].read_text()
+    records = {r["planner"]: r for r in store.runs(steps=5, horizon=10)}
+    ipopt, enks = records["ipopt"], records["enks[ensemble=20]"]
+    row = next(line for line in text.splitlines() if "EnKS (N = 20)" in line).split("|")
+    assert row[3].strip() == f"{enks['total_cost']:,.1f}" and row[4].strip() == f"{enks['mean_solve_time_s']:.4f}"
+    assert row[5].strip() == f"{100 * (enks['total_cost'] / ipopt['total_cost'] - 1):+.1f}"
+    assert "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
+
+
+def test_cli_compare_and_figures(tmp_path):
+    db, out = tmp_path / "c.db", tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "enkmp", "compare", "--steps", "4", "--horizons", "10", "--ensembles",
+                        "20", "--planners", "ipopt,enks", "--db", str(db), "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "| 10 | EnKS (N = 20) |" in r.stdout
+    for name in ("table1.md", "fig1_trajectories.png", "fig2_controls.pdf", "fig3_cost.png", "pareto.png", "uncertainty.pdf"):
+        assert (out / name).stat().st_size > 0, name
+    r = subprocess.run([sys.executable, "-m", "enkmp", "figures", "nope", "--db", str(db)], capture_output=True, text=True)
+    assert r.returncode == 2 and "nope" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "enkmp", "compare", "--horizons", "x"], capture_output=True, text=True)
+    assert r.returncode == 2
+
+
+def test_scripts_run_as_modules(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "paper_figures.fig3_cost", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "Fig. 3" in r.stdout
