@@ -78,3 +78,12 @@ def pyplot():
 
 def time_axis(n: int, dt: float) -> np.ndarray:
     return np.arange(n) * dt
+
+
+def run_main(make, doc: str, argv=None) -> None:
+    """The command line of a figure script: parse the common options, draw, print what it wrote."""
+    from enkmp.store import ResultsStore
+
+    args = parser(doc.splitlines()[0]).parse_args(argv)
+    with ResultsStore(args.db) as store:
+        print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from paper_figures.common import EV_COLOUR, OV_COLOURS, ensure, parser, pyplot, save, scenario_of, spec
+from paper_figures.common import EV_COLOUR, OV_COLOURS, ensure, pyplot, save, scenario_of, spec, run_main
 
 
 def _footprint(ax, x, y, psi, length, width, colour, alpha):
@@ -60,11 +60,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
 
 
 def main(argv=None):
-    from enkmp.store import ResultsStore
-
-    args = parser(__doc__.splitlines()[0]).parse_args(argv)
-    with ResultsStore(args.db) as store:
-        print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))
+    run_main(make, __doc__, argv)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ vehicles' footprints (rectangles), with d_min = 1 m as the margin.
 """
 from __future__ import annotations
 
-from paper_figures.common import OV_COLOURS, PAPER_ENSEMBLES, ensure, label, parser, pyplot, save, scenario_of, spec, time_axis
+from paper_figures.common import OV_COLOURS, PAPER_ENSEMBLES, ensure, label, pyplot, save, scenario_of, spec, time_axis, run_main
 
 
 def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, horizon: int = 40,
@@ -47,11 +47,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
 
 
 def main(argv=None):
-    from enkmp.store import ResultsStore
-
-    args = parser(__doc__.splitlines()[0]).parse_args(argv)
-    with ResultsStore(args.db) as store:
-        print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))
+    run_main(make, __doc__, argv)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ the stage cost is (x_k - r_k)' R (x_k - r_k) + u_k' Q u_k of the applied step wi
 """
 from __future__ import annotations
 
-from paper_figures.common import PAPER_ENSEMBLES, PAPER_HORIZONS, ensure, label, parser, pyplot, save, spec, time_axis
+from paper_figures.common import PAPER_ENSEMBLES, PAPER_HORIZONS, ensure, label, pyplot, save, spec, time_axis, run_main
 
 
 def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, horizons=PAPER_HORIZONS,
@@ -29,11 +29,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
 
 
 def main(argv=None):
-    from enkmp.store import ResultsStore
-
-    args = parser(__doc__.splitlines()[0]).parse_args(argv)
-    with ResultsStore(args.db) as store:
-        print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))
+    run_main(make, __doc__, argv)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ Not in the paper. The points are the Table I runs; a planner's points are joined
 """
 from __future__ import annotations
 
-from paper_figures.common import PAPER_HORIZONS, ensure, parser, pyplot, save
+from paper_figures.common import PAPER_HORIZONS, ensure, pyplot, save, run_main
 from paper_figures.table1 import specs
 
 
@@ -38,11 +38,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
 
 
 def main(argv=None):
-    from enkmp.store import ResultsStore
-
-    args = parser(__doc__.splitlines()[0]).parse_args(argv)
-    with ResultsStore(args.db) as store:
-        print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))
+    run_main(make, __doc__, argv)
 
 
 if __name__ == "__main__":
