@@ -301,6 +301,9 @@ def main(argv=None) -> int:
         message = " ".join(str(exc).split())
         print(f"enkmp: error: {message}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the output was piped into something that stopped reading (| head)
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
