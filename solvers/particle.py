@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import logsumexp
 
 from . import planner_id
 from .base import Plan, Problem
@@ -28,12 +29,6 @@ def normalise_log(logw: np.ndarray) -> np.ndarray:
 
 def effective_sample_size(weights: np.ndarray) -> float:
     return float(1.0 / np.sum(weights ** 2))
-
-
-def _logsumexp(a: np.ndarray, axis: int) -> np.ndarray:
-    top = np.max(a, axis=axis, keepdims=True)
-    top = np.where(np.isfinite(top), top, 0.0)
-    return np.squeeze(top, axis=axis) + np.log(np.sum(np.exp(a - top), axis=axis))
 
 
 class ParticlePlanner:
@@ -159,9 +154,9 @@ class ParticlePlanner:
         for t in range(H - 1, -1, -1):
             logK = self._log_kernel(vs, xu[t + 1, :, :nx], predicted[t + 1])  # (i at t, j at t+1)
             logw = np.log(W[t])
-            denominator = _logsumexp(logw[:, None] + logK, axis=0)  # (j,)
-            logs = logw + _logsumexp(logK + (logs - denominator)[None, :], axis=1)
-            logs -= _logsumexp(logs, axis=0)
+            denominator = logsumexp(logw[:, None] + logK, axis=0)  # (j,)
+            logs = logw + logsumexp(logK + (logs - denominator)[None, :], axis=1)
+            logs -= logsumexp(logs, axis=0)
             means[t] = np.exp(logs) @ xu[t, :, nx:]
         return means
 

@@ -189,3 +189,13 @@ def test_singular_state_weight_is_not_measured():
     plan = solvers.make("enks", ensemble=2000, bound_barrier=False).plan(p)
     assert plan.info["measurements"] == 1
     assert np.all(np.isfinite(plan.controls)) and plan.cost < p.cost(p.rollout(np.zeros((16, 1))), np.zeros((16, 1)))
+
+
+def test_softplus_barrier_is_stable():
+    from solvers.virtual_system import softplus_barrier
+
+    s = np.array([-1e4, -1.0, 0.0, 1.0, 1e4])
+    phi = softplus_barrier(s, alpha=2.0, beta=50.0)
+    assert np.all(np.isfinite(phi))
+    np.testing.assert_allclose(phi, [0.0, np.log1p(np.exp(-50.0)) / 2, np.log(2) / 2, (50 + np.log1p(np.exp(-50.0))) / 2,
+                                     50 * 1e4 / 2], rtol=1e-12, atol=1e-300)
