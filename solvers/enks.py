@@ -76,7 +76,7 @@ class EnKS:
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
-        self._previous = None  # the last smoothed control ensemble (N, H+1, nu), for the warm start
+        self._previous = None  # the last solve's smoothed u_1 ensemble (N, nu), for the warm start
 
     def _model(self, model):
         """The model in this planner's dtype (cached: the cast copies the weights)."""
@@ -133,7 +133,7 @@ class EnKS:
         x, u = Z[:, :nx], Z[:, nx:nx + nu]
         stored = np.empty((H + 1, N, nu), dtype=dtype)
         D = np.empty((H + 1, N, m), dtype=dtype)
-        A = np.empty((H + 1, N, m), dtype=dtype)
+        A = np.empty((N, m), dtype=dtype)  # this step's anomalies
         G = np.empty((H + 1, m, N), dtype=dtype)
         predicted = np.empty((N, m), dtype=dtype)
         average = np.full(N, 1.0 / N, dtype=dtype)
@@ -146,9 +146,8 @@ class EnKS:
                 u[:] = W[t]
             vs.predict(Z[:, :nx + nu], t, out=predicted)
             predicted += V[t]
-            np.subtract(predicted, average @ predicted, out=A[t])
-            At = A[t].T
-            G[t] = _solve(At @ A[t], At, N)  # P_t^{-1} A_t', reused by the backward pass
+            np.subtract(predicted, average @ predicted, out=A)
+            G[t] = _solve(A.T @ A, A.T, N)  # P_t^{-1} A_t', reused by the backward pass
             np.subtract(vs.observations[t], predicted, out=D[t])
             Za = Z[:, :active]
             Za += D[t] @ (G[t] @ Za)
