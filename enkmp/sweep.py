@@ -39,10 +39,14 @@ class RunSpec:
 
     def config(self) -> dict:
         """Everything that determines the run's result: its key in the store."""
+        import solvers
+
         from . import __version__
 
+        options = dict(self.options, **({"ensemble": self.ensemble} if self.ensemble is not None else {}))
         return {"scenario_name": self.scenario_name, "scenario": self.scenario, "planner": self.planner,
-                "options": self.options, "horizon": self.horizon, "ensemble": self.ensemble, "seed": self.seed,
+                "options": self.options, "planner_options": solvers.options_of(self.planner, **options),
+                "horizon": self.horizon, "ensemble": self.ensemble, "seed": self.seed,
                 "steps": self.steps if self.steps is not None else self.scenario["steps"], "version": __version__}
 
     @property

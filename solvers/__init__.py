@@ -14,7 +14,8 @@ import inspect
 
 from .base import Constraint, Model, Plan, Planner, Problem, shift
 
-__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make", "available", "register", "planner_id"]
+__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make", "available", "register", "planner_id",
+           "options_of"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -63,3 +64,14 @@ def planner_id(base: str, options: dict, always: tuple[str, ...] = ()) -> str:
     if not keys:
         return base
     return base + "[" + ",".join(f"{k}={options[k]}" for k in keys) + "]"
+
+
+def options_of(name: str, **options) -> dict:
+    """Every constructor option of planner `name` with the value it takes given `options`
+    (the defaults filled in): what a results store must key on, so that changing a default
+    never reuses an old result."""
+    cls = _resolve(name)
+    params = inspect.signature(cls).parameters
+    out = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
+    out.update(options)
+    return out

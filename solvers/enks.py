@@ -43,7 +43,9 @@ class EnKS:
     asked (``return_covariance``, which runs the literal update of every block).
 
     ensemble:          N, ensemble members (>= 2; more than the measurement count m is best).
-    alpha, beta:       the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 10).
+    alpha, beta:       the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 10);
+                       beta = 20 was the best of beta in {2, 5, 10, 20}, r_eta in {0.001, ..., 0.1}
+                       on 250 steps of `overtake` (N = 50, 100, 200; H = 40, 60).
     r_eta:             variance of the barrier measurement noise eta (R_eta = r_eta I).
     init_spread:       scale of the first control ensemble's spread, in units of the prior
                        std Q^{-1/2}, when there is no previous ensemble to warm start from.
@@ -54,7 +56,7 @@ class EnKS:
     seed:              seeds the generator until `reset` reseeds it.
     """
 
-    def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 5.0, r_eta: float = 0.01,
+    def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, dtype: str = "float64",
                  return_covariance: bool = False, seed: int = 0):
         if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or ensemble < 2:
@@ -67,7 +69,7 @@ class EnKS:
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), bool(bound_barrier)
         self.dtype, self.return_covariance = dtype, bool(return_covariance)
-        defaults = dict(alpha=1.0, beta=5.0, r_eta=0.01, init_spread=1.0, bound_barrier=True, dtype="float64")
+        defaults = dict(alpha=1.0, beta=20.0, r_eta=0.01, init_spread=1.0, bound_barrier=True, dtype="float64")
         options = {"ensemble": self.ensemble}
         options.update({k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
         self.name = planner_id("enks", options, always=("ensemble",))

@@ -60,7 +60,8 @@ class ParticlePlanner:
     smoother:           "ffbs" (marginal reweighting) or "backward_simulation".
     trajectories:       backward-simulated trajectories (default N).
     kernel_width:       the smoothing kernel's width (see above).
-    alpha, beta, r_eta: the softplus barrier and its noise, as for `enks`.
+    alpha, beta, r_eta: the softplus barrier and its noise, as for `enks` (beta = 5 here:
+                        not tuned yet; `enks` was, to 20).
     bound_barrier:      include the control bounds as barrier measurements.
     seed:               seeds the generator until `reset` reseeds it.
     """

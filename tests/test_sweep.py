@@ -154,3 +154,18 @@ def test_cli_sweep_status_summary_and_bad_input(tmp_path):
     r = subprocess.run([sys.executable, "-m", "enkmp", "sweep", str(bad), "--db", str(tmp_path / "x.db")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "planners" in r.stderr and not (tmp_path / "x.db").exists()
+
+
+def test_the_key_covers_every_effective_option():
+    import dataclasses
+
+    import solvers
+    from paper_figures.common import spec
+
+    base = spec("enks", 40, 200, 10)
+    default_beta = solvers.options_of("enks")["beta"]
+    same = dataclasses.replace(base, options={"beta": default_beta})
+    other = dataclasses.replace(base, options={"beta": default_beta / 2})
+    assert base.config()["planner_options"]["beta"] == default_beta
+    assert same.config()["planner_options"] == base.config()["planner_options"]
+    assert other.key != base.key
