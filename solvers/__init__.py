@@ -15,6 +15,7 @@ import inspect
 from .base import Constraint, Model, Plan, Planner, Problem, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make", "available", "register", "planner_id",
+           "stable_name",
            "options_of"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
@@ -58,6 +59,19 @@ def make(name: str, **options) -> Planner:
     return cls(**options)
 
 
+def _defaults(cls: type) -> dict:
+    """The keyword defaults of a planner class's constructor."""
+    return {k: p.default for k, p in inspect.signature(cls).parameters.items() if p.default is not inspect.Parameter.empty}
+
+
+def stable_name(base: str, cls: type, always: tuple[str, ...] = (), **values) -> str:
+    """`planner_id` over the `always` keys of `values` and every other one that differs from
+    the default of `cls`'s constructor: defaults are read from the signature, never copied."""
+    defaults = _defaults(cls)
+    shown = {k: v for k, v in values.items() if k in always or k not in defaults or v != defaults[k]}
+    return planner_id(base, shown, always)
+
+
 def planner_id(base: str, options: dict, always: tuple[str, ...] = ()) -> str:
     """A stable id such as ``enks[ensemble=200]``: `always` keys, then the others, sorted."""
     keys = [k for k in always if k in options] + sorted(k for k in options if k not in always)
@@ -70,8 +84,4 @@ def options_of(name: str, **options) -> dict:
     """Every constructor option of planner `name` with the value it takes given `options`
     (the defaults filled in): what a results store must key on, so that changing a default
     never reuses an old result."""
-    cls = _resolve(name)
-    params = inspect.signature(cls).parameters
-    out = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
-    out.update(options)
-    return out
+    return dict(_defaults(_resolve(name)), **options)

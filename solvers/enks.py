@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import planner_id
+from . import stable_name
 from .base import Plan, Problem
 from .virtual_system import VirtualSystem
 
@@ -69,10 +69,9 @@ class EnKS:
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), bool(bound_barrier)
         self.dtype, self.return_covariance = dtype, bool(return_covariance)
-        defaults = dict(alpha=1.0, beta=20.0, r_eta=0.01, init_spread=1.0, bound_barrier=True, dtype="float64")
-        options = {"ensemble": self.ensemble}
-        options.update({k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
-        self.name = planner_id("enks", options, always=("ensemble",))
+        self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
+                                r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
+                                dtype=self.dtype)
         self._models = {}
         self.reset(seed)
 

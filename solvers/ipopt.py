@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import planner_id
+from . import stable_name
 from .base import Plan, Problem, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -128,9 +128,9 @@ class Ipopt:
         self.max_iter, self.max_cpu_time, self.tol = int(max_iter), float(max_cpu_time), float(tol)
         self.hessian, self.linear_solver, self.verbose = hessian, linear_solver, bool(verbose)
         self.mu_strategy, self.dual_warm_start = mu_strategy, bool(dual_warm_start)
-        defaults = dict(max_iter=500, max_cpu_time=60.0, tol=1e-6, hessian="exact", linear_solver="mumps",
-                        mu_strategy="adaptive", dual_warm_start=False)
-        self.name = planner_id("ipopt", {k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
+        self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
+                                hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
+                                dual_warm_start=self.dual_warm_start)
         self._nlps: dict = {}
         self.reset(0)
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import planner_id
+from . import stable_name
 from .base import Plan, Problem
 
 
@@ -49,10 +49,8 @@ class MPPI:
             raise ValueError(f"mppi: dtype must be 'float32' or 'float64', got {dtype!r}")
         self.ensemble, self.temperature, self.noise = int(ensemble), float(temperature), noise
         self.penalty, self.dtype = float(penalty), dtype
-        defaults = dict(temperature=1.0, noise=0.03, penalty=1e4, dtype="float32")
-        options = {"ensemble": self.ensemble}
-        options.update({k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
-        self.name = planner_id("mppi", options, always=("ensemble",))
+        self.name = stable_name("mppi", MPPI, ("ensemble",), ensemble=self.ensemble, temperature=self.temperature,
+                                noise=self.noise, penalty=self.penalty, dtype=self.dtype)
         self.reset(seed)
 
     def reset(self, seed: int) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import logsumexp
 
-from . import planner_id
+from . import stable_name
 from .base import Plan, Problem
 from .virtual_system import VirtualSystem
 
@@ -84,13 +84,11 @@ class ParticlePlanner:
         self.trajectories = int(trajectories) if trajectories is not None else int(ensemble)
         self.kernel_width, self.alpha, self.beta, self.r_eta = float(kernel_width), float(alpha), float(beta), float(r_eta)
         self.bound_barrier = bool(bound_barrier)
-        defaults = dict(resample_threshold=0.5, smoother="ffbs", kernel_width=0.05, alpha=1.0, beta=5.0, r_eta=0.01,
-                        bound_barrier=True)
-        options = {"ensemble": self.ensemble}
-        options.update({k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v})
-        if trajectories is not None:
-            options["trajectories"] = self.trajectories
-        self.name = planner_id("particle", options, always=("ensemble",))
+        self.name = stable_name("particle", ParticlePlanner, ("ensemble",), ensemble=self.ensemble,
+                                resample_threshold=self.resample_threshold, smoother=self.smoother,
+                                trajectories=None if trajectories is None else self.trajectories,
+                                kernel_width=self.kernel_width, alpha=self.alpha, beta=self.beta, r_eta=self.r_eta,
+                                bound_barrier=self.bound_barrier)
         self.reset(seed)
 
     def reset(self, seed: int) -> None:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import planner_id
+from . import stable_name
 from .base import Plan, Problem
 
 
@@ -29,10 +29,8 @@ class RandomShooting:
         if not np.isfinite(penalty) or penalty < 0:
             raise ValueError(f"random_shooting: penalty must be finite and >= 0, got {penalty!r}")
         self.ensemble, self.penalty = int(ensemble), float(penalty)
-        options = {"ensemble": self.ensemble}
-        if self.penalty != 1e6:
-            options["penalty"] = self.penalty
-        self.name = planner_id("random_shooting", options, always=("ensemble",))
+        self.name = stable_name("random_shooting", RandomShooting, ("ensemble",), ensemble=self.ensemble,
+                                penalty=self.penalty)
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
