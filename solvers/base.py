@@ -242,6 +242,21 @@ class Planner(Protocol):
     def plan(self, problem: Problem) -> Plan: ...
 
 
+def check_integer(planner: str, key: str, value, low: int) -> int:
+    """`value` as an int, or ValueError "<planner>: <key> must be an integer >= low"."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{planner}: {key} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def check_number(planner: str, key: str, value, strict: bool = True) -> float:
+    """`value` as a float, or ValueError unless it is finite and > 0 (>= 0 when not `strict`)."""
+    bad = isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not np.isfinite(value)
+    if bad or (value <= 0 if strict else value < 0):
+        raise ValueError(f"{planner}: {key} must be a finite number {'>' if strict else '>='} 0, got {value!r}")
+    return float(value)
+
+
 def shift(controls: np.ndarray) -> np.ndarray:
     """The warm start for the next step: drop u_0 and repeat the last control. (H+1, nu) -> (H+1, nu)."""
     controls = np.asarray(controls)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem
+from .base import Plan, Problem, check_integer, check_number
 from .virtual_system import VirtualSystem
 
 
@@ -59,11 +59,9 @@ class EnKS:
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, dtype: str = "float64",
                  return_covariance: bool = False, seed: int = 0):
-        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or ensemble < 2:
-            raise ValueError(f"enks: ensemble must be an integer >= 2, got {ensemble!r}")
+        check_integer("enks", "ensemble", ensemble, 2)
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise ValueError(f"enks: {key} must be a finite number > 0, got {value!r}")
+            check_number("enks", key, value)
         if dtype not in ("float64", "float32"):
             raise ValueError(f"enks: dtype must be 'float64' or 'float32', got {dtype!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)

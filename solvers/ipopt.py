@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, shift
+from .base import Plan, Problem, check_integer, check_number, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -114,11 +114,9 @@ class Ipopt:
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
                  linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = False,
                  verbose: bool = False):
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-            raise ValueError(f"ipopt: max_iter must be an integer >= 1, got {max_iter!r}")
+        check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise ValueError(f"ipopt: {key} must be a finite number > 0, got {value!r}")
+            check_number("ipopt", key, value)
         if hessian not in ("exact", "limited-memory"):
             raise ValueError(f"ipopt: hessian must be 'exact' or 'limited-memory', got {hessian!r}")
         if not isinstance(linear_solver, str):

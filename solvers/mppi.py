@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem
+from .base import Plan, Problem, check_integer, check_number
 
 
 class MPPI:
@@ -35,13 +35,9 @@ class MPPI:
 
     def __init__(self, ensemble: int = 200, temperature: float = 1.0, noise=0.03, penalty: float = 1e4,
                  dtype: str = "float32", seed: int = 0):
-        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or ensemble < 1:
-            raise ValueError(f"mppi: ensemble must be an integer >= 1, got {ensemble!r}")
-        for key, value in (("temperature", temperature), ("penalty", penalty)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-                raise ValueError(f"mppi: {key} must be a finite number >= 0, got {value!r}")
-        if temperature <= 0:
-            raise ValueError(f"mppi: temperature must be > 0, got {temperature!r}")
+        check_integer("mppi", "ensemble", ensemble, 1)
+        check_number("mppi", "temperature", temperature)
+        check_number("mppi", "penalty", penalty, strict=False)
         noise_arr = np.atleast_1d(np.asarray(noise, dtype=float))
         if not np.all(np.isfinite(noise_arr)) or np.any(noise_arr <= 0):
             raise ValueError(f"mppi: noise must be > 0, got {noise!r}")

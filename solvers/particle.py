@@ -5,7 +5,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from . import stable_name
-from .base import Plan, Problem
+from .base import Plan, Problem, check_integer, check_number
 from .virtual_system import VirtualSystem
 
 SMOOTHERS = ("ffbs", "backward_simulation")
@@ -69,17 +69,15 @@ class ParticlePlanner:
     def __init__(self, ensemble: int = 200, resample_threshold: float = 0.5, smoother: str = "ffbs",
                  trajectories: int | None = None, kernel_width: float = 0.05, alpha: float = 1.0, beta: float = 5.0,
                  r_eta: float = 0.01, bound_barrier: bool = True, seed: int = 0):
-        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or ensemble < 2:
-            raise ValueError(f"particle: ensemble must be an integer >= 2, got {ensemble!r}")
+        check_integer("particle", "ensemble", ensemble, 2)
         if not (isinstance(resample_threshold, (int, float)) and 0.0 <= resample_threshold <= 1.0):
             raise ValueError(f"particle: resample_threshold must be in [0, 1], got {resample_threshold!r}")
         if smoother not in SMOOTHERS:
             raise ValueError(f"particle: smoother must be one of {', '.join(SMOOTHERS)}, got {smoother!r}")
-        if trajectories is not None and (not isinstance(trajectories, (int, np.integer)) or trajectories < 1):
-            raise ValueError(f"particle: trajectories must be an integer >= 1, got {trajectories!r}")
+        if trajectories is not None:
+            check_integer("particle", "trajectories", trajectories, 1)
         for key, value in (("kernel_width", kernel_width), ("alpha", alpha), ("beta", beta), ("r_eta", r_eta)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise ValueError(f"particle: {key} must be a finite number > 0, got {value!r}")
+            check_number("particle", key, value)
         self.ensemble, self.resample_threshold, self.smoother = int(ensemble), float(resample_threshold), smoother
         self.trajectories = int(trajectories) if trajectories is not None else int(ensemble)
         self.kernel_width, self.alpha, self.beta, self.r_eta = float(kernel_width), float(alpha), float(beta), float(r_eta)

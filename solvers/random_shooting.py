@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem
+from .base import Plan, Problem, check_integer, check_number
 
 
 class RandomShooting:
@@ -24,11 +24,8 @@ class RandomShooting:
     """
 
     def __init__(self, ensemble: int = 200, penalty: float = 1e6, seed: int = 0):
-        if not isinstance(ensemble, (int, np.integer)) or ensemble < 1:
-            raise ValueError(f"random_shooting: ensemble must be an integer >= 1, got {ensemble!r}")
-        if not np.isfinite(penalty) or penalty < 0:
-            raise ValueError(f"random_shooting: penalty must be finite and >= 0, got {penalty!r}")
-        self.ensemble, self.penalty = int(ensemble), float(penalty)
+        self.ensemble = check_integer("random_shooting", "ensemble", ensemble, 1)
+        self.penalty = check_number("random_shooting", "penalty", penalty, strict=False)
         self.name = stable_name("random_shooting", RandomShooting, ("ensemble",), ensemble=self.ensemble,
                                 penalty=self.penalty)
         self.reset(seed)
