@@ -8,7 +8,6 @@ started again skips every run already stored: at most the runs in flight are los
 from __future__ import annotations
 
 import copy
-import inspect
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -37,15 +36,19 @@ class RunSpec:
     seed: int = 0
     steps: int | None = None
 
+    @property
+    def make_options(self) -> dict:
+        """The keyword options `solvers.make` gets: the spec's options and its ensemble size."""
+        return dict(self.options, **({"ensemble": self.ensemble} if self.ensemble is not None else {}))
+
     def config(self) -> dict:
         """Everything that determines the run's result: its key in the store."""
         import solvers
 
         from . import __version__
 
-        options = dict(self.options, **({"ensemble": self.ensemble} if self.ensemble is not None else {}))
         return {"scenario_name": self.scenario_name, "scenario": self.scenario, "planner": self.planner,
-                "options": self.options, "planner_options": solvers.options_of(self.planner, **options),
+                "options": self.options, "planner_options": solvers.options_of(self.planner, **self.make_options),
                 "horizon": self.horizon, "ensemble": self.ensemble, "seed": self.seed,
                 "steps": self.steps if self.steps is not None else self.scenario["steps"], "version": __version__}
 
@@ -63,10 +66,7 @@ def execute(spec: RunSpec):
     from .metrics import summarize
 
     scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
-    options = dict(spec.options)
-    if spec.ensemble is not None:
-        options["ensemble"] = spec.ensemble
-    planner = solvers.make(spec.planner, **options)
+    planner = solvers.make(spec.planner, **spec.make_options)
     episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
     summary = summarize(episode)
     summary["scenario"] = spec.scenario_name
@@ -187,7 +187,7 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
     specs = []
     for name, config, source in scenario_list:
         for planner in planners:
-            takes_ensemble = "ensemble" in inspect.signature(solvers._resolve(planner)).parameters
+            takes_ensemble = "ensemble" in solvers.options_of(planner)
             for H in horizons:
                 for N in (ensembles if takes_ensemble else [None]):
                     for seed in seeds:
@@ -195,7 +195,7 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
                                              H, N, seed, steps))
     for spec in specs:  # bad planner options fail here, before anything runs
         try:
-            solvers.make(spec.planner, **dict(spec.options, **({"ensemble": spec.ensemble} if spec.ensemble else {})))
+            solvers.make(spec.planner, **spec.make_options)
         except (ValueError, TypeError) as exc:
             raise SweepError(f"sweep field options.{spec.planner}: {exc}") from None
     return specs
