@@ -12,11 +12,10 @@ from __future__ import annotations
 import importlib
 import inspect
 
-from .base import Constraint, Model, Plan, Planner, Problem, shift
+from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
-__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "make", "available", "register", "planner_id",
-           "stable_name",
-           "options_of"]
+__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -57,6 +56,18 @@ def make(name: str, **options) -> Planner:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
     return cls(**options)
+
+
+def option_names(name: str) -> list[str]:
+    """The keyword options planner `name` takes (its constructor's parameters)."""
+    return [k for k in inspect.signature(_resolve(name)).parameters if k != "self"]
+
+
+def takes(name: str, option: str) -> bool:
+    """Whether planner `name` takes `option`: e.g. ``takes("ipopt", "ensemble")`` is False.
+    The one answer the CLI, sweeps, benchmarks and figures use, so a new planner needs no
+    edits elsewhere."""
+    return option in option_names(name)
 
 
 def _defaults(cls: type) -> dict:

@@ -153,6 +153,22 @@ class Problem:
         """Total number of constraint outputs per step (control bounds not included)."""
         return sum(c.ng for c in self.constraints)
 
+    @property
+    def binding(self) -> np.ndarray:
+        """(H+1, ng) bool: which constraint outputs a plan must satisfy at each step t.
+
+        Every output at t = 1..H; at t = 0 only those of constraints that depend on the
+        input (`depends_on_input`): a constraint on the state alone cannot be changed at
+        t = 0, so no planner imposes it there and `violation` does not count it. The same
+        rule for every planner.
+        """
+        mask = np.ones((self.horizon + 1, self.ng), dtype=bool)
+        col = 0
+        for c in self.constraints:
+            mask[0, col:col + c.ng] = depends_on_input(c)
+            col += c.ng
+        return mask
+
     def rollout(self, controls: np.ndarray) -> np.ndarray:
         """States predicted by `model` from `x0`: controls (..., H+1, nu) -> states (..., H+1, nx).
 
@@ -185,12 +201,14 @@ class Problem:
         return np.concatenate(parts, axis=-1)
 
     def violation(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """The largest positive part of every constraint and control bound: -> (...), >= 0."""
+        """The largest positive part of every control bound and every `binding` constraint
+        output (state-only constraints are not counted at t = 0): -> (...), >= 0."""
         controls = np.asarray(controls)
         bounds = np.maximum(controls - self.u_max, self.u_min - controls).max(axis=(-1, -2))
         worst = np.maximum(bounds, 0.0)
         g = self.constraint_values(states, controls)
         if g.shape[-1]:
+            g = np.where(self.binding, g, -np.inf)
             worst = np.maximum(worst, g.max(axis=(-1, -2)))
         return worst
 
@@ -240,6 +258,11 @@ class Planner(Protocol):
     def reset(self, seed: int) -> None: ...
 
     def plan(self, problem: Problem) -> Plan: ...
+
+
+def depends_on_input(constraint) -> bool:
+    """Whether `constraint` may depend on u (its ``depends_on_input``; True when it does not say)."""
+    return bool(getattr(constraint, "depends_on_input", True))
 
 
 def check_integer(planner: str, key: str, value, low: int) -> int:

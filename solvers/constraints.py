@@ -37,6 +37,12 @@ class AffineFeatureConstraint:
         self._torch = {}
 
     @property
+    def depends_on_input(self) -> bool:
+        """False when no feature involves u: then g depends on the state alone and is not
+        imposed at t = 0 (`solvers.Problem.binding`)."""
+        return bool(np.any(self.F[:, self.nx:, :] != 0))
+
+    @property
     def features(self) -> int:
         return self.F.shape[2]
 
