@@ -8,10 +8,14 @@ import os
 
 import solvers
 from benchmarks.common import mid_episode_problem
+from enkmp.threads import pin
+
+pin(1)  # every benchmark process: one BLAS/torch thread, as every enkmp run
 
 SMOKE = os.environ.get("ENKMP_BENCH_SMOKE") == "1"
 FULL = os.environ.get("ENKMP_BENCH_FULL") == "1"
-SAMPLING = [p for p in ("enks", "particle", "mppi", "random_shooting") if p in solvers.available()]
+SAMPLING = [p for p in solvers.available() if solvers.takes(p, "ensemble")]
+GRADIENT = [p for p in solvers.available() if not solvers.takes(p, "ensemble")]
 HORIZONS = ["40"] if SMOKE else ["40", "60"]
 ENSEMBLES = ["50"] if SMOKE else ["50", "100", "200"]
 STEPS = 10 if SMOKE else (500 if FULL else 50)
@@ -46,31 +50,30 @@ class SamplingPlanStep:
         self.planner.plan(self.problem)
 
 
-class IpoptPlanStep:
-    """One Ipopt solve from the same state, cold (no warm start), NLP built in setup."""
+class GradientPlanStep:
+    """One solve of each planner without an ensemble (ipopt, sqp_rti) from the same state,
+    cold (no warm start), its NLP/QP built in setup."""
 
-    params = (HORIZONS,)
-    param_names = ["horizon"]
+    params = (GRADIENT, HORIZONS)
+    param_names = ["planner", "horizon"]
     number = 1
     repeat = (2, 5, 60.0)
     timeout = 600
 
-    def setup(self, horizon):
-        if "ipopt" not in solvers.available():
-            raise NotImplementedError("ipopt is not registered")
-        self.planner, self.problem = _planner("ipopt", horizon)
+    def setup(self, planner, horizon):
+        self.planner, self.problem = _planner(planner, horizon)
 
-    def time_plan_step(self, horizon):
+    def time_plan_step(self, planner, horizon):
         self.planner.plan(self.problem)
 
-    def peakmem_plan_step(self, horizon):
+    def peakmem_plan_step(self, planner, horizon):
         self.planner.plan(self.problem)
 
 
 class ClosedLoop:
     """Closed-loop quality on `overtake` over STEPS steps (seed 0); larger is worse."""
 
-    params = (SAMPLING + ["ipopt"], HORIZONS, ENSEMBLES)
+    params = (SAMPLING + GRADIENT, HORIZONS, ENSEMBLES)
     param_names = ["planner", "horizon", "ensemble"]
     timeout = 3600
 
@@ -78,11 +81,10 @@ class ClosedLoop:
         import enkmp
         import scenarios
 
-        if planner == "ipopt" and ensemble != ENSEMBLES[0]:
-            raise NotImplementedError("ipopt has no ensemble size: it runs under the first N only")
-        if planner not in solvers.available():
-            raise NotImplementedError(f"{planner} is not registered")
-        made = solvers.make(planner) if planner == "ipopt" else solvers.make(planner, ensemble=int(ensemble))
+        takes_ensemble = solvers.takes(planner, "ensemble")
+        if not takes_ensemble and ensemble != ENSEMBLES[0]:
+            raise NotImplementedError(f"{planner} has no ensemble size: it runs under the first N only")
+        made = solvers.make(planner, ensemble=int(ensemble)) if takes_ensemble else solvers.make(planner)
         episode = enkmp.closed_loop(scenarios.load("overtake"), made, steps=STEPS, seed=0, horizon=int(horizon))
         self.summary = enkmp.metrics.summarize(episode)
 

@@ -114,14 +114,16 @@ def cmd_run(args) -> int:
 
 
 def cmd_train_model(args) -> int:
-    from scenarios.nn_model import accuracy, train
+    from scenarios.nn_model import accuracy, default_weights_path, train
 
-    if args.out:
-        _writable_target(args.out, "--out")
+    if Path(args.out).resolve() == default_weights_path().resolve():
+        raise UsageError(f"--out {args.out}: that is the shipped weights file; write elsewhere and name the file "
+                         "in a scenario's model field")
+    _writable_target(args.out, "--out")
     model = train(path=args.out, seed=args.seed, samples=args.samples, epochs=args.epochs,
                   log=None if args.quiet else print)
     report = accuracy(model)
-    print(f"wrote {args.out or 'the shipped weights file'}")
+    print(f"wrote {args.out}")
     rel = ", ".join(f"{v * 100:.2f} %" for v in report["one_step_rel"])
     print(f"one-step error (RMSE / spread of the increment) on [px, py, psi, v]: {rel}")
     for L in (40, 60):
@@ -134,7 +136,7 @@ def cmd_sweep(args) -> int:
     from .sweep import SweepError, load_sweep, pending, run_sweep, summary_table
 
     try:
-        specs = load_sweep(args.file)
+        specs = load_sweep(args.file, threads=args.threads)
         store = ResultsStore(args.db)
     except (SweepError, StoreError) as exc:
         raise UsageError(str(exc)) from None
@@ -229,6 +231,11 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def _add_threads(command) -> None:
+    command.add_argument("--threads", type=_positive_int, default=None,
+                         help="BLAS/torch threads per run (default: 1; a sweep: its file's, else 1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enkmp", description="NMPC motion planning benchmarks over a neural-network vehicle model.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -245,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-limit", type=float, default=None, help="seconds; a slower plan counts as failed")
     run.add_argument("--json", default=None, help="write the summary as JSON here")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_threads(run)
     run.set_defaults(func=cmd_run)
 
     sw = sub.add_parser("sweep", help="run a grid of scenarios x planners x H x N x seeds into the results store")
@@ -255,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--status", action="store_true", help="say how many runs are done, run nothing")
     sw.add_argument("--summary", action="store_true", help="print the per-planner summary, run nothing")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_threads(sw)
     sw.set_defaults(func=cmd_sweep)
 
     cmp = sub.add_parser("compare", help="the paper's comparison on overtake: Table I and the figures")
@@ -268,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--workers", type=_positive_int, default=1,
                      help="local processes for missing runs (default 1: parallel runs share cores and skew the times)")
     cmp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_threads(cmp)
     cmp.set_defaults(func=cmd_compare)
 
     fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
@@ -278,13 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--out", default="out/figures")
     fig.add_argument("--workers", type=_positive_int, default=1)
     fig.add_argument("--quiet", action="store_true")
+    _add_threads(fig)
     fig.set_defaults(func=cmd_figures)
 
     tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
     tm.add_argument("--seed", type=_nonneg_int, default=0)
     tm.add_argument("--samples", type=_positive_int, default=200_000)
     tm.add_argument("--epochs", type=_positive_int, default=60)
-    tm.add_argument("--out", default=None, help="weights file (default: the one shipped in the package)")
+    tm.add_argument("--out", required=True, help="weights file to write (never the one shipped in the package: "
+                                                 "a scenario names it in its model field)")
     tm.add_argument("--quiet", action="store_true")
     tm.set_defaults(func=cmd_train_model)
     return parser
@@ -295,6 +307,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)  # argparse itself exits 2 on a malformed command line
     if getattr(args, "time_limit", None) is not None and not args.time_limit > 0:
         parser.exit(2, f"enkmp: error: --time-limit: {args.time_limit} must be > 0\n")
+    if hasattr(args, "threads"):  # before any planner runs: every entry point pins the same thread count
+        from .threads import DEFAULT_THREADS, pin
+
+        pin(args.threads or DEFAULT_THREADS)
     try:
         return args.func(args)
     except UsageError as exc:

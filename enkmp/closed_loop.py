@@ -1,4 +1,8 @@
-"""The closed loop, written once: the CLI, sweeps, benchmarks and figures all go through it."""
+"""The closed loop, written once: the CLI, sweeps, benchmarks and figures all go through it.
+
+It also judges every plan by one rule, the same for every planner (`judge`), so that a
+"failure" means the same thing in every row of every table.
+"""
 from __future__ import annotations
 
 import time
@@ -6,7 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers import Plan, Planner, shift
+from solvers import Plan, Planner, Problem, shift
+
+ACCEPT_VIOLATION = 0.05
+"""The largest predicted constraint violation a plan may have and still be applied. The
+collision and road constraints change by about 1 per metre (`scenarios.constraints`), so
+this is ~5 cm: far inside the 1 m safety margin, and loose enough for the soft barriers
+of the estimation planners, whose plans otherwise never reach it on `overtake`."""
 
 
 @dataclass(frozen=True)
@@ -23,7 +33,9 @@ class Episode:
     status:         (T,) the plan's status, or "failed: <why>" when the fallback was used.
     obstacle_gap:   (T+1, M) distance between the ego footprint and each obstacle's (m).
     road_excess:    (T+1,) how far the ego sticks out beyond the road edge (m).
-    failed:         (T,) True where the fallback was applied instead of a plan.
+    failed:         (T,) True where the planner's plan was not applied (`judge`).
+    fallback:       (T,) what was applied instead: "" (the plan), "previous" (the last applied
+                    plan shifted by one step) or "brake" (the scenario's safe control).
     plan_info:      (T,) the scalar entries of each plan's ``info`` (iterations, ...); {} on failure.
     """
 
@@ -43,6 +55,7 @@ class Episode:
     obstacle_gap: np.ndarray
     road_excess: np.ndarray
     failed: np.ndarray
+    fallback: tuple
     plan_info: tuple
 
     @property
@@ -65,17 +78,51 @@ def _check_plan(plan, nu: int, horizon: int) -> str | None:
     return None
 
 
+def judge(problem: Problem, controls: np.ndarray, tolerance: float = ACCEPT_VIOLATION):
+    """The one rule by which every plan is judged: (clipped controls, predicted states,
+    violation, why not or None).
+
+    The controls are clipped to the bounds (as the actuator will), rolled out from x_0
+    under the planner's own model (``problem.model``, whatever the planner says it
+    predicted) and the prediction's violation is `Problem.violation`: every constraint at
+    t = 1..H, only input-dependent ones at t = 0 (x_0 is given). The plan is acceptable
+    when that is finite and at most `tolerance`, or at most what the state x_0 already
+    violates (its state-only constraints at t = 0): no plan is asked to be better than the
+    state it starts from allows, and one that makes matters worse is never applied. A
+    planner's own status is recorded, not used: a planner that says "ok" about a plan
+    that leaves the road is not believed, and one that stopped early with a feasible
+    plan is not punished.
+    """
+    controls = np.clip(np.asarray(controls, dtype=float), problem.u_min, problem.u_max)
+    with np.errstate(all="ignore"):
+        states = problem.rollout(controls)
+        violation = float(problem.violation(states, controls))
+        start = problem.constraint_values(states, controls)[0][~problem.binding[0]]
+    allowed = max(tolerance, float(start.max(initial=0.0)))
+    if not (np.all(np.isfinite(states)) and np.isfinite(violation)):
+        return controls, states, violation, "non-finite prediction"
+    if violation > allowed:
+        return controls, states, violation, f"predicted violation {violation:.3g} > {allowed:.3g}"
+    return controls, states, violation, None
+
+
 def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int = 0, horizon: int | None = None,
-                time_limit: float | None = None, progress: bool = False) -> Episode:
+                time_limit: float | None = None, progress: bool = False,
+                accept_violation: float = ACCEPT_VIOLATION) -> Episode:
     """Run `planner` on `scenario` in closed loop and record every step.
 
     At step k: build ``scenario.problem_at(k, x, horizon, warm_start)`` with the previous
-    plan shifted as warm start, time ``planner.plan``, apply ``plan.u`` (clipped to the
-    bounds, as an actuator would) to the plant. A planner that raises, returns a
-    non-finite or misshapen plan or a status other than "ok", or (with `time_limit`
-    seconds) takes too long, is recorded as a failed step ("failed: <why>") and the
-    scenario's fallback (brake, wheel straight) is applied; the episode goes on.
-    A planner's optional ``prepare(problem)`` runs once, untimed, before the first step.
+    plan shifted as warm start, time ``planner.plan``, and judge the plan (`judge`: its
+    controls clipped to the bounds, rolled out under the planner's model, violation over
+    t = 1..H at most `accept_violation`). An acceptable plan's first control goes to the
+    plant. Otherwise (the planner raised, returned a non-finite or misshapen plan, a plan
+    whose prediction violates the constraints, or with `time_limit` took too long) the
+    step is a failure, recorded as "failed: <why> (status <planner's status>)", and the
+    fallback is applied: the last applied plan shifted by one step, if it is still
+    acceptable under this step's problem, else the scenario's safe control (brake, wheel
+    straight). The episode goes on. A planner's optional ``prepare(problem)`` runs once,
+    untimed, before the first step; if it raises, that is recorded and every step fails
+    the same way unless ``plan`` recovers.
 
     steps:   episode length (default: the scenario's).
     seed:    passed to ``planner.reset`` before the first step (untimed).
@@ -88,16 +135,22 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     if not isinstance(H, (int, np.integer)) or H < 1:
         raise ValueError(f"closed_loop: horizon must be an integer >= 1, got {H!r}")
     planner.reset(seed)
+    if hasattr(scenario, "reset"):  # a scenario with random disturbances draws them from the run's seed
+        scenario.reset(seed)
+    prepare_error = None
     if hasattr(planner, "prepare"):  # untimed set-up that depends on the problem's structure
-        planner.prepare(scenario.problem_at(0, np.asarray(scenario.x0, dtype=float), H))
+        try:
+            planner.prepare(scenario.problem_at(0, np.asarray(scenario.x0, dtype=float), H))
+        except Exception as exc:  # noqa: BLE001 - recorded with every step it spoils, never a crash
+            prepare_error = f"prepare raised {type(exc).__name__}: {exc}"
     nx, nu, M = scenario.plant.nx, scenario.plant.nu, len(scenario.vehicles)
     states = np.empty((steps + 1, nx))
     controls, references = np.empty((steps, nu)), np.empty((steps, nx))
     stage_cost, planned_cost, plan_violation, solve_time = (np.full(steps, np.nan) for _ in range(4))
     gaps, excess = np.empty((steps + 1, M)), np.empty(steps + 1)
-    status, failed, plan_info = [], np.zeros(steps, dtype=bool), []
+    status, failed, fallback, plan_info = [], np.zeros(steps, dtype=bool), [], []
 
-    x, warm = np.array(scenario.x0, dtype=float), None
+    x, warm, applied = np.array(scenario.x0, dtype=float), None, None
     states[0], gaps[0], excess[0] = x, scenario.footprint_gaps(x, 0), scenario.road_excess(x)
     bar = None
     if progress:
@@ -115,23 +168,34 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
         solve_time[k] = time.perf_counter() - start
         if why is None and time_limit is not None and solve_time[k] > time_limit:
             why = f"timeout ({solve_time[k]:.3g} s > {time_limit:g} s)"
-        if why is None and plan.status != "ok":
-            why = f"status {plan.status}"
+        if why is None:
+            controls_k, _, plan_violation[k], why = judge(problem, plan.controls, accept_violation)
+            planned_cost[k] = plan.cost
+        if why is not None and prepare_error is not None:
+            why = f"{why}; {prepare_error}"
         scalars = {}
         if plan is not None and isinstance(getattr(plan, "info", None), dict):
             scalars = {key: v for key, v in plan.info.items() if isinstance(v, (bool, int, float, str, np.number))}
         plan_info.append(scalars)
         if why is None:
-            u = np.clip(np.asarray(plan.u, dtype=float), problem.u_min, problem.u_max)
             status.append(str(plan.status))
-            planned_cost[k] = plan.cost
-            plan_violation[k] = float(problem.violation(plan.states, plan.controls)) if plan.states is not None else np.nan
-            warm = shift(np.clip(plan.controls, problem.u_min, problem.u_max))
+            fallback.append("")
+            applied = controls_k
         else:
-            u = scenario.fallback(x)
-            status.append(f"failed: {why}")
+            said = f" (status {plan.status})" if isinstance(plan, Plan) else ""
+            status.append(f"failed: {why}{said}")
             failed[k] = True
-            warm = None
+            previous = None if applied is None else judge(problem, shift(applied), accept_violation)
+            if previous is not None and previous[3] is None:
+                fallback.append("previous")
+                applied = previous[0]
+            else:
+                fallback.append("brake")
+                applied = None
+        if applied is not None:
+            u, warm = applied[0].copy(), shift(applied)
+        else:
+            u, warm = scenario.fallback(x), None
         e = x - problem.reference[0]
         stage_cost[k] = e @ problem.state_weight @ e + u @ problem.input_weight @ u
         controls[k], references[k] = u, problem.reference[0]
@@ -147,4 +211,4 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
                    states=states, controls=controls, references=references, stage_cost=stage_cost,
                    planned_cost=planned_cost, plan_violation=plan_violation, solve_time=solve_time,
                    status=tuple(status), obstacle_gap=gaps, road_excess=excess, failed=failed,
-                   plan_info=tuple(plan_info))
+                   fallback=tuple(fallback), plan_info=tuple(plan_info))

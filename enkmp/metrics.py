@@ -18,7 +18,10 @@ def summarize(episode: Episode) -> dict:
     max_violation:           the largest shortfall of the closed loop against its
                              constraints (m): d_min - distance, or the road excess.
     max_plan_violation:      the largest violation the planner's own predictions showed.
-    failures:                steps where the fallback replaced the plan.
+    failures:                steps whose plan was not applied (`enkmp.closed_loop.judge`: one rule
+                             for every planner), of which
+    fallback_previous:       the last applied plan, shifted, was applied instead, and
+    fallback_brake:          the scenario's safe control (braking) was.
     not_ok:                  steps whose status was anything but "ok" (failures included).
     """
     t = episode.solve_time
@@ -43,5 +46,7 @@ def summarize(episode: Episode) -> dict:
         "max_violation": float(max(shortfall.max(), episode.road_excess.max())),
         "max_plan_violation": float(np.nanmax(episode.plan_violation)) if np.any(np.isfinite(episode.plan_violation)) else None,
         "failures": int(np.sum(episode.failed)),
+        "fallback_previous": int(sum(f == "previous" for f in episode.fallback)),
+        "fallback_brake": int(sum(f == "brake" for f in episode.fallback)),
         "not_ok": int(sum(s != "ok" for s in episode.status)),
     }

@@ -2,6 +2,10 @@
 
 Each run is committed in one transaction (its metrics row and its per-step series), so a
 crash never leaves half a run, and a sweep that restarts skips every key already there.
+A run that raised is kept as an error row (its reason in ``error``, no metrics): the sweep
+goes on, and a restart does not retry it. Beside each row: the machine it ran on, its
+thread count and how many runs shared the machine with it (``concurrent``), so that a
+table of timings can refuse those taken beside other work.
 """
 from __future__ import annotations
 
@@ -15,15 +19,15 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "enkmp-results"
-SCHEMA = "1"
+SCHEMA = "2"
 METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     "total_cost": "REAL", "mean_solve_time_s": "REAL", "median_solve_time_s": "REAL", "p95_solve_time_s": "REAL",
     "max_solve_time_s": "REAL", "min_obstacle_distance_m": "REAL", "collisions": "INTEGER",
     "margin_violations": "INTEGER", "off_road": "INTEGER", "max_violation": "REAL", "max_plan_violation": "REAL",
-    "failures": "INTEGER", "not_ok": "INTEGER",
+    "failures": "INTEGER", "not_ok": "INTEGER", "fallback_previous": "INTEGER", "fallback_brake": "INTEGER",
 }
 SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
-          "obstacle_gap", "road_excess", "failed", "status")
+          "obstacle_gap", "road_excess", "failed", "status", "fallback")
 
 
 class StoreError(ValueError):
@@ -47,6 +51,7 @@ def _plain(value):
 def _pack(episode) -> bytes:
     arrays = {name: np.asarray(getattr(episode, name)) for name in SERIES}
     arrays["status"] = np.asarray(episode.status, dtype=str)
+    arrays["fallback"] = np.asarray(episode.fallback, dtype=str)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     return buffer.getvalue()
@@ -92,7 +97,8 @@ class ResultsStore:
             self._db.executemany("INSERT INTO meta VALUES (?, ?)", [("format", FORMAT), ("schema", SCHEMA)])
             self._db.execute(
                 "CREATE TABLE runs (key TEXT PRIMARY KEY, scenario TEXT, planner TEXT, horizon INTEGER, "
-                f"ensemble INTEGER, seed INTEGER, steps INTEGER, version TEXT, created REAL, config TEXT, {columns})")
+                "ensemble INTEGER, seed INTEGER, steps INTEGER, version TEXT, created REAL, config TEXT, "
+                f"threads INTEGER, concurrent INTEGER, machine TEXT, error TEXT, {columns})")
             self._db.execute("CREATE TABLE series (key TEXT PRIMARY KEY REFERENCES runs(key), data BLOB)")
 
     def close(self) -> None:
@@ -105,19 +111,35 @@ class ResultsStore:
         self.close()
 
     # --- writing ---------------------------------------------------------------------------
-    def put(self, config: dict, summary: dict, episode) -> str:
-        """Store one finished run (a no-op when its key is already there); returns its key."""
+    def put(self, config: dict, summary: dict | None, episode, concurrent: int = 1, machine: str | None = None,
+            replace: bool = False) -> str:
+        """Store one finished run; returns its key. A no-op when the key is there already,
+        unless `replace` (a rerun of the same configuration under better timing conditions).
+
+        summary:    `enkmp.metrics.summarize` of the episode, or None for a run that raised;
+                    then `episode` is the reason (a string) and an error row is written.
+        concurrent: how many runs shared the machine with this one (1: it ran alone).
+        machine:    the machine it ran on (default: this one, `enkmp.provenance.machine`).
+        """
+        from .provenance import machine as this_machine
+
         key = run_key(config)
-        row = {"key": key, "scenario": config["scenario_name"], "planner": summary["planner"],
+        error = None if summary is not None else str(episode)
+        row = {"key": key, "scenario": config["scenario_name"], "planner": summary["planner"] if summary else None,
                "horizon": config["horizon"], "ensemble": config.get("ensemble"), "seed": config["seed"],
-               "steps": summary["steps"], "version": config["version"], "created": time.time(),
-               "config": json.dumps(config, sort_keys=True, default=_plain)}
-        row.update({name: summary.get(name) for name in METRICS})
+               "steps": summary["steps"] if summary else config["steps"], "version": config["version"],
+               "created": time.time(), "config": json.dumps(config, sort_keys=True, default=_plain),
+               "threads": config.get("threads"), "concurrent": int(concurrent), "machine": machine or this_machine(),
+               "error": error}
+        row.update({name: (summary or {}).get(name) for name in METRICS})
         names = ", ".join(row)
         marks = ", ".join("?" for _ in row)
+        verb = "INSERT OR REPLACE" if replace else "INSERT OR IGNORE"
         with self._db:  # one transaction: the row and its series, or neither
-            cursor = self._db.execute(f"INSERT OR IGNORE INTO runs ({names}) VALUES ({marks})", tuple(row.values()))
-            if cursor.rowcount:
+            if replace:
+                self._db.execute("DELETE FROM series WHERE key = ?", (key,))
+            cursor = self._db.execute(f"{verb} INTO runs ({names}) VALUES ({marks})", tuple(row.values()))
+            if cursor.rowcount and summary is not None:
                 self._db.execute("INSERT INTO series VALUES (?, ?)", (key, _pack(episode)))
         return key
 
@@ -128,14 +150,16 @@ class ResultsStore:
     def keys(self) -> set[str]:
         return {row[0] for row in self._db.execute("SELECT key FROM runs")}
 
-    def runs(self, **equal) -> list[dict]:
+    def runs(self, errors: bool = False, **equal) -> list[dict]:
         """Tidy records (one dict per run: the columns, and ``config`` decoded), filtered by
-        equality on any column, e.g. ``runs(planner="enks[ensemble=200]", horizon=40)``."""
-        allowed = {"key", "scenario", "planner", "horizon", "ensemble", "seed", "steps", "version", *METRICS}
+        equality on any column, e.g. ``runs(planner="enks[ensemble=200]", horizon=40)``.
+        Error rows are left out unless `errors`."""
+        allowed = {"key", "scenario", "planner", "horizon", "ensemble", "seed", "steps", "version", "threads",
+                   "concurrent", "machine", "error", *METRICS}
         for name in equal:
             if name not in allowed:
                 raise ValueError(f"ResultsStore.runs: unknown column {name!r}")
-        where = " AND ".join(f"{name} IS ?" for name in equal)
+        where = " AND ".join([f"{name} IS ?" for name in equal] + ([] if errors else ["error IS NULL"]))
         query = "SELECT * FROM runs" + (f" WHERE {where}" if where else "") + " ORDER BY created"
         cursor = self._db.execute(query, tuple(equal.values()))
         names = [d[0] for d in cursor.description]

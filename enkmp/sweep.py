@@ -18,13 +18,24 @@ import numpy as np
 from .store import ResultsStore, run_key
 
 
+def _requested_threads() -> int:
+    from .threads import requested
+
+    return requested()
+
+
 class SweepError(ValueError):
     """A sweep file that cannot be used; the message names the field."""
 
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run. `scenario` is the validated scenario config (all fields)."""
+    """One closed-loop run. `scenario` is the validated scenario config (all fields).
+
+    threads: BLAS and torch threads the run is pinned to (`enkmp.threads.pin`; default:
+             what this process is pinned to, 1 unless ``--threads`` said otherwise): part
+             of the key, since thread counts change timings and can change floating-point sums.
+    """
 
     scenario_name: str
     scenario: dict
@@ -35,6 +46,7 @@ class RunSpec:
     ensemble: int | None = None
     seed: int = 0
     steps: int | None = None
+    threads: int = field(default_factory=lambda: _requested_threads())
 
     @property
     def make_options(self) -> dict:
@@ -42,15 +54,34 @@ class RunSpec:
         return dict(self.options, **({"ensemble": self.ensemble} if self.ensemble is not None else {}))
 
     def config(self) -> dict:
-        """Everything that determines the run's result: its key in the store."""
+        """Everything that determines the run's result, in one canonical spelling: its key.
+
+        The scenario's contents and the digest of the NN weights it uses; the planner and
+        every option it runs with (defaults, tuned ones included, filled in); H, N, seed,
+        steps, threads; the digest of enkmp's own source and the versions of the numerical
+        libraries (`enkmp.provenance`). How many runs shared the machine is not part of
+        the key: it is stored beside the row (see `ResultsStore.put`).
+        """
         import solvers
+        from scenarios.nn_model import weights_path
 
         from . import __version__
+        from .provenance import canonical_options, code_digest, file_digest, library_versions
 
-        return {"scenario_name": self.scenario_name, "scenario": self.scenario, "planner": self.planner,
-                "options": self.options, "planner_options": solvers.options_of(self.planner, **self.make_options),
-                "horizon": self.horizon, "ensemble": self.ensemble, "seed": self.seed,
-                "steps": self.steps if self.steps is not None else self.scenario["steps"], "version": __version__}
+        weights = weights_path(self.scenario.get("model", "nn"), self.source)
+        if weights is None:
+            model = "none"
+        elif weights.is_file():
+            model = file_digest(weights)
+        else:
+            model = f"missing: {weights}"
+        options = solvers.options_of(self.planner, **self.make_options)
+        return {"scenario_name": self.scenario_name, "scenario": self.scenario, "model_weights": model,
+                "planner": self.planner, "planner_options": canonical_options(options, solvers.defaults(self.planner)),
+                "horizon": int(self.horizon), "ensemble": None if self.ensemble is None else int(self.ensemble),
+                "seed": int(self.seed), "steps": int(self.steps if self.steps is not None else self.scenario["steps"]),
+                "threads": int(self.threads), "code": code_digest(), "libraries": library_versions(),
+                "version": __version__}
 
     @property
     def key(self) -> str:
@@ -58,23 +89,32 @@ class RunSpec:
 
 
 def execute(spec: RunSpec):
-    """Run one spec: (config, summary, episode). Runs in a worker process or on a Dask worker."""
-    import scenarios
-    import solvers
+    """Run one spec: (config, summary, episode), or (config, None, "<why>") when the run
+    raised. Runs in a worker process or on a Dask worker, pinned to ``spec.threads``."""
+    from .provenance import machine
+    from .threads import pin
 
-    from .closed_loop import closed_loop
-    from .metrics import summarize
+    pin(spec.threads)
+    try:
+        import scenarios
+        import solvers
 
-    scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
-    planner = solvers.make(spec.planner, **spec.make_options)
-    episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
-    summary = summarize(episode)
+        from .closed_loop import closed_loop
+        from .metrics import summarize
+
+        scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
+        planner = solvers.make(spec.planner, **spec.make_options)
+        episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
+        summary = summarize(episode)
+        summary["machine"] = machine()
+    except Exception as exc:  # noqa: BLE001 - one failing run is a recorded error row, never a dead sweep
+        return spec.config(), None, f"{type(exc).__name__}: {exc}"
     summary["scenario"] = spec.scenario_name
     return spec.config(), summary, episode
 
 
 # --- sweep files -----------------------------------------------------------------------------
-TOP = {"scenarios", "planners", "horizons", "ensembles", "seeds", "steps", "options", "families"}
+TOP = {"scenarios", "planners", "horizons", "ensembles", "seeds", "steps", "options", "families", "threads"}
 FAMILY = {"base", "count", "seed", "ranges"}
 
 
@@ -123,8 +163,9 @@ def family_variants(base, count: int, seed: int, ranges: dict, where: str) -> li
     return variants
 
 
-def load_sweep(path: str | Path) -> list[RunSpec]:
-    """The runs a sweep file asks for (see the README for the format)."""
+def load_sweep(path: str | Path, threads: int | None = None) -> list[RunSpec]:
+    """The runs a sweep file asks for (see the README for the format); `threads` (per
+    run) overrides the file's ``threads`` (default 1)."""
     import scenarios
     import solvers
 
@@ -147,6 +188,8 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
     horizons = _int_list("horizons", raw.get("horizons", [40]), 1)
     ensembles = _int_list("ensembles", raw.get("ensembles", [200]), 1)
     seeds = _int_list("seeds", raw.get("seeds", [0]), 0)
+    if threads is None:
+        threads = _int_list("threads", [raw.get("threads", _requested_threads())], 1)[0]
     steps = raw.get("steps")
     if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
         raise SweepError(f"sweep field steps = {steps!r} must be an integer >= 1")
@@ -187,12 +230,12 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
     specs = []
     for name, config, source in scenario_list:
         for planner in planners:
-            takes_ensemble = "ensemble" in solvers.options_of(planner)
+            takes_ensemble = solvers.takes(planner, "ensemble")
             for H in horizons:
                 for N in (ensembles if takes_ensemble else [None]):
                     for seed in seeds:
                         specs.append(RunSpec(name, config, source, planner, dict(options.get(planner, {})),
-                                             H, N, seed, steps))
+                                             H, N, seed, steps, threads))
     for spec in specs:  # bad planner options fail here, before anything runs
         try:
             solvers.make(spec.planner, **spec.make_options)
@@ -202,27 +245,47 @@ def load_sweep(path: str | Path) -> list[RunSpec]:
 
 
 # --- running ---------------------------------------------------------------------------------
-def pending(specs: list[RunSpec], store: ResultsStore) -> list[RunSpec]:
+def pending(specs: list[RunSpec], store: ResultsStore, alone: bool = False) -> list[RunSpec]:
+    """The specs `store` does not hold yet; with `alone`, also those whose stored timing
+    was taken with other runs sharing the machine (to be rerun alone and replaced)."""
     done = store.keys()
-    return [s for s in specs if s.key not in done]
+    shared = set()
+    if alone:
+        shared = {r["key"] for r in store.runs() if r["concurrent"] is None or r["concurrent"] > 1}
+    return [s for s in specs if s.key not in done or s.key in shared]
 
 
 def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, scheduler: str | None = None,
-              progress: bool = True) -> int:
+              progress: bool = True, alone: bool = False) -> int:
     """Run every spec not yet in `store`; returns how many ran. Parallel on `workers` local
-    processes, or on the Dask cluster at `scheduler` (needs the `dask` extra)."""
-    todo = pending(specs, store)
+    processes, or on the Dask cluster at `scheduler` (needs the `dask` extra). Each run is
+    pinned to its `RunSpec.threads`; each row records how many runs shared the machine
+    (`workers`, or the cluster's worker threads). A run that raises becomes an error row
+    and one printed line; the others go on. With `alone` (which needs ``workers == 1``
+    and no scheduler), rows timed beside other runs are rerun alone and replaced."""
+    todo = pending(specs, store, alone=alone)
     if not todo:
         return 0
+    if alone and (workers != 1 or scheduler):
+        raise SweepError("timings taken alone need workers = 1 and no scheduler")
+    from .threads import pin
+
+    pin(max(s.threads for s in todo))  # children inherit the environment; each run pins itself again
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="sweep", unit="run", dynamic_ncols=True)
+    say = bar.write if bar is not None else print
+    concurrent = 1 if workers <= 1 else min(workers, len(todo))
 
     def record(result):
         config, summary, episode = result
-        store.put(config, summary, episode)
+        if summary is None:
+            say(f"run failed ({config['planner']} on {config['scenario_name']}, H = {config['horizon']}, "
+                f"seed {config['seed']}): {' '.join(str(episode).split())}")
+        store.put(config, summary, episode, concurrent=concurrent, machine=(summary or {}).get("machine"),
+                  replace=alone)
         if bar is not None:
             bar.update(1)
 
@@ -233,6 +296,7 @@ def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, sched
             except ImportError:
                 raise SweepError("--scheduler needs dask.distributed: pip install 'enkmp[dask]'") from None
             with Client(scheduler) as client:
+                concurrent = max(1, sum(client.nthreads().values()))
                 futures = [client.submit(execute, spec, pure=False) for spec in todo]
                 for future in as_completed(futures):
                     record(future.result())

@@ -13,20 +13,24 @@ EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:
 
 
 def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake"):
-    """The RunSpec of one run of the comparison (ensemble None for ipopt)."""
+    """The RunSpec of one run of the comparison (ensemble None for a planner without one)."""
     import scenarios
+    import solvers
     from enkmp.sweep import RunSpec
 
     sc = scenarios.load(scenario)
     return RunSpec(sc.name, sc.config, sc.source, planner, {}, int(horizon),
-                   None if planner == "ipopt" else ensemble, int(seed), int(steps))
+                   ensemble if solvers.takes(planner, "ensemble") else None, int(seed), int(steps))
 
 
 def ensure(store, specs, workers: int = 1, progress: bool = True) -> list[dict]:
-    """The store's records for `specs`, in order, running (and storing) the missing ones first."""
+    """The store's records for `specs`, in order, running (and storing) the missing ones
+    first. A figure shows timings, so every run timed beside other runs (``--workers`` > 1
+    here or in a sweep) is rerun alone and replaced before it is drawn."""
     from enkmp.sweep import run_sweep
 
     run_sweep(specs, store, workers=workers, progress=progress)
+    run_sweep(specs, store, workers=1, progress=progress, alone=True)
     by_key = {r["key"]: r for r in store.runs()}
     return [by_key[s.key] for s in specs]
 
@@ -64,6 +68,7 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/figures", help="folder for the PNG and PDF files")
     p.add_argument("--steps", type=int, default=500, help="episode length of the runs to draw (default: 500)")
     p.add_argument("--workers", type=int, default=1, help="processes for runs that are missing")
+    p.add_argument("--threads", type=int, default=1, help="BLAS/torch threads per run (default: 1)")
     return p
 
 
@@ -84,6 +89,9 @@ def run_main(make, doc: str, argv=None) -> None:
     """The command line of a figure script: parse the common options, draw, print what it wrote."""
     from enkmp.store import ResultsStore
 
+    from enkmp.threads import pin
+
     args = parser(doc.splitlines()[0]).parse_args(argv)
+    pin(args.threads)
     with ResultsStore(args.db) as store:
         print("\n".join(map(str, make(store, args.out, args.steps, args.workers))))

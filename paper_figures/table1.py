@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import solvers
+
 from paper_figures.common import EXTRA_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, ensure, label, parser, spec
 
 
@@ -17,7 +19,7 @@ def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planne
     out = []
     for H in horizons:
         for planner in planners:
-            for N in ([None] if planner == "ipopt" else ensembles):
+            for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                 out.append(spec(planner, H, N, steps))
     return out
 

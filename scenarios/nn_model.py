@@ -25,6 +25,14 @@ LAYERS = ("W1", "b1", "W2", "b2", "W3", "b3")
 DEFAULT_RANGES = {"v": (0.0, 25.0), "a": (-6.0, 4.0), "delta": (-0.6, 0.6)}
 
 
+def weights_path(spec: str, source: str) -> Path | None:
+    """The weights file a scenario's ``model`` field names: the shipped one for "nn", a
+    path relative to the scenario file otherwise, None for a model without weights."""
+    if spec == "bicycle":
+        return None
+    return default_weights_path() if spec == "nn" else Path(source).parent / spec
+
+
 def default_weights_path() -> Path:
     return Path(str(resources.files("scenarios") / "data" / WEIGHTS_FILE))
 

@@ -6,16 +6,25 @@
 
 `make` imports a planner's module only when it is asked for, so a heavy optional
 dependency (CasADi, torch) is needed only by the planner that uses it.
+
+Tuned defaults: `make` starts from the constructor's defaults overridden by the committed
+file ``solvers/tuned/<name>.json`` (written by ``enkmp tune``) where there is one, so the
+CLI, sweeps, asv and the figures all run every planner with its tuned settings. A planner
+class constructed directly keeps its code defaults; its stable name then spells out
+every option that differs from the tuned ones, so two configurations never share a name.
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
+import json
+from pathlib import Path
 
 from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
-           "register", "planner_id", "stable_name", "options_of", "option_names", "takes"]
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "defaults", "tuned"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -47,15 +56,44 @@ def _resolve(name: str) -> type:
     return target
 
 
+TUNED_DIR = Path(__file__).parent / "tuned"
+
+
+@functools.lru_cache(maxsize=None)
+def _tuned_file(name: str) -> dict:
+    path = TUNED_DIR / f"{name}.json"
+    if not path.is_file():
+        return {}
+    try:
+        record = json.loads(path.read_text())
+        options = dict(record["options"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"tuned settings {path}: not an `enkmp tune` record ({exc})") from None
+    return {"options": options, "record": record}
+
+
+def tuned(name: str) -> dict:
+    """The tuned options of planner `name` (from ``solvers/tuned/<name>.json``; {} if none)."""
+    if name not in _REGISTRY:
+        return {}
+    return dict(_tuned_file(name).get("options", {}))
+
+
 def make(name: str, **options) -> Planner:
-    """A new planner `name` configured by keyword `options` (the same names across planners)."""
+    """A new planner `name` configured by keyword `options` (the same names across
+    planners), every other option at its tuned default (`defaults`)."""
     cls = _resolve(name)
     params = inspect.signature(cls).parameters
     for key in options:
         if key not in params:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
-    return cls(**options)
+    return cls(**dict(tuned(name), **options))
+
+
+def defaults(name: str) -> dict:
+    """The options `make(name)` runs with: the constructor's defaults, tuned ones applied."""
+    return dict(_defaults(_resolve(name)), **tuned(name))
 
 
 def option_names(name: str) -> list[str]:
@@ -77,9 +115,12 @@ def _defaults(cls: type) -> dict:
 
 def stable_name(base: str, cls: type, always: tuple[str, ...] = (), **values) -> str:
     """`planner_id` over the `always` keys of `values` and every other one that differs from
-    the default of `cls`'s constructor: defaults are read from the signature, never copied."""
-    defaults = _defaults(cls)
-    shown = {k: v for k, v in values.items() if k in always or k not in defaults or v != defaults[k]}
+    the default of `cls`'s constructor (its tuned default, when `base` is its registry name):
+    defaults are read from the signature and the tuned file, never copied."""
+    reference = _defaults(cls)
+    if base in _REGISTRY and _resolve(base) is cls:
+        reference.update(tuned(base))
+    shown = {k: v for k, v in values.items() if k in always or k not in reference or v != reference[k]}
     return planner_id(base, shown, always)
 
 
@@ -95,4 +136,4 @@ def options_of(name: str, **options) -> dict:
     """Every constructor option of planner `name` with the value it takes given `options`
     (the defaults filled in): what a results store must key on, so that changing a default
     never reuses an old result."""
-    return dict(_defaults(_resolve(name)), **options)
+    return dict(defaults(name), **options)

@@ -29,12 +29,13 @@ class MPPI:
     noise:       std of the control perturbations, as a fraction of each input's range
                  (u_max - u_min); a number or one per input.
     penalty:     weight on constraint violation in the running cost.
-    dtype:       "float32" (default, the library's usual) or "float64".
+    dtype:       "float64" (default, as every enkmp planner: equal arithmetic for all) or
+                 "float32" (the library's usual; faster).
     seed:        seeds the generator until `reset` reseeds it.
     """
 
     def __init__(self, ensemble: int = 200, temperature: float = 1.0, noise=0.03, penalty: float = 1e4,
-                 dtype: str = "float32", seed: int = 0):
+                 dtype: str = "float64", seed: int = 0):
         check_integer("mppi", "ensemble", ensemble, 1)
         check_number("mppi", "temperature", temperature)
         check_number("mppi", "penalty", penalty, strict=False)

@@ -22,9 +22,11 @@ def test_plan_step_benchmarks_run(bench):
         b.setup(planner, "40", "50")
         b.time_plan_step(planner, "40", "50")
         b.peakmem_plan_step(planner, "40", "50")
-    b = bench.IpoptPlanStep()
-    b.setup("40")
-    b.time_plan_step("40")
+    assert "ipopt" in bench.GRADIENT and "ipopt" not in bench.SAMPLING  # the registry says which is which
+    for planner in bench.GRADIENT:
+        b = bench.GradientPlanStep()
+        b.setup(planner, "40")
+        b.time_plan_step(planner, "40")
 
 
 def test_closed_loop_benchmarks_track_numbers(bench):

@@ -53,3 +53,29 @@ def test_train_model_to_a_file(tmp_path):
     r = enkmp("train-model", "--samples", "1000", "--epochs", "1", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert out.exists() and "position drift over 40 steps" in r.stdout
+
+
+def test_train_model_never_overwrites_the_shipped_weights(tmp_path):
+    from scenarios.nn_model import default_weights_path
+
+    shipped = default_weights_path()
+    before = shipped.read_bytes()
+    r = enkmp("train-model", "--samples", "1000", "--epochs", "1", "--quiet")
+    assert r.returncode == 2 and "--out" in r.stderr
+    r = enkmp("train-model", "--samples", "1000", "--epochs", "1", "--quiet", "--out", str(shipped))
+    assert r.returncode == 2 and "shipped weights" in r.stderr.strip().splitlines()[-1]
+    assert shipped.read_bytes() == before
+
+
+def test_every_run_is_pinned_to_the_thread_count(tmp_path):
+    out = tmp_path / "out.json"
+    code = ("import sys, json, torch; from threadpoolctl import threadpool_info; from enkmp.cli import main; "
+            "main(sys.argv[1:]); print(json.dumps([torch.get_num_threads()] + "
+            "[p['num_threads'] for p in threadpool_info()]))")
+    for threads in ("1", "2"):
+        r = subprocess.run([sys.executable, "-c", code, "run", "--planner", "random_shooting", "--ensemble", "5",
+                            "--steps", "1", "--quiet", "--threads", threads, "--json", str(out)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        counts = json.loads(r.stdout.strip().splitlines()[-1])
+        assert set(counts) == {int(threads)}, counts

@@ -92,3 +92,9 @@ def test_option_validation():
     with pytest.raises(ValueError, match="ensemble"):
         solvers.make("ipopt", ensemble=200)
     assert solvers.make("ipopt", hessian="limited-memory").name == "ipopt[hessian=limited-memory]"
+
+
+def test_every_planner_computes_in_float64_by_default():
+    for name in solvers.available():
+        if solvers.takes(name, "dtype"):
+            assert solvers.defaults(name)["dtype"] == "float64", name

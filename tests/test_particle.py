@@ -7,7 +7,7 @@ import pytest
 import enkmp
 import solvers
 from conftest import gaussian_optimum, tracking_problem
-from solvers.particle import normalise_log, systematic_resample
+from solvers.particle import effective_sample_size, normalise_log, systematic_resample
 
 
 def _linear_problem(H=8):
@@ -54,11 +54,24 @@ def test_systematic_resampling():
     assert np.all(np.abs(np.bincount(idx, minlength=50) - 50 * big) < 1.0 + 1e-9)
 
 
-def test_ess_is_reported(overtake):
-    plan = solvers.make("particle", ensemble=100).plan(overtake.problem_at(0, overtake.x0))
-    ess = plan.info["ess"]
-    assert ess.shape == (41,) and np.all((ess >= 1 - 1e-9) & (ess <= 100 + 1e-9))
-    assert plan.info["min_ess"] == pytest.approx(ess.min())
+def test_effective_sample_size_of_known_weights():
+    assert effective_sample_size(np.full(8, 1 / 8)) == pytest.approx(8.0)
+    assert effective_sample_size(np.array([1.0, 0, 0, 0])) == pytest.approx(1.0)
+    assert effective_sample_size(np.array([0.5, 0.5, 0, 0])) == pytest.approx(2.0)
+
+
+def test_ess_follows_how_informative_the_measurements_are(overtake):
+    # an almost flat likelihood leaves the weights uniform: ESS = N at every step
+    flat = dataclasses.replace(_linear_problem(), state_weight=np.diag([1e-8, 1e-8]))
+    ess = solvers.make("particle", ensemble=100, bound_barrier=False, resample_threshold=0.0).plan(flat).info["ess"]
+    np.testing.assert_allclose(ess, 100.0, rtol=1e-3)
+    # a sharp one concentrates them
+    sharp = dataclasses.replace(_linear_problem(), state_weight=np.diag([1e4, 1e4]))
+    plan = solvers.make("particle", ensemble=100, bound_barrier=False, resample_threshold=0.0).plan(sharp)
+    assert plan.info["ess"].shape == (sharp.horizon + 1,) and plan.info["min_ess"] < 10
+    assert plan.info["min_ess"] == pytest.approx(plan.info["ess"].min())
+    real = solvers.make("particle", ensemble=100).plan(overtake.problem_at(0, overtake.x0)).info["ess"]
+    assert real.shape == (41,) and np.all((real >= 1 - 1e-9) & (real <= 100 + 1e-9))
 
 
 def test_closed_loop_overtake(overtake):

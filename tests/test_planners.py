@@ -1,20 +1,57 @@
 """Checks every registered planner must pass, whatever its algorithm."""
+import dataclasses
+
 import numpy as np
 import pytest
 
 import solvers
+from conftest import tracking_problem
+from solvers.constraints import AffineFeatureConstraint
 
 PLANNERS = solvers.available()
+SEEDED = [name for name in PLANNERS if solvers.takes(name, "seed")]
 
 
 def _make(name):
-    return solvers.make(name, ensemble=100) if "ensemble" in _options(name) else solvers.make(name)
+    return solvers.make(name, ensemble=100) if solvers.takes(name, "ensemble") else solvers.make(name)
 
 
-def _options(name):
-    import inspect
+class Wall(AffineFeatureConstraint):
+    """position <= limit at every step (a state-only constraint: not imposed at t = 0)."""
 
-    return inspect.signature(solvers._resolve(name)).parameters
+    ng = 1
+
+    def __init__(self, H, limit):
+        F = np.zeros((H + 1, 3, 1))
+        F[:, 0, 0] = 1.0
+        super().__init__(F, np.full((H + 1, 1), -limit), nx=2)
+
+    def from_features(self, q, xp):
+        return q
+
+
+def _resolved(planner, problem, solves=10):
+    """The plan after `solves` solves of one problem, each warm-started from the last
+    (what a receding-horizon loop gives a sampling planner on a problem that holds still)."""
+    planner.reset(0)
+    p = problem
+    for _ in range(solves):
+        plan = planner.plan(p)
+        p = dataclasses.replace(problem, warm_start=np.clip(plan.controls, problem.u_min, problem.u_max))
+    return plan
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_respects_a_tight_obstacle_and_the_bounds(name):
+    # the double integrator is drawn to 1 m; a wall where it stands binds every planner
+    free = tracking_problem(H=20, box=2.0, input_weight=0.1)
+    walled = dataclasses.replace(free, constraints=(Wall(20, 0.0),))
+    assert _resolved(_make(name), free).states[:, 0].max() > 0.03  # without the wall it goes past it
+    plan = _resolved(_make(name), walled)
+    raw = np.asarray(plan.info.get("raw_controls", plan.controls))
+    assert np.all(np.abs(plan.controls) <= 2.0 + 1e-9)
+    assert float(walled.violation(walled.rollout(plan.controls), plan.controls)) <= 0.01
+    assert np.all(np.isfinite(raw))
 
 
 @pytest.mark.parametrize("name", PLANNERS)
@@ -30,12 +67,20 @@ def test_plan_shapes_and_bounds(name, linear_problem):
     assert isinstance(plan.status, str)
 
 
-@pytest.mark.parametrize("name", PLANNERS)
-def test_same_seed_same_plan(name, linear_problem):
-    a, b = _make(name), _make(name)
+@pytest.mark.parametrize("name", SEEDED)
+def test_same_seed_same_plan_other_seed_other_plan(name, linear_problem):
+    a, b, c = _make(name), _make(name), _make(name)
     a.reset(3)
     b.reset(3)
-    np.testing.assert_array_equal(a.plan(linear_problem).controls, b.plan(linear_problem).controls)
+    c.reset(4)
+    plan = a.plan(linear_problem).controls
+    np.testing.assert_array_equal(plan, b.plan(linear_problem).controls)
+    assert not np.array_equal(plan, c.plan(linear_problem).controls)
+
+
+def test_every_registered_planner_that_draws_takes_a_seed():
+    # a planner without randomness (ipopt) is the only kind allowed to take no seed
+    assert set(PLANNERS) - set(SEEDED) <= {"ipopt", "sqp_rti"}
 
 
 @pytest.mark.parametrize("name", PLANNERS)

@@ -156,6 +156,113 @@ def test_cli_sweep_status_summary_and_bad_input(tmp_path):
     assert r.returncode == 2 and "planners" in r.stderr and not (tmp_path / "x.db").exists()
 
 
+def _overtake_spec(**changes):
+    import dataclasses
+
+    import scenarios
+    from enkmp.sweep import RunSpec
+
+    sc = scenarios.load("overtake")
+    return dataclasses.replace(RunSpec(sc.name, sc.config, sc.source, "enks", {}, 40, 200, 0, 10), **changes)
+
+
+def test_one_run_spelled_three_ways_has_one_key():
+    import solvers
+
+    default_beta = solvers.options_of("enks")["beta"]
+    assert isinstance(default_beta, float) and default_beta.is_integer()
+    spellings = [_overtake_spec(), _overtake_spec(options={"beta": default_beta}),
+                 _overtake_spec(options={"beta": int(default_beta)})]
+    assert len({s.key for s in spellings}) == 1
+    # and what changes the run changes the key: an option, the seed, the threads
+    assert _overtake_spec(options={"beta": default_beta / 2}).key != spellings[0].key
+    assert _overtake_spec(seed=1).key != spellings[0].key
+    assert _overtake_spec(threads=2).key != spellings[0].key
+
+
+def test_the_key_names_the_weights_the_code_and_the_libraries(tmp_path, monkeypatch):
+    import shutil
+
+    from enkmp import provenance
+    from scenarios.nn_model import default_weights_path
+
+    base = _overtake_spec()
+    # a scenario that names its own copy of the weights: same bytes, same key; other bytes, another
+    weights = tmp_path / "weights.npz"
+    shutil.copy(default_weights_path(), weights)
+    own = _overtake_spec(scenario=dict(base.scenario, model=str(weights)), source=str(tmp_path / "s.toml"))
+    assert own.config()["model_weights"] == base.config()["model_weights"]
+    with np.load(weights) as data:
+        arrays = {k: data[k] for k in data.files}
+    first = next(k for k in arrays if arrays[k].dtype.kind == "f")
+    arrays[first] = arrays[first] * (1 + 1e-6)
+    np.savez(weights, **arrays)
+    assert own.config()["model_weights"] != base.config()["model_weights"]
+    # an edited planner source or another library version
+    monkeypatch.setattr(provenance, "code_digest", lambda: "edited")
+    edited = base.key
+    monkeypatch.undo()
+    real = provenance.library_versions()
+    monkeypatch.setattr(provenance, "library_versions", lambda: dict(real, numpy="0.0"))
+    older = base.key
+    monkeypatch.undo()
+    assert len({base.key, edited, older}) == 3
+
+
+def test_code_digest_follows_the_source(tmp_path, monkeypatch):
+    from enkmp import provenance
+
+    provenance.code_digest.cache_clear()
+    before = provenance.code_digest()
+    import solvers
+
+    copy = tmp_path / "solvers"
+    import shutil
+
+    shutil.copytree(os.path.dirname(solvers.__file__), copy)
+    (copy / "enks.py").write_text((copy / "enks.py").read_text() + "\n# edited\n")
+    monkeypatch.setattr(solvers, "__file__", str(copy / "__init__.py"))
+    provenance.code_digest.cache_clear()
+    try:
+        assert provenance.code_digest() != before
+    finally:
+        monkeypatch.undo()
+        provenance.code_digest.cache_clear()
+    assert provenance.code_digest() == before
+
+
+def test_a_failing_run_is_an_error_row_and_the_sweep_goes_on(tmp_path, capsys):
+    import dataclasses
+
+    good = _overtake_spec(planner="random_shooting", ensemble=10, steps=3)
+    # a scenario whose NN weights file is missing raises inside the worker
+    bad = dataclasses.replace(good, scenario=dict(good.scenario, model="missing.npz"), source=str(tmp_path / "s.toml"))
+    with ResultsStore(tmp_path / "r.db") as store:
+        assert run_sweep([bad, good], store, workers=1, progress=False) == 2
+        out = capsys.readouterr().out
+        assert out.count("\n") == 1 and "run failed" in out and "missing.npz" in out
+        assert [r["key"] for r in store.runs()] == [good.key]
+        (error,) = store.runs(errors=True, planner=None)
+        assert error["key"] == bad.key and "missing.npz" in error["error"]
+        assert run_sweep([bad, good], store, workers=1, progress=False) == 0  # not retried on resume
+
+
+def test_timings_taken_beside_other_runs_are_rerun_alone(tmp_path):
+    a = _overtake_spec(planner="random_shooting", ensemble=10, steps=3)
+    b = _overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=1)
+    with ResultsStore(tmp_path / "r.db") as store:
+        assert run_sweep([a, b], store, workers=2, progress=False) == 2
+        assert {r["concurrent"] for r in store.runs()} == {2}
+        assert {r["threads"] for r in store.runs()} == {1} and all(r["machine"] for r in store.runs())
+        assert run_sweep([a, b], store, workers=1, progress=False) == 0
+        assert run_sweep([a, b], store, workers=1, progress=False, alone=True) == 2
+        assert {r["concurrent"] for r in store.runs()} == {1} and len(store.runs()) == 2
+        assert run_sweep([a, b], store, workers=1, progress=False, alone=True) == 0
+        with pytest.raises(SweepError, match="alone"):
+            run_sweep([_overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=2)], store, workers=2,
+                      progress=False, alone=True)
+
+
 def test_the_key_covers_every_effective_option():
     import dataclasses
 

@@ -1,0 +1,87 @@
+"""What made a result: the code, the libraries, the NN weights, the machine, the threads.
+
+The results store keys every run on these (`enkmp.sweep.RunSpec.config`), so a run is
+reused only when everything that could change its numbers is the same: a retrained
+weights file, an edited planner or a new library version gives a new key.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+
+KEYED_PACKAGES = ("numpy", "torch", "casadi", "pytorch_mppi", "scipy", "osqp")
+SOURCE_PACKAGES = ("solvers", "scenarios", "enkmp")
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 over the Python source of `solvers`, `scenarios` and `enkmp` (paths and
+    contents, in sorted order): any edit to a planner, a scenario builder or the harness
+    changes it, committed or not, installed from a wheel or from a checkout."""
+    import importlib
+
+    h = hashlib.sha256()
+    for package in SOURCE_PACKAGES:
+        root = Path(importlib.import_module(package).__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            h.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
+            h.update(path.read_bytes())
+            h.update(b"\0")
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def library_versions() -> dict[str, str]:
+    """Installed versions of the numerical libraries a result can depend on."""
+    versions = {}
+    for name in KEYED_PACKAGES:
+        try:
+            versions[name] = metadata.version(name.replace("_", "-"))
+        except metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    return versions
+
+
+@functools.lru_cache(maxsize=1)
+def machine() -> str:
+    """One line naming the machine a timing came from: CPU model, core count, OS."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "cpu model")):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def canonical_options(values: dict, defaults: dict) -> dict:
+    """Option values in one spelling: an int given for a float option becomes a float
+    (``beta=20`` and ``beta=20.0`` are one run), numpy scalars become Python ones, tuples
+    become lists; booleans stay booleans."""
+    import numpy as np
+
+    def plain(value, default):
+        if isinstance(value, np.generic):
+            value = value.item()
+        if isinstance(value, (tuple, list, np.ndarray)):
+            return [plain(v, None) for v in list(value)]
+        if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):
+            return float(value)
+        return value
+
+    return {k: plain(v, defaults.get(k)) for k, v in sorted(values.items())}
