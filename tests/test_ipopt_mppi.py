@@ -55,7 +55,8 @@ def test_closed_loop_goes_on_when_ipopt_fails(tmp_path):
     m = enkmp.metrics.summarize(ep)
     assert m["steps"] == 4 and m["failures"] > 0
     failed = ep.failed
-    assert all(s.startswith("failed: status ") for s, f in zip(ep.status, failed) if f)
+    # judged by what it predicts, like every planner; Ipopt's own verdict is kept beside it
+    assert all(s.startswith("failed: predicted violation") and "(status " in s for s, f in zip(ep.status, failed) if f)
     assert np.all(ep.controls[failed][:, 0] < 0)  # the fallback brakes
 
 
