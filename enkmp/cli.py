@@ -9,6 +9,9 @@ import tempfile
 from pathlib import Path
 
 
+from .atomic import write_json_atomic  # noqa: F401  (re-exported: the CLI's JSON outputs)
+
+
 class UsageError(Exception):
     """Bad input from the user: reported in one line, exit code 2."""
 
@@ -37,22 +40,6 @@ def _option(text: str) -> tuple[str, object]:
         return key, json.loads(value)
     except json.JSONDecodeError:
         return key, value
-
-
-def write_json_atomic(path: str | os.PathLike, data) -> None:
-    """Write `data` as JSON to `path` all at once: a temporary file renamed into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def _writable_target(path: str, flag: str = "--json") -> None:
@@ -161,6 +148,27 @@ def cmd_sweep(args) -> int:
                 tm = f"{r['time_median_s'] * 1e3:.1f} / {r['time_p90_s'] * 1e3:.1f} ms"
                 print(f"{r['planner']:<32} {r['runs']:>4} {r['collision_rate']:>8.0%} {r['violation_rate']:>8.0%} "
                       f"{r['failures']:>5} {cost:>28} {tm:>20}")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from .tune import TuneError, tune, tuned_path, write_record
+
+    out = args.out or tuned_path(args.planner)
+    _writable_target(str(out), "--out")
+    try:
+        record = tune(args.planner, trials=args.trials, variants=args.variants, steps=args.steps,
+                      horizon=args.horizon, ensemble=args.ensemble, seed=args.seed, progress=not args.quiet)
+    except TuneError as exc:
+        raise UsageError(str(exc)) from None
+    write_record(record, out)
+    budget = record["budget"]
+    print(f"{args.planner}: best objective {record['objective']:,.1f} over {budget['trials']} trials "
+          f"x {budget['episodes_per_trial']} episodes x {budget['steps']} steps "
+          f"(H = {budget['horizon']}, N = {budget['ensemble']})")
+    print("options: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                                  for k, v in record["options"].items()))
+    print(f"wrote {out}")
     return 0
 
 
@@ -290,6 +298,20 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--quiet", action="store_true")
     _add_threads(fig)
     fig.set_defaults(func=cmd_figures)
+
+    tu = sub.add_parser("tune", help="tune a planner's options with Optuna on the training scenarios (needs [tune])")
+    tu.add_argument("planner", help="registry name")
+    tu.add_argument("--trials", type=_positive_int, default=20, help="trials (default 20; a grid for ipopt)")
+    tu.add_argument("--variants", type=_positive_int, default=2, help="training episodes per trial (default 2)")
+    tu.add_argument("--steps", type=_positive_int, default=150, help="steps per episode (default 150)")
+    tu.add_argument("--horizon", type=_positive_int, default=40, help="H (default 40)")
+    tu.add_argument("--ensemble", type=_positive_int, default=100, help="N for every sampling planner (default 100)")
+    tu.add_argument("--seed", type=_nonneg_int, default=0, help="the sampler's seed")
+    tu.add_argument("--out", default=None, help="record to write (default: solvers/tuned/<planner>.json, "
+                                                "which solvers.make reads)")
+    tu.add_argument("--quiet", action="store_true")
+    _add_threads(tu)
+    tu.set_defaults(func=cmd_tune)
 
     tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
     tm.add_argument("--seed", type=_nonneg_int, default=0)

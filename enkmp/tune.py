@@ -1,0 +1,221 @@
+"""Equal tuning for every planner: one Optuna search per planner, one budget, one training set.
+
+`tune(planner, trials=K)` searches the planner's documented space (`SPACES`) with Optuna's
+seeded TPE sampler (sequential trials, so the same seed gives the same search). A trial is
+`variants` closed-loop episodes of `steps` steps at ensemble size N on the *training*
+variants of `overtake` (`training_scenarios`: drawn from a seed stream that the evaluated
+scenarios never use), scored by `objective`. Every sampling planner gets the same K, the
+same episodes and the same N; a planner without an ensemble (ipopt) has a handful of
+discrete options, evaluated exhaustively on the same training episodes instead.
+
+The result is a JSON record (`solvers/tuned/<planner>.json`) that `solvers.make` reads as
+the planner's defaults, so `compare`, `sweep` and asv all use tuned settings. It holds the
+options and everything needed to reproduce and audit them: the space, the budget, the
+training set, every trial, the code digest.
+
+Needs the `tune` extra (Optuna): ``pip install -e '.[tune]'``.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Training variants: `overtake` with these fields drawn uniformly (dotted paths, as sweep
+# families use), from seeds TRAINING_SEED, TRAINING_SEED + 1, ...: a stream that the
+# evaluated variants (seeds below TRAINING_SEED) never draw from.
+TRAINING_SEED = 1000
+TRAINING_RANGES = {
+    "ego.speed": [10.0, 14.0],
+    "ego.reference_speed": [12.5, 15.0],
+    "obstacles.0.s": [30.0, 55.0],
+    "obstacles.0.speed": [5.0, 8.0],
+    "obstacles.1.s": [95.0, 130.0],
+    "obstacles.1.speed": [7.0, 9.5],
+    "road.segments.1.1": [150.0, 300.0],
+    "road.segments.3.1": [-300.0, -180.0],
+}
+SAFETY_PENALTY = 100.0  # cost units per unsafe or failed step (a whole step's stage cost is ~0.1-1 here)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One dimension of a search space: a float on a log or linear scale, or a choice."""
+
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple = ()
+
+    def suggest(self, trial, name: str):
+        if self.choices:
+            return trial.suggest_categorical(name, list(self.choices))
+        return trial.suggest_float(name, self.low, self.high, log=self.log)
+
+    def describe(self) -> str:
+        if self.choices:
+            return "{" + ", ".join(map(str, self.choices)) + "}"
+        return f"[{self.low:g}, {self.high:g}]" + (" log" if self.log else "")
+
+
+# The documented search spaces. EnKS and the particle planner share the barrier's (beta,
+# r_eta); alpha is left at 1 since only alpha * sqrt(r_eta) enters their likelihood.
+SPACES = {
+    "enks": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
+             "init_spread": Param(0.2, 5.0, log=True)},
+    "particle": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
+                 "kernel_width": Param(0.01, 0.3, log=True)},
+    "mppi": {"temperature": Param(0.01, 10.0, log=True), "noise": Param(0.005, 0.2, log=True),
+             "penalty": Param(1e2, 1e6, log=True)},
+    "random_shooting": {"penalty": Param(1e2, 1e8, log=True)},
+    "ipopt": {"dual_warm_start": Param(choices=(False, True)), "mu_strategy": Param(choices=("adaptive", "monotone"))},
+}
+
+
+class TuneError(ValueError):
+    """A tuning request that cannot be carried out; the message names the field."""
+
+
+def training_scenarios(count: int) -> list:
+    """The `count` training variants of `overtake` (`TRAINING_RANGES`, seeds from
+    `TRAINING_SEED`): (name, validated config, source) triples, as sweeps use."""
+    import scenarios
+    from enkmp.sweep import family_variants
+
+    base = scenarios.load("overtake")
+    out = []
+    for i in range(count):
+        out += family_variants(base, 1, TRAINING_SEED + i, TRAINING_RANGES, "tune")
+    return out
+
+
+def objective(summaries: list[dict]) -> float:
+    """What a trial minimises: the summed closed-loop cost of its episodes plus
+    `SAFETY_PENALTY` for every step with a collision, a margin violation, an off-road
+    state or a failure (a planner is not rewarded for cutting corners)."""
+    total = 0.0
+    for m in summaries:
+        unsafe = m["collisions"] + m["margin_violations"] + m["off_road"] + m["failures"]
+        total += m["total_cost"] + SAFETY_PENALTY * unsafe
+    return float(total) if math.isfinite(total) else float("inf")
+
+
+def _episodes(planner: str, options: dict, training: list, steps: int, horizon: int, ensemble: int | None) -> list:
+    import scenarios
+    import solvers
+
+    from .closed_loop import closed_loop
+    from .metrics import summarize
+
+    made = dict(options, **({"ensemble": ensemble} if ensemble is not None else {}))
+    out = []
+    for name, config, source in training:
+        scenario = scenarios.Scenario(scenarios.parse(config, source), source)
+        episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=0, horizon=horizon)
+        summary = summarize(episode)
+        iterations = [info["iterations"] for info in episode.plan_info if "iterations" in info]
+        summary["mean_iterations"] = float(np.mean(iterations)) if iterations else None
+        out.append(summary)
+    return out
+
+
+def _plain(value):
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, horizon: int = 40, ensemble: int = 100,
+         seed: int = 0, progress: bool = True) -> dict:
+    """Search `planner`'s space; returns the record `write_record` stores (see the module doc)."""
+    import solvers
+
+    from .provenance import code_digest, library_versions, machine
+    from .threads import requested
+
+    if planner not in SPACES:
+        raise TuneError(f"tune: planner {planner!r} has no search space; spaces: {', '.join(sorted(SPACES))}")
+    if planner not in solvers.available():
+        raise TuneError(f"tune: planner {planner!r} is not registered")
+    for field, value in (("trials", trials), ("variants", variants), ("steps", steps), ("horizon", horizon),
+                         ("ensemble", ensemble)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise TuneError(f"tune: {field} must be an integer >= 1, got {value!r}")
+    try:
+        import optuna
+    except ImportError:
+        raise TuneError("tune needs Optuna: pip install 'enkmp[tune]'") from None
+    space = SPACES[planner]
+    N = ensemble if solvers.takes(planner, "ensemble") else None
+    training = training_scenarios(variants)
+    exhaustive = all(p.choices for p in space.values())
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if exhaustive:  # a few discrete options: every combination, once, on the same episodes
+        grid = {name: list(p.choices) for name, p in space.items()}
+        sampler = optuna.samplers.GridSampler(grid, seed=seed)
+        trials = int(np.prod([len(v) for v in grid.values()]))
+    else:
+        sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(8, trials))
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    history = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=trials, desc=f"tune {planner}", unit="trial", dynamic_ncols=True)
+
+    def run(trial):
+        options = {name: _plain(p.suggest(trial, name)) for name, p in space.items()}
+        summaries = _episodes(planner, options, training, steps, horizon, N)
+        value = objective(summaries)
+        iterations = [s.get("mean_iterations") for s in summaries]
+        history.append({"trial": trial.number, "options": options, "objective": value,
+                        "total_cost": [s["total_cost"] for s in summaries],
+                        "unsafe_steps": [s["collisions"] + s["margin_violations"] + s["off_road"] + s["failures"]
+                                         for s in summaries],
+                        "mean_solve_time_s": [s["mean_solve_time_s"] for s in summaries],
+                        **({"mean_iterations": iterations} if any(i is not None for i in iterations) else {})})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(best=f"{min(h['objective'] for h in history):.1f}", refresh=False)
+        return value
+
+    try:
+        study.optimize(run, n_trials=trials)
+    finally:
+        if bar is not None:
+            bar.close()
+    best = min(history, key=lambda h: (h["objective"], h["trial"]))
+    if exhaustive and "mean_iterations" in best:
+        # discrete solver options change speed more than cost: among those within 0.1 % of the
+        # best objective, the one with the fewest iterations per step (a count, not a timing)
+        close = [h for h in history if h["objective"] <= best["objective"] * 1.001]
+        best = min(close, key=lambda h: (float(np.mean(h["mean_iterations"])), h["trial"]))
+    return {
+        "planner": planner, "options": best["options"], "objective": best["objective"],
+        "method": "grid (every combination)" if exhaustive else f"Optuna {optuna.__version__} TPESampler(seed={seed})",
+        "budget": {"trials": trials, "episodes_per_trial": variants, "steps": steps, "horizon": horizon,
+                   "ensemble": N},
+        "space": {name: p.describe() for name, p in space.items()},
+        "training": {"base": "overtake", "seeds": [TRAINING_SEED + i for i in range(variants)],
+                     "ranges": TRAINING_RANGES, "safety_penalty": SAFETY_PENALTY},
+        "history": history, "code": code_digest(), "libraries": library_versions(), "threads": requested(),
+        "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def tuned_path(planner: str) -> Path:
+    """Where `solvers.make` reads `planner`'s tuned defaults."""
+    import solvers
+
+    return solvers.TUNED_DIR / f"{planner}.json"
+
+
+def write_record(record: dict, path: str | os.PathLike) -> Path:
+    """Write a tuning record as JSON, atomically."""
+    from .atomic import write_json_atomic
+
+    return write_json_atomic(path, record, indent=1)

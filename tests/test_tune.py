@@ -1,0 +1,86 @@
+"""Equal tuning: seeded Optuna searches, a training set apart from the evaluated scenarios,
+and tuned settings that every entry point reads through `solvers.make`."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+import solvers
+
+optuna = pytest.importorskip("optuna", reason="the tune extra (Optuna) is not installed")
+
+from enkmp import tune as tuning  # noqa: E402
+
+
+def test_the_same_seed_gives_the_same_search():
+    a = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=5, progress=False)
+    b = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=5, progress=False)
+    c = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=6, progress=False)
+    assert [h["options"] for h in a["history"]] == [h["options"] for h in b["history"]]
+    assert a["options"] == b["options"] and a["objective"] == b["objective"]
+    assert [h["options"] for h in a["history"]] != [h["options"] for h in c["history"]]
+    assert a["objective"] == min(h["objective"] for h in a["history"])
+    assert a["budget"] == {"trials": 3, "episodes_per_trial": 1, "steps": 4, "horizon": 10, "ensemble": 8}
+
+
+def test_training_variants_are_not_the_evaluated_scenarios():
+    import scenarios
+    from enkmp.sweep import family_variants
+
+    training = tuning.training_scenarios(3)
+    assert len({name for name, _, _ in training}) == 3
+    base = scenarios.load("overtake")
+    assert all(config != base.config for _, config, _ in training)
+    # the seeds below TRAINING_SEED are the evaluation stream: none draws a training variant
+    evaluated = [c for s in range(5) for _, c, _ in family_variants(base, 1, s, tuning.TRAINING_RANGES, "eval")]
+    assert not any(config == e for _, config, _ in training for e in evaluated)
+
+
+def test_the_objective_charges_every_unsafe_step():
+    safe = {"total_cost": 10.0, "collisions": 0, "margin_violations": 0, "off_road": 0, "failures": 0}
+    unsafe = dict(safe, collisions=1, margin_violations=2, failures=1)
+    assert tuning.objective([safe]) == 10.0
+    assert tuning.objective([safe, unsafe]) == 20.0 + 4 * tuning.SAFETY_PENALTY
+
+
+def test_ipopt_options_are_searched_exhaustively():
+    record = tuning.tune("ipopt", trials=1, variants=1, steps=2, horizon=8, progress=False)
+    assert len(record["history"]) == 4 and record["budget"]["ensemble"] is None
+    assert {(h["options"]["dual_warm_start"], h["options"]["mu_strategy"]) for h in record["history"]} == {
+        (False, "adaptive"), (True, "adaptive"), (False, "monotone"), (True, "monotone")}
+
+
+def test_make_reads_tuned_defaults(tmp_path, monkeypatch):
+    record = {"planner": "enks", "options": {"beta": 7.5, "r_eta": 0.02}}
+    (tmp_path / "enks.json").write_text(json.dumps(record))
+    monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
+    solvers._tuned_file.cache_clear()
+    try:
+        planner = solvers.make("enks", ensemble=50)
+        assert (planner.beta, planner.r_eta) == (7.5, 0.02)
+        assert planner.name == "enks[ensemble=50]"  # the tuned settings are the defaults
+        assert solvers.defaults("enks")["beta"] == 7.5 and solvers.options_of("enks")["r_eta"] == 0.02
+        assert solvers.make("enks", ensemble=50, beta=20.0).beta == 20.0  # an explicit option wins
+        from solvers.enks import EnKS
+
+        assert "beta=" in EnKS(ensemble=50).name  # code defaults differ from the tuned ones: named
+        (tmp_path / "enks.json").write_text("{not json")
+        solvers._tuned_file.cache_clear()
+        with pytest.raises(ValueError, match="enks.json"):
+            solvers.make("enks")
+    finally:
+        monkeypatch.undo()
+        solvers._tuned_file.cache_clear()
+
+
+def test_cli_tune_writes_the_record_and_rejects_bad_input(tmp_path):
+    out = tmp_path / "rs.json"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "enkmp", "tune", *a], capture_output=True, text=True,  # noqa: E731
+                                    timeout=300)
+    r = run("random_shooting", "--trials", "2", "--variants", "1", "--steps", "3", "--horizon", "8",
+            "--ensemble", "5", "--quiet", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["planner"] == "random_shooting" and "penalty =" in r.stdout
+    r = run("nope", "--out", str(tmp_path / "x.json"))
+    assert r.returncode == 2 and "nope" in r.stderr and not (tmp_path / "x.json").exists()
