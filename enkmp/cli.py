@@ -216,6 +216,9 @@ def cmd_compare(args) -> int:
     import solvers
 
 
+    if args.planners is None:  # the paper's two first, the reference (ipopt) on top
+        paper = [p for p in ("ipopt", "enks") if p in solvers.available()]
+        args.planners = paper + [p for p in solvers.available() if p not in paper]
     for name in args.planners:
         if name not in solvers.available():
             raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")
@@ -278,8 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--steps", type=_positive_int, default=500, help="episode length (default: 500, the paper's)")
     cmp.add_argument("--horizons", type=_ints, default=[40, 60], help="comma-separated H (default: 40,60)")
     cmp.add_argument("--ensembles", type=_ints, default=[50, 100, 200], help="comma-separated N (default: 50,100,200)")
-    cmp.add_argument("--planners", type=_names, default=["ipopt", "enks", "particle", "mppi", "random_shooting"],
-                     help="comma-separated planners (default: all five)")
+    cmp.add_argument("--planners", type=_names, default=None,
+                     help="comma-separated planners (default: every registered one)")
     cmp.add_argument("--db", default="results.db", help="results store (default: results.db)")
     cmp.add_argument("--out", default="out/compare", help="folder for the table and figures (default: out/compare)")
     cmp.add_argument("--workers", type=_positive_int, default=1,

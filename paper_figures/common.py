@@ -8,7 +8,13 @@ import numpy as np
 
 PAPER_ENSEMBLES = (50, 100, 200)
 PAPER_HORIZONS = (40, 60)
-EXTRA_PLANNERS = ("particle", "mppi", "random_shooting")
+def _extra_planners() -> tuple:
+    import solvers
+
+    return tuple(p for p in solvers.available() if p not in ("ipopt", "enks"))
+
+
+EXTRA_PLANNERS = _extra_planners()  # every registered planner beyond the paper's two
 EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
@@ -39,9 +45,25 @@ def label(record: dict) -> str:
     """The paper's names: "Optimization" for Ipopt, "EnKS (N = 200)", and ours beside them."""
     planner, N = record["config"]["planner"], record["ensemble"]
     names = {"ipopt": "Optimization (Ipopt)", "enks": "EnKS", "particle": "Particle", "mppi": "MPPI",
-             "random_shooting": "Random shooting"}
+             "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)"}
     name = names.get(planner, planner)
     return name if N is None else f"{name} (N = {N})"
+
+
+def conditions(records: list[dict]) -> str:
+    """One line saying how the runs behind a table were made: steps, seeds, settings,
+    threads, dtype, machine, code, and that every time was taken alone."""
+    def one(values, what):
+        values = sorted({str(v) for v in values})
+        return values[0] if len(values) == 1 else f"mixed {what}: " + ", ".join(values)
+
+    alone = all(r["concurrent"] == 1 for r in records)
+    return (f"{one((r['steps'] for r in records), 'steps')} steps of {one((r['scenario'] for r in records), 'scenarios')}, "
+            f"seed {one((r['seed'] for r in records), 'seeds')}; tuned settings (solvers/tuned); "
+            f"{one((r['threads'] for r in records), 'threads')} thread(s) per run; float64; "
+            f"{'every run timed alone' if alone else 'SOME RUNS TIMED BESIDE OTHERS'}; "
+            f"machine: {one((r['machine'] for r in records), 'machines')}; "
+            f"code sha256 {one((r['config']['code'][:12] for r in records), 'code')}")
 
 
 def scenario_of(record: dict):

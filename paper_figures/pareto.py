@@ -13,7 +13,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     plt = pyplot()
     records = ensure(store, specs(steps, horizons=horizons, **grid), workers, progress)
     fig, axes = plt.subplots(1, len(horizons), figsize=(6 * len(horizons), 4.5), squeeze=False)
-    markers = {"ipopt": "s", "enks": "o", "particle": "^", "mppi": "D", "random_shooting": "x"}
+    markers = {"ipopt": "s", "enks": "o", "particle": "^", "mppi": "D", "random_shooting": "x", "sqp_rti": "P"}
     for ax, H in zip(axes[0], horizons):
         by_planner = {}
         for r in records:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import solvers
 
-from paper_figures.common import EXTRA_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, ensure, label, parser, spec
+from paper_figures.common import (EXTRA_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, conditions, ensure, label, parser,
+                                  spec)
 
 
 def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=("ipopt", "enks") + EXTRA_PLANNERS):
@@ -27,13 +28,14 @@ def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planne
 def rows(records: list[dict]) -> list[dict]:
     """One row per run: the store's metrics, and the change against the Ipopt run at that H."""
     base = {r["horizon"]: r for r in records if r["config"]["planner"] == "ipopt" and r["failures"] == 0}
-    table = []
+    table, made = [], conditions(records) if records else ""
     for r in records:
         ref = base.get(r["horizon"])
         is_ref = ref is not None and r["key"] == ref["key"]
         table.append({
             "horizon": r["horizon"], "method": label(r), "total_cost": r["total_cost"],
             "time_s": r["mean_solve_time_s"], "failures": r["failures"], "collisions": r["collisions"],
+            "margin_violations": r["margin_violations"], "conditions": made,
             "cost_change": None if ref is None or is_ref else 100 * (r["total_cost"] / ref["total_cost"] - 1),
             "time_change": None if ref is None or is_ref else 100 * (r["mean_solve_time_s"] / ref["mean_solve_time_s"] - 1),
         })
@@ -46,11 +48,14 @@ def _pct(value):
 
 def markdown(table: list[dict]) -> str:
     lines = ["| H | Method | Total cost | Average computation time (s) | Relative cost change (%) | "
-             "Relative computation time change (%) | Collisions | Failures |",
-             "|---|---|---|---|---|---|---|---|"]
+             "Relative computation time change (%) | Collisions | Margin violations | Failures |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| {r['horizon']} | {r['method']} | {r['total_cost']:,.1f} | {r['time_s']:.4f} | "
-                     f"{_pct(r['cost_change'])} | {_pct(r['time_change'])} | {r['collisions']} | {r['failures']} |")
+                     f"{_pct(r['cost_change'])} | {_pct(r['time_change'])} | {r['collisions']} | "
+                     f"{r['margin_violations']} | {r['failures']} |")
+    if table:
+        lines += ["", f"_{table[0]['conditions']}_"]
     return "\n".join(lines) + "\n"
 
 
