@@ -148,6 +148,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         import optuna
     except ImportError:
         raise TuneError("tune needs Optuna: pip install 'enkmp[tune]'") from None
+    code = code_digest()  # the source the trials run, read before they start
     space = SPACES[planner]
     N = ensemble if solvers.takes(planner, "ensemble") else None
     training = training_scenarios(variants)
@@ -202,7 +203,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         "space": {name: p.describe() for name, p in space.items()},
         "training": {"base": "overtake", "seeds": [TRAINING_SEED + i for i in range(variants)],
                      "ranges": TRAINING_RANGES, "safety_penalty": SAFETY_PENALTY},
-        "history": history, "code": code_digest(), "libraries": library_versions(), "threads": requested(),
+        "history": history, "code": code, "libraries": library_versions(), "threads": requested(),
         "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
