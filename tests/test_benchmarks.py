@@ -45,3 +45,13 @@ def test_overhead_script_runs(capsys):
     enks_overhead.main(["--repeat", "1"])
     out = capsys.readouterr().out
     assert "ratio" in out and len(out.strip().splitlines()) == 7
+
+
+def test_enks_vs_mppi_script_runs(capsys):
+    from benchmarks import enks_vs_mppi
+
+    enks_vs_mppi.main(["--repeat", "1", "--ensembles", "20", "--horizons", "10"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 2
+    n, h, enks, mppi, ratio = lines[1].split()
+    assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02)
