@@ -287,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--out", default=None, help="weights file (default: the one shipped in the package)")
     tm.add_argument("--quiet", action="store_true")
     tm.set_defaults(func=cmd_train_model)
+
+    from .cli_commonroad import add_commands  # export-commonroad, verify (the commonroad extra)
+    add_commands(sub)
     return parser
 
 

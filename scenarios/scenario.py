@@ -91,6 +91,7 @@ SCHEMA = {
         "horizon": (40, _num(1, 1000, integer=True)),
         "plant": ("bicycle", _choice("bicycle")),
         "model": ("nn", _text),
+        "vehicle": ("", _text),  # "commonroad:N": the ego's length, width, lf, lr from commonroad-vehicle-models
     },
     "road": {
         "lane_width": (3.7, _num(1.5, 10)),
@@ -168,6 +169,9 @@ def parse(raw: dict, source: str = "<dict>") -> dict:
     if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
         raise ScenarioError(f"scenario {source}: field obstacles must be an array of tables ([[obstacles]])")
     cfg["obstacles"] = [_fill(o, SCHEMA["obstacles"], f"obstacles[{i}].", source) for i, o in enumerate(obstacles)]
+    if cfg["vehicle"]:  # the named car's dimensions replace the ego table's
+        from .commonroad import vehicle_parameters
+        cfg["ego"].update(vehicle_parameters(cfg["vehicle"], source))
     _cross_checks(cfg, source)
     return cfg
 
@@ -214,7 +218,11 @@ def _read(name_or_path) -> tuple[dict, str]:
 
 
 def load(name_or_path) -> "Scenario":
-    """A built-in scenario by name (`BUILTIN`) or a TOML file; bad fields raise `ScenarioError`."""
+    """A built-in scenario by name (`BUILTIN`), a TOML file or a CommonRoad .xml file
+    (`scenarios.commonroad`); bad fields raise `ScenarioError`."""
+    if str(name_or_path).lower().endswith(".xml"):
+        from .commonroad import load_commonroad
+        return load_commonroad(name_or_path)
     raw, source = _read(name_or_path)
     return Scenario(parse(raw, source), source)
 

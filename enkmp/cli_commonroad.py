@@ -1,0 +1,152 @@
+"""The CommonRoad commands of `enkmp` (the optional extra): `export-commonroad` and `verify`.
+
+    enkmp export-commonroad overtake out/overtake.xml [--db results.db --run KEY]
+    enkmp verify [--db results.db] [--run KEY ... | --all] [--scenario FILE.xml]
+
+Bad input exits 2 with one line, and nothing is written then; `verify` exits 1 when the
+checker and enkmp's metrics disagree on some run, 0 when they agree on all.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _usage(exc) -> Exception:
+    from .cli import UsageError
+
+    return UsageError(str(exc))
+
+
+def _solution_path(out: str) -> Path:
+    path = Path(out)
+    return path.with_name(f"{path.stem}.solution{path.suffix or '.xml'}")
+
+
+def _run_record(store, key: str) -> dict:
+    records = store.runs(key=key)
+    if not records:
+        raise _usage(f"--run: no run {key} in {store.path}")
+    return records[0]
+
+
+def _scenario_of_run(record: dict, given):
+    """The scenario a stored run drove on: rebuilt from its config, or `given` (checked)."""
+    import scenarios
+
+    config = record["config"]["scenario"]
+    if "commonroad" in config:
+        if given is None:
+            raise _usage(f"run {record['key'][:12]}: drove on a CommonRoad file; pass it with --scenario FILE.xml")
+        if getattr(given, "config", {}).get("commonroad", {}).get("sha256") != config["commonroad"]["sha256"]:
+            raise _usage(f"run {record['key'][:12]}: --scenario {given.source} is not the file the run drove on (sha256 differs)")
+        return given
+    if given is not None and given.config != config:
+        raise _usage(f"run {record['key'][:12]}: drove on scenario {config.get('name')!r}, not on --scenario {given.source}")
+    try:
+        return given or scenarios.Scenario(scenarios.parse(config, f"results store run {record['key'][:12]}"),
+                                           f"results store run {record['key'][:12]}")
+    except ValueError as exc:
+        raise _usage(exc) from None
+
+
+def cmd_export_commonroad(args) -> int:
+    import scenarios
+    from scenarios.commonroad import write_commonroad, write_solution
+
+    from .cli import _writable_target
+    from .store import ResultsStore, StoreError
+
+    _writable_target(args.out, "OUT")
+    try:
+        scenario = scenarios.load(args.scenario)
+    except ValueError as exc:
+        raise _usage(exc) from None
+    states = controls = None
+    steps = args.steps
+    if args.run:
+        solution = Path(args.solution) if args.solution else _solution_path(args.out)
+        _writable_target(str(solution), "--solution")
+        try:
+            with ResultsStore(args.db) as store:
+                record = _run_record(store, args.run)
+                _scenario_of_run(record, scenario)
+                series = store.series(record["key"])
+        except StoreError as exc:
+            raise _usage(exc) from None
+        states, controls = series["states"], series["controls"]
+        steps = len(states) - 1
+    try:
+        cr, problems = write_commonroad(scenario, args.out, steps)
+    except ValueError as exc:
+        raise _usage(exc) from None
+    k_end = (scenario.steps if steps is None else steps) + scenario.horizon
+    print(f"wrote {args.out}: {len(cr.lanelet_network.lanelets)} lanelets ({scenario.road.lanes} lanes x "
+          f"{len(cr.lanelet_network.lanelets) // scenario.road.lanes} sections), {len(cr.dynamic_obstacles)} dynamic "
+          f"obstacles over time steps 0..{k_end}, planning problem {next(iter(problems.planning_problem_dict))} "
+          f"(dt = {scenario.dt} s)")
+    if states is not None:
+        write_solution(states, controls, cr.scenario_id, scenario.dt, solution)
+        print(f"wrote {solution}: the ego's {len(states)} driven states of run {args.run[:12]} "
+              "(KS trajectory, vehicle type BMW_320i, cost function SM1)")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    import scenarios
+
+    from .store import ResultsStore, StoreError
+    from .verify import verify_episode
+
+    if not args.all and not args.run:
+        raise _usage("verify: name runs with --run KEY (repeatable) or check every run with --all")
+    given = None
+    if args.scenario:
+        try:
+            given = scenarios.load(args.scenario)
+        except ValueError as exc:
+            raise _usage(exc) from None
+    try:
+        store = ResultsStore(args.db)
+    except StoreError as exc:
+        raise _usage(exc) from None
+    rows = []
+    with store:
+        records = store.runs() if args.all else [_run_record(store, k) for k in args.run]
+        if not records:
+            raise _usage(f"verify: no runs in {args.db}")
+        checked = [(r, _scenario_of_run(r, given)) for r in records]  # every run is checkable before one is checked
+        for record, scenario in checked:
+            try:
+                report = verify_episode(scenario, store.series(record["key"])["states"])
+            except ValueError as exc:
+                raise _usage(exc) from None
+            rows.append((record, report))
+    head = f"{'run':<12}  {'planner':<28} {'states':>6}  {'collisions enkmp/cr':>19}  {'off road enkmp/cr':>17}  verdict"
+    print(head)
+    for record, r in rows:
+        if r["agree"]:
+            verdict = "agree" + (f" (touching within tolerance at steps {r['touching_steps']})" if r["touching_steps"] else "")
+        else:
+            verdict = f"DISAGREE: collisions at steps {r['collision_steps']}, off road at steps {r['off_road_steps']}"
+        print(f"{record['key'][:12]:<12}  {record['planner']:<28} {r['steps']:>6}  "
+              f"{r['collisions']:>9} / {r['cr_collisions']:<7}  {r['off_road']:>8} / {r['cr_off_road']:<6}  {verdict}")
+    return 0 if all(r["agree"] for _, r in rows) else 1
+
+
+def add_commands(sub) -> None:
+    """Register `export-commonroad` and `verify` on the `enkmp` subparsers."""
+    ex = sub.add_parser("export-commonroad", help="write a scenario (and a stored run's trajectory) as CommonRoad XML")
+    ex.add_argument("scenario", help="built-in name, TOML or CommonRoad file")
+    ex.add_argument("out", help="CommonRoad scenario file to write (.xml)")
+    ex.add_argument("--steps", type=int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
+    ex.add_argument("--db", default="results.db", help="results store of --run (default: results.db)")
+    ex.add_argument("--run", default=None, metavar="KEY", help="also write this stored run's ego trajectory as a solution")
+    ex.add_argument("--solution", default=None, help="solution file (default: OUT with .solution before the suffix)")
+    ex.set_defaults(func=cmd_export_commonroad)
+
+    ve = sub.add_parser("verify", help="check stored runs with CommonRoad's drivability checker against enkmp's metrics")
+    ve.add_argument("--db", default="results.db", help="results store (default: results.db)")
+    ve.add_argument("--run", action="append", default=[], metavar="KEY", help="a run's key, repeatable")
+    ve.add_argument("--all", action="store_true", help="every run in the store")
+    ve.add_argument("--scenario", default=None, help="the scenario file the runs drove on (needed for CommonRoad files)")
+    ve.set_defaults(func=cmd_verify)

@@ -1,0 +1,555 @@
+"""CommonRoad scenarios in and out (the optional extra ``pip install -e '.[commonroad]'``).
+
+Export (`to_commonroad`, `write_commonroad`, `write_solution`): an enkmp scenario becomes a
+CommonRoad scenario: one lanelet per lane and road segment (adjacent lanes linked in the same
+direction, successors and predecessors along the road), every obstacle vehicle a
+`DynamicObstacle` whose trajectory is `scenario.obstacles_at(k)` for k = 0..steps + horizon
+(so that a re-import predicts exactly what the original did), and a planning problem with the
+ego's initial state and a goal region over the last 20 m of the road. Arcs are sampled so that
+the chord sagitta stays below `CHORD_TOL` (0.1 mm); coordinates are written with 10 decimals.
+
+Import (`load_commonroad`, reached through ``scenarios.load("file.xml")``): a road-following
+scenario. The route starts at the lanelet holding the planning problem's initial position and
+runs along successors; every section has the same number of adjacent same-direction lanes (at
+least two). Its centre line (the middle of the road) is fitted by straights and arcs that join
+with a continuous heading (greedy, one piece as long as the deviation allows, by least squares
+on the exact arc offset of `scenarios.road`), and every lanelet bound must lie within
+`FIT_TOL` (5 cm) of where the fitted road puts it. Refused with a `ScenarioError` naming the
+reason: an intersection or merge (a route lanelet with several successors or predecessors), a
+lane without an adjacent same-direction lane, lanes that end or split, a route that cannot be
+fitted, obstacles that are not rectangles with a trajectory.
+
+Dynamic obstacles become the vehicles the planner is given, exactly: their states are
+interpolated linearly in time (at CommonRoad's time steps they are exact) and an obstacle is
+absent before its first and after its last state (parked far away: no constraint, no gap).
+Constant-velocity extrapolation past the end of a trajectory is not implemented yet.
+
+The NMPC settings (dt, steps, horizon, weights, bounds, d_min, reference speed, lane-change
+thresholds, the ego's size and axle distances or ``vehicle = "commonroad:N"``) are the defaults of
+`scenarios.scenario.SCHEMA`, overridden by an optional sidecar TOML next to the file
+(``file.enkmp.toml``: any SCHEMA field except road, obstacles and the ego's s, lane and speed,
+which come from the file). Without a sidecar, `steps` is the SCHEMA default, or fewer where the
+route is shorter than ego.s + reference_speed * dt * (steps + horizon).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+import os
+import tempfile
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .road import Road
+from .scenario import SCHEMA, Scenario, ScenarioError, parse
+from .constraints import superellipse_axes
+
+FIT_TOL = 0.05        # m: the largest deviation of a lanelet bound from the fitted road
+CHORD_TOL = 1e-4      # m: the largest sagitta of an exported arc's polyline
+LEAD_IN = 10.0       # m: exported road before s = 0, under the ego's rear at the start
+GOAL_LENGTH = 20.0    # m: the goal region covers the road's last GOAL_LENGTH metres
+DECIMALS = 10         # written per coordinate (CommonRoad truncates, it does not round)
+ABSENT = 1e6          # m: where an obstacle sits outside its trajectory's time span
+LANELET_ID, OBSTACLE_ID, PROBLEM_ID = 1, 10_000, 90_000
+SIDECAR_SUFFIX = ".enkmp.toml"
+
+
+def require():
+    """Import the commonroad-io modules this file needs, or say which extra installs them."""
+    try:
+        import commonroad  # noqa: F401
+        import shapely  # noqa: F401
+    except ImportError:
+        raise ScenarioError("CommonRoad support needs the commonroad extra: pip install -e '.[commonroad]'") from None
+
+
+def vehicle_parameters(spec: str, source: str = "<dict>") -> dict:
+    """{"length", "width", "lf", "lr"} (m) of the CommonRoad vehicle named "commonroad:N"
+    (commonroad-vehicle-models: 1 Ford Escort, 2 BMW 320i, 3 VW Vanagon, 4 truck); lf, lr are
+    its parameters a, b (centre of gravity to front and rear axle)."""
+    import importlib
+
+    prefix, _, number = spec.partition(":")
+    if prefix != "commonroad" or number not in ("1", "2", "3", "4"):
+        raise ScenarioError(f"scenario {source}: field vehicle = {spec!r} must be \"commonroad:N\" with N in 1..4")
+    try:
+        module = importlib.import_module(f"vehiclemodels.parameters_vehicle{number}")
+    except ImportError:
+        raise ScenarioError(f"scenario {source}: field vehicle = {spec!r} needs the commonroad extra: "
+                            "pip install -e '.[commonroad]'") from None
+    p = getattr(module, f"parameters_vehicle{number}")()
+    return {"length": float(p.l), "width": float(p.w), "lf": float(p.a), "lr": float(p.b)}
+
+
+# --- export ------------------------------------------------------------------------------------
+def _samples(length: float, radius: float) -> np.ndarray:
+    """Arc lengths along one segment: both ends, spaced so an arc's chords stay within CHORD_TOL."""
+    spacing = 10.0 if radius == 0 else min(10.0, math.sqrt(8 * abs(radius) * CHORD_TOL))
+    return np.linspace(0.0, length, max(2, math.ceil(length / spacing) + 1))
+
+
+def lanelet_id(segment: int, lane: int, lanes: int) -> int:
+    return LANELET_ID + segment * lanes + lane
+
+
+def lanelets_of(road: Road) -> list:
+    """The road as CommonRoad lanelets: one per lane (0 rightmost) and road section. The first
+    section is a LEAD_IN m lead-in before s = 0 (the first segment continued backwards, as
+    `Road.frame` continues it), so that a car starting at s = 0 stands on a lanelet."""
+    from commonroad.common.common_lanelet import LaneletType
+    from commonroad.scenario.lanelet import Lanelet
+
+    sections = [(-LEAD_IN, LEAD_IN, road.segments[0][1])]
+    s0 = 0.0
+    for length, radius in road.segments:
+        sections.append((s0, length, radius))
+        s0 += length
+    out, n = [], road.lanes
+    for j, (start, length, radius) in enumerate(sections):
+        s = start + _samples(length, radius)
+        for i in range(n):
+            c = float(road.lane_offset(i))
+            bound = lambda off: road.point(s, np.full_like(s, off))[0]  # noqa: E731
+            out.append(Lanelet(
+                left_vertices=bound(c + road.lane_width / 2), center_vertices=bound(c),
+                right_vertices=bound(c - road.lane_width / 2), lanelet_id=lanelet_id(j, i, n),
+                predecessor=[lanelet_id(j - 1, i, n)] if j > 0 else [],
+                successor=[lanelet_id(j + 1, i, n)] if j + 1 < len(sections) else [],
+                adjacent_left=lanelet_id(j, i + 1, n) if i + 1 < n else None,
+                adjacent_left_same_direction=True if i + 1 < n else None,
+                adjacent_right=lanelet_id(j, i - 1, n) if i > 0 else None,
+                adjacent_right_same_direction=True if i > 0 else None, lanelet_type={LaneletType.COUNTRY}))
+    return out
+
+
+def _initial_state(x, time_step: int = 0):
+    from commonroad.scenario.state import InitialState
+
+    return InitialState(time_step=time_step, position=np.array([x[0], x[1]], dtype=float), orientation=float(x[2]),
+                        velocity=float(x[3]), acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
+
+
+def to_commonroad(scenario, steps: int | None = None):
+    """(commonroad Scenario, PlanningProblemSet) for an enkmp scenario; obstacle trajectories
+    cover k = 0..steps + horizon (steps: the scenario's by default)."""
+    require()
+    import shapely
+    from commonroad.common.util import Interval
+    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
+    from commonroad.geometry.occupancy.rect_occupancy import RectOccupancy
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.scenario import Scenario as CRScenario, ScenarioID
+    from commonroad.scenario.state import CustomState
+    from commonroad.scenario.trajectory import Trajectory
+
+    steps = scenario.steps if steps is None else steps
+    K = steps + scenario.horizon
+    cr = CRScenario(dt=scenario.dt, scenario_id=ScenarioID(map_name="enkmp"))
+    for lanelet in lanelets_of(scenario.road):
+        cr.lanelet_network.add_lanelet(lanelet)
+    track = scenario.obstacles_at(np.arange(K + 1))  # (K+1, M, 4)
+    for m, vehicle in enumerate(scenario.vehicles):
+        states = [CustomState(time_step=k, position=track[k, m, :2].copy(), orientation=float(track[k, m, 2]),
+                              velocity=float(track[k, m, 3])) for k in range(1, K + 1)]
+        shape = RectObstacleShape(width=float(vehicle.width), length=float(vehicle.length))
+        cr.add_objects(DynamicObstacle(OBSTACLE_ID + m, ObstacleType.CAR, shape, _initial_state(track[0, m]),
+                                       TrajectoryPrediction(Trajectory(1, states), shape)))
+    road = scenario.road
+    end, heading = road.point(road.length - GOAL_LENGTH / 2)
+    goal = CustomState(time_step=Interval(0, K), position=RectOccupancy(
+        rect_center=shapely.Point(float(end[0]), float(end[1])), width=float(2 * road.half_width),
+        length=GOAL_LENGTH, orientation=float(np.arctan2(np.sin(heading), np.cos(heading)))))
+    problem = PlanningProblem(PROBLEM_ID, _initial_state(scenario.x0), GoalRegion([goal]))
+    return cr, PlanningProblemSet([problem])
+
+
+def _atomic(path: Path, write) -> None:
+    """Call write(tmp) and rename the temporary file into place: all of it, or nothing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    folder = tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = os.path.join(folder, path.name)  # not there yet: writers that ask before replacing stay quiet
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        os.rmdir(folder)
+
+
+def write_commonroad(scenario, path, steps: int | None = None):
+    """Write `to_commonroad(scenario, steps)` as CommonRoad XML to `path`, atomically; returns it."""
+    require()
+    from commonroad.common.file_writer import CommonRoadFileWriter
+    from commonroad.common.util import FileFormat
+    from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
+
+    cr, problems = to_commonroad(scenario, steps)
+    writer = CommonRoadFileWriter(cr, problems, author="enkmp", affiliation="enkmp",
+                                  source=f"enkmp export of {scenario.name} ({scenario.source})", tags=set(),
+                                  decimal_precision=DECIMALS, file_format=FileFormat.XML)
+    _atomic(Path(path), lambda tmp: writer.write_to_file(tmp, OverwriteExistingFile.ALWAYS))
+    return cr, problems
+
+
+def solution_of(states, controls, scenario_id, dt: float):
+    """A CommonRoad `Solution`: the ego's driven states (T+1, 4) [px, py, psi, v] as a kinematic
+    single-track (KS) trajectory of vehicle type 2 (BMW 320i), steering angle from the applied
+    controls (T, 2) [a, delta] (the last state repeats the last one)."""
+    from commonroad.common.solution import CostFunction, PlanningProblemSolution, Solution, VehicleModel, VehicleType
+    from commonroad.scenario.state import KSState
+    from commonroad.scenario.trajectory import Trajectory
+
+    states, controls = np.asarray(states, dtype=float), np.asarray(controls, dtype=float)
+    if states.ndim != 2 or states.shape[1] != 4 or controls.shape != (len(states) - 1, 2):
+        raise ValueError(f"solution_of: states must be (T+1, 4) and controls (T, 2), got {states.shape} and {controls.shape}")
+    delta = np.append(controls[:, 1], controls[-1, 1] if len(controls) else 0.0)
+    trajectory = Trajectory(0, [KSState(time_step=k, position=states[k, :2].copy(), steering_angle=float(delta[k]),
+                                        velocity=float(states[k, 3]), orientation=float(states[k, 2]))
+                                for k in range(len(states))])
+    pps = PlanningProblemSolution(PROBLEM_ID, VehicleModel.KS, VehicleType.BMW_320i, CostFunction.SM1, trajectory)
+    return Solution(scenario_id, [pps])
+
+
+def write_solution(states, controls, scenario_id, dt: float, path) -> None:
+    """Write `solution_of(...)` as a CommonRoad solution XML file to `path`, atomically."""
+    require()
+    from commonroad.common.solution import CommonRoadSolutionWriter
+
+    writer = CommonRoadSolutionWriter(solution_of(states, controls, scenario_id, dt))
+    path = Path(path)
+
+    def write(tmp):
+        Path(tmp).write_text(writer.dump())
+
+    _atomic(path, write)
+
+
+# --- import: the route -----------------------------------------------------------------------
+def _route(network, start_id: int, where: str) -> list[list]:
+    """The route's sections, each the list of its lanelets from the rightmost lane leftwards."""
+    def refuse(why):
+        raise ScenarioError(f"scenario {where}: {why}")
+
+    lanelet, back = network.find_lanelet_by_id(start_id), {start_id}
+    # The road begins where the ego's lane begins: the ego's rear may stand on a predecessor.
+    while len(lanelet.predecessor) == 1 and lanelet.predecessor[0] not in back:
+        lanelet = network.find_lanelet_by_id(lanelet.predecessor[0])
+        back.add(lanelet.lanelet_id)
+    while lanelet.adj_right is not None and lanelet.adj_right_same_direction:
+        lanelet = network.find_lanelet_by_id(lanelet.adj_right)
+    section, seen = [], set()
+    while lanelet is not None:
+        section.append(lanelet)
+        left = lanelet.adj_left
+        lanelet = network.find_lanelet_by_id(left) if left is not None and lanelet.adj_left_same_direction else None
+    if len(section) < 2:
+        refuse(f"lanelet {section[0].lanelet_id} has no adjacent lane in the same direction (a road needs two lanes)")
+    sections = []
+    while section:
+        ids = [lt.lanelet_id for lt in section]
+        if seen & set(ids):
+            refuse(f"the route loops back to lanelet {sorted(seen & set(ids))[0]}")
+        seen |= set(ids)
+        sections.append(section)
+        for lt in section:
+            if len(lt.successor) > 1:
+                refuse(f"lanelet {lt.lanelet_id} has {len(lt.successor)} successors (an intersection or fork): "
+                       "only road-following scenarios can be imported")
+            if len(lt.predecessor) > 1 and sections[1:]:
+                refuse(f"lanelet {lt.lanelet_id} has {len(lt.predecessor)} predecessors (a merge): "
+                       "only road-following scenarios can be imported")
+        ends = [not lt.successor for lt in section]
+        if all(ends):
+            break
+        if any(ends):
+            refuse(f"lane of lanelet {section[ends.index(True)].lanelet_id} ends while its neighbour goes on")
+        nxt = [network.find_lanelet_by_id(lt.successor[0]) for lt in section]
+        for a, b in zip(nxt, nxt[1:]):
+            if a.adj_left != b.lanelet_id or not a.adj_left_same_direction:
+                refuse(f"lanelets {a.lanelet_id} and {b.lanelet_id} follow adjacent lanes but are not adjacent")
+        if nxt[0].adj_right is not None and nxt[0].adj_right_same_direction or \
+                nxt[-1].adj_left is not None and nxt[-1].adj_left_same_direction:
+            refuse(f"the number of lanes changes after lanelet {section[0].lanelet_id}")
+        section = nxt
+    return sections
+
+
+def _resample(polyline: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+    seg = np.hypot(*np.diff(polyline, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    return np.column_stack([np.interp(fractions * s[-1], s, polyline[:, i]) for i in range(2)])
+
+
+def _centre(section) -> np.ndarray:
+    """The middle of the road along one section (P, 2): its outer bounds resampled at equal
+    fractions of their lengths (exact for parallel arcs and straights)."""
+    right, left = np.asarray(section[0].right_vertices), np.asarray(section[-1].left_vertices)
+    seg = np.hypot(*np.diff(right, axis=0).T)
+    count = max(len(right), len(left), int(np.ceil(seg.sum() / 0.5)) + 1)
+    f = np.linspace(0.0, 1.0, count)
+    return (_resample(right, f) + _resample(left, f)) / 2
+
+
+# --- import: fitting the centre line -----------------------------------------------------------
+def _douglas_peucker(x, y, eps: float) -> list[int]:
+    """Indices of the vertices of (x, y) that Douglas-Peucker keeps for a vertical tolerance eps."""
+    keep, stack = {0, len(x) - 1}, [(0, len(x) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        line = y[i] + (y[j] - y[i]) * (x[i + 1:j] - x[i]) / (x[j] - x[i])
+        dev = np.abs(y[i + 1:j] - line)
+        m = int(np.argmax(dev))
+        if dev[m] > eps:
+            keep.add(i + 1 + m)
+            stack += [(i, i + 1 + m), (i + 1 + m, j)]
+    return sorted(keep)
+
+
+def _road_of(params, n: int, lane_width: float, lanes: int) -> Road:
+    x0, y0, th0 = params[:3]
+    segments = tuple((float(L), 0.0 if abs(k) < 1e-12 else 1.0 / float(k)) for L, k in zip(params[3:3 + n], params[3 + n:]))
+    return Road(segments, lane_width, lanes, (float(x0), float(y0)), float(th0))
+
+
+def fit_pieces(points, tol: float):
+    """Straights and arcs, joined with a continuous heading, through a centre polyline (P, 2):
+    (start (2,), heading, [(length, kappa), ...]), or None when no fit stays within tol.
+
+    A road of such pieces has a heading that is piecewise linear in arc length, so the
+    breakpoints come from Douglas-Peucker on the polyline's heading against arc length (heading
+    tolerance 0.01 rad, then finer until the fit holds); start, heading, lengths and curvatures
+    are then refined together by least squares on the points' exact lateral offsets
+    (`Road.project`), and the fit is accepted when every point lies within tol."""
+    from scipy.optimize import least_squares
+
+    P = np.asarray(points, dtype=float)
+    P = P[np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6])]
+    if len(P) < 2:
+        return None
+    d = np.diff(P, axis=0)
+    seg = np.hypot(*d.T)
+    s_end = float(seg.sum())
+    s_mid = np.cumsum(seg) - seg / 2
+    th = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    for eps in (1e-2, 3e-3, 1e-3, 3e-4, 1e-4):
+        idx = _douglas_peucker(s_mid, th, eps) if len(th) > 1 else [0]
+        if len(idx) == 1:
+            kappas, knots = [0.0], [0.0, s_end]
+        else:
+            kappas = list(np.diff(th[idx]) / np.diff(s_mid[idx]))
+            knots = [0.0, *s_mid[idx[1:-1]], s_end]
+        lengths = np.diff(knots)
+        if np.any(lengths <= 0):
+            continue
+        th0 = th[idx[0]] - kappas[0] * s_mid[idx[0]]
+        n = len(kappas)
+        start = np.array([P[0, 0], P[0, 1], th0, *lengths, *kappas])
+
+        def residuals(params):
+            road = _road_of(params, n, 1.0, 1)
+            s, e = road.project(P)
+            return np.concatenate([e, [s[0], s[-1] - road.length]])
+
+        lower = np.r_[-np.inf, -np.inf, -np.inf, np.full(n, 1e-3), np.full(n, -0.1)]
+        upper = np.r_[np.inf, np.inf, np.inf, np.full(n, np.inf), np.full(n, 0.1)]
+        res = least_squares(residuals, np.clip(start, lower + 1e-9, upper - 1e-9), bounds=(lower, upper),
+                            x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200 * (2 * n + 3))
+        road = _road_of(res.x, n, 1.0, 1)
+        if np.max(np.abs(road.project(P)[1])) <= tol:
+            return np.array(road.start), road.heading, list(zip(road._len.tolist(), road._kappa.tolist()))
+    return None
+
+
+# --- import: the scenario ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrackedVehicle:
+    """An obstacle vehicle that follows a recorded trajectory. s, lane and speed are its arc
+    length, lane and speed at its first state (the lane-change rule reads the lane);
+    times (n,) in enkmp steps, states (n, 4) [px, py, psi, v] with psi unwrapped."""
+
+    s: float
+    lane: int
+    speed: float
+    length: float
+    width: float
+    obstacle_id: int
+    times: tuple
+    states: tuple
+
+    def at(self, k) -> np.ndarray:
+        """(..., 4) the state at step k (scalar or array); far away outside the trajectory."""
+        k = np.asarray(k, dtype=float)
+        t, x = np.asarray(self.times), np.asarray(self.states)
+        out = np.stack([np.interp(k, t, x[:, i]) for i in range(4)], axis=-1)
+        outside = (k < t[0] - 1e-9) | (k > t[-1] + 1e-9)
+        far = np.array([ABSENT + 100.0 * self.obstacle_id % 1e5, ABSENT, 0.0, 0.0])
+        return np.where(outside[..., None], far, out)
+
+
+class CommonRoadScenario(Scenario):
+    """A `Scenario` read from a CommonRoad file: the road fitted to the route's lanelets, the
+    obstacles following their trajectories (see the module docstring). `commonroad` holds the
+    (Scenario, PlanningProblemSet) that commonroad-io read."""
+
+    def __init__(self, config: dict, source: str, vehicles: tuple, x0: np.ndarray, commonroad=None):
+        super().__init__(config, source)
+        self.vehicles = tuple(vehicles)
+        self._axes = np.array([superellipse_axes((self.ego_length + v.length) / 2, (self.ego_width + v.width) / 2, self.d_min)
+                               for v in self.vehicles]).reshape(-1, 2)
+        self.x0 = np.array(x0, dtype=float)
+        self.x0.setflags(write=False)
+        self.commonroad = commonroad
+
+    def obstacles_at(self, k) -> np.ndarray:
+        """(..., M, 4) obstacle states [px, py, psi, v] at step k (scalar or array)."""
+        k = np.asarray(k, dtype=float)
+        if not self.vehicles:
+            return np.zeros(k.shape + (0, 4))
+        return np.stack([v.at(k) for v in self.vehicles], axis=-2)
+
+    def obstacle_arc(self, k) -> np.ndarray:
+        """(..., M) each obstacle's arc length along the fitted road at step k."""
+        return self.road.project(self.obstacles_at(k)[..., :2])[0]
+
+
+def sidecar_of(path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name[: -len(path.suffix)] + SIDECAR_SUFFIX) if path.suffix else Path(str(path) + SIDECAR_SUFFIX)
+
+
+def _sidecar(path: Path) -> dict:
+    side = sidecar_of(path)
+    if not side.is_file():
+        return {}
+    try:
+        raw = tomllib.loads(side.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"scenario {side}: not valid TOML ({exc})") from None
+    for field in ("road", "obstacles"):
+        if field in raw:
+            raise ScenarioError(f"scenario {side}: field {field} comes from the CommonRoad file and cannot be set here")
+    for field in ("s", "lane", "speed"):
+        if field in raw.get("ego", {}):
+            raise ScenarioError(f"scenario {side}: field ego.{field} comes from the CommonRoad file's planning problem")
+    return raw
+
+
+def _obstacle_tracks(cr, road: Road, dt: float, where: str) -> list:
+    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
+
+    if cr.static_obstacles:
+        raise ScenarioError(f"scenario {where}: static obstacle {cr.static_obstacles[0].obstacle_id} is not supported "
+                            "(only dynamic obstacles with trajectories)")
+    tracks = []
+    for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id):
+        shape = ob.obstacle_shape
+        if not isinstance(shape, RectObstacleShape) or shape.origin_x_shift != 0:
+            raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has shape {type(shape).__name__}; "
+                                "only centred rectangles are supported")
+        states = [ob.initial_state]
+        if ob.prediction is not None:
+            if not hasattr(ob.prediction, "trajectory"):
+                raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has a set-based prediction, not a trajectory")
+            states += list(ob.prediction.trajectory.state_list)
+        steps = np.array([s.time_step for s in states], dtype=float)
+        pos = np.array([np.asarray(s.position, dtype=float) for s in states])
+        psi = np.unwrap([float(s.orientation) for s in states])
+        vel = [getattr(s, "velocity", None) for s in states]
+        if any(v is None for v in vel):
+            raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has states without a velocity")
+        x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
+        s0, e0 = road.project(x[0, :2])
+        lane = int(np.clip(np.round(float(e0) / road.lane_width + (road.lanes - 1) / 2), 0, road.lanes - 1))
+        tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=float(shape.length),
+                                     width=float(shape.width), obstacle_id=int(ob.obstacle_id),
+                                     times=tuple((steps * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist()))))
+    return tracks
+
+
+def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
+    """A road-following CommonRoad XML file as an enkmp scenario (see the module docstring)."""
+    require()
+    from commonroad.common.file_reader import CommonRoadFileReader
+
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise ScenarioError(f"scenario {where}: no such CommonRoad file")
+    data = path.read_bytes()
+    try:
+        cr, problems = CommonRoadFileReader(str(path)).open()
+    except Exception as exc:  # noqa: BLE001 - commonroad-io raises many kinds; each is a bad file
+        raise ScenarioError(f"scenario {where}: not a readable CommonRoad file ({type(exc).__name__}: {exc})") from None
+    if not problems.planning_problem_dict:
+        raise ScenarioError(f"scenario {where}: has no planning problem")
+    problem = problems.planning_problem_dict[min(problems.planning_problem_dict)]
+    init = problem.initial_state
+    x0 = np.array([*np.asarray(init.position, dtype=float), float(init.orientation), float(init.velocity)])
+    network = cr.lanelet_network
+    found = network.find_lanelet_by_position([x0[:2]])[0]
+    if not found:
+        raise ScenarioError(f"scenario {where}: the initial position {x0[:2].tolist()} lies on no lanelet")
+    sections = _route(network, min(found), where)
+    lanes = len(sections[0])
+    fit = fit_pieces(np.vstack([_centre(sec) for sec in sections]), tol)
+    if fit is None:
+        raise ScenarioError(f"scenario {where}: the route's centre line cannot be fitted by straights and arcs "
+                            f"within {tol} m")
+    start, heading, pieces = fit
+    radii = [0.0 if abs(k) < 1e-9 else 1.0 / k for _, k in pieces]
+    if any(r != 0 and abs(r) < 10 for r in radii):
+        raise ScenarioError(f"scenario {where}: the route bends tighter than a 10 m radius")
+    widths = [np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T))
+              for sec in sections for lt in sec]
+    lane_width = float(np.mean(widths))
+    segments = [[float(L), float(r)] for (L, _), r in zip(pieces, radii)]
+    road = Road(tuple(map(tuple, segments)), lane_width, lanes, (float(start[0]), float(start[1])), float(heading))
+    for sec in sections:
+        for i, lt in enumerate(sec):
+            c = float(road.lane_offset(i))
+            for name, off in (("left", c + lane_width / 2), ("right", c - lane_width / 2), ("centre", c)):
+                verts = np.asarray(getattr(lt, f"{name}_vertices" if name != "centre" else "center_vertices"))
+                _, e = road.project(verts)
+                worst = float(np.max(np.abs(e - off)))
+                if worst > tol:
+                    raise ScenarioError(f"scenario {where}: lanelet {lt.lanelet_id}'s {name} bound is {worst:.3f} m from "
+                                        f"the fitted road (tolerance {tol} m): lanes of unequal or varying width, or a "
+                                        "route that straights and arcs do not fit")
+    s_ego, e_ego = road.project(x0[:2])
+    ego_lane = int(np.clip(np.round(float(e_ego) / lane_width + (lanes - 1) / 2), 0, lanes - 1))
+    side = _sidecar(path)
+    raw = copy.deepcopy(side)
+    raw.setdefault("name", path.name[: -len(path.suffix)] if path.suffix else path.name)
+    raw["road"] = {"lane_width": lane_width, "lanes": lanes, "start": [float(start[0]), float(start[1])],
+                   "heading": float(np.clip(heading, -2 * math.pi, 2 * math.pi)), "segments": segments}
+    raw["ego"] = dict(side.get("ego", {}), s=max(0.0, float(s_ego)), lane=ego_lane, speed=float(x0[3]))
+    raw["obstacles"] = []
+    if "steps" not in side:
+        dt = raw.get("dt", SCHEMA[""]["dt"][0])
+        v_ref = raw["ego"].get("reference_speed", SCHEMA["ego"]["reference_speed"][0])
+        H = raw.get("horizon", SCHEMA[""]["horizon"][0])
+        room = int(math.floor((road.length - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) - H if v_ref * dt > 0 else 10**6
+        if room < 1:
+            raise ScenarioError(f"scenario {where}: the route ({road.length:.1f} m) is too short for horizon {H} "
+                                f"at reference speed {v_ref} m/s")
+        raw["steps"] = min(SCHEMA[""]["steps"][0], room)
+    config = parse(raw, where)
+    tracks = _obstacle_tracks(cr, road, config["dt"], where)
+    config["commonroad"] = {
+        "sha256": hashlib.sha256(data).hexdigest(), "fit_tolerance_m": tol,
+        "sidecar_sha256": hashlib.sha256(sidecar_of(path).read_bytes()).hexdigest() if side else None,
+        "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
+                                          "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}
+    return CommonRoadScenario(config, where, tracks, x0, (cr, problems))

@@ -1,0 +1,298 @@
+"""CommonRoad import, export and independent verification (the commonroad extra)."""
+import math
+import tomllib
+from importlib import resources
+
+import numpy as np
+import pytest
+
+pytest.importorskip("commonroad", reason="needs the commonroad extra: pip install -e '.[commonroad]'")
+pytest.importorskip("commonroad_dc", reason="needs the commonroad extra: pip install -e '.[commonroad]'")
+pytest.importorskip("vehiclemodels", reason="needs the commonroad extra: pip install -e '.[commonroad]'")
+
+import scenarios  # noqa: E402
+import solvers  # noqa: E402
+from enkmp import closed_loop, metrics  # noqa: E402
+from enkmp.cli import main  # noqa: E402
+from enkmp.verify import verify_episode  # noqa: E402
+from scenarios import commonroad as crio  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cr") / "overtake.xml"
+    assert main(["export-commonroad", "overtake", str(path)]) == 0
+    return path
+
+
+# --- a CommonRoad file written with commonroad-io's own API ------------------------------------
+LANE = 3.5
+
+
+def _centre_line(s):
+    """Analytic centre line (the middle of a 2-lane road): 60 m straight, an 80 m left arc of
+    radius 150 m, then straight; returns points (n, 2) and headings (n,)."""
+    R, s1, s2 = 150.0, 60.0, 140.0
+    s = np.asarray(s, dtype=float)
+    a = np.clip(s - s1, 0, s2 - s1) / R  # angle turned so far
+    on_arc = np.column_stack([s1 + R * np.sin(a), R * (1 - np.cos(a))])
+    before = np.column_stack([s, np.zeros_like(s)])
+    after = on_arc + (s - s2).clip(0)[:, None] * np.column_stack([np.cos(a), np.sin(a)])
+    p = np.where((s < s1)[:, None], before, after)
+    return p, a
+
+
+def _offset(s, e):
+    p, th = _centre_line(s)
+    return p + np.asarray(e, dtype=float)[..., None] * np.column_stack([-np.sin(th), np.cos(th)])
+
+
+def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0), (60.0, 1, 10.0))):
+    """Write a two-lane road (one lanelet per lane over the whole curve, or two sections when
+    `successors_of_first` asks for a fork) with obstacles (s, lane, speed) to `path`."""
+    from commonroad.common.file_writer import CommonRoadFileWriter
+    from commonroad.common.util import FileFormat, Interval
+    from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
+    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.lanelet import Lanelet
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.scenario import Scenario, ScenarioID
+    from commonroad.scenario.state import CustomState, InitialState
+    from commonroad.scenario.trajectory import Trajectory
+
+    sc = Scenario(dt=0.1, scenario_id=ScenarioID(map_name="test"))
+    s = np.linspace(0.0, 240.0, 481)
+    split = 241 if successors_of_first else len(s)
+    centre = lambda i: (i - (lanes - 1) / 2) * LANE  # noqa: E731
+    for i in range(lanes):
+        left, right = centre(i) + LANE / 2, centre(i) - LANE / 2
+        adj = dict(adjacent_left=10 * (i + 2) if i + 1 < lanes else None,
+                   adjacent_left_same_direction=True if i + 1 < lanes else None,
+                   adjacent_right=10 * i if i > 0 else None, adjacent_right_same_direction=True if i > 0 else None)
+        part = s[:split]
+        succ = [] if not successors_of_first else ([100, 200] if i == 0 else [300 + i])
+        sc.lanelet_network.add_lanelet(Lanelet(_offset(part, np.full_like(part, left)), _offset(part, np.full_like(part, centre(i))),
+                                               _offset(part, np.full_like(part, right)), 10 * (i + 1), successor=succ, **adj))
+        if successors_of_first:
+            rest = s[split - 1:]
+            targets = [100, 200] if i == 0 else [300 + i]
+            for t in targets:
+                sc.lanelet_network.add_lanelet(Lanelet(_offset(rest, np.full_like(rest, left)),
+                                                       _offset(rest, np.full_like(rest, centre(i))),
+                                                       _offset(rest, np.full_like(rest, right)), t, predecessor=[10 * (i + 1)]))
+    for m, (s0, lane, v) in enumerate(obstacles):
+        k = np.arange(0, 200)
+        sk = s0 + v * 0.1 * k
+        p, th = _centre_line(sk)
+        p = _offset(sk, np.full_like(sk, centre(lane)))
+        init = InitialState(time_step=0, position=p[0], orientation=float(th[0]), velocity=v, acceleration=0.0,
+                            yaw_rate=0.0, slip_angle=0.0)
+        states = [CustomState(time_step=int(j), position=p[j], orientation=float(th[j]), velocity=v) for j in k[1:]]
+        shape = RectObstacleShape(width=1.8, length=4.5)
+        sc.add_objects(DynamicObstacle(1000 + m, ObstacleType.CAR, shape, init, TrajectoryPrediction(Trajectory(1, states), shape)))
+    p0 = _offset(np.array([5.0]), np.array([centre(0)]))[0]
+    init = InitialState(time_step=0, position=p0, orientation=0.0, velocity=10.0, acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
+    goal = GoalRegion([CustomState(time_step=Interval(0, 150))])
+    CommonRoadFileWriter(sc, PlanningProblemSet([PlanningProblem(1, init, goal)]), author="test", affiliation="test",
+                         source="test", tags=set(), decimal_precision=8, file_format=FileFormat.XML).write_to_file(
+        str(path), OverwriteExistingFile.ALWAYS)
+    return path
+
+
+# --- round trip --------------------------------------------------------------------------------
+def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exported):
+    back = scenarios.load(str(exported))
+    # The road: every point of the original centre line lies on the imported one.
+    s = np.linspace(0.0, overtake.road.length, 50_001)
+    p, _ = overtake.road.point(s)
+    s_back, e_back = back.road.project(p)
+    assert np.max(np.abs(e_back)) < 0.01
+    assert np.max(np.abs(s_back - s - crio.LEAD_IN)) < 0.01  # the lead-in before s = 0
+    assert back.road.lanes == overtake.road.lanes and abs(back.road.lane_width - overtake.road.lane_width) < 1e-6
+    # The vehicles, over the episode and the last horizon, and the initial state.
+    k = np.arange(overtake.steps + overtake.horizon + 1)
+    assert np.max(np.abs(back.obstacles_at(k) - overtake.obstacles_at(k))) < 1e-6
+    assert [(v.length, v.width, v.lane) for v in back.vehicles] == [(v.length, v.width, v.lane) for v in overtake.vehicles]
+    np.testing.assert_allclose(back.x0, overtake.x0, atol=1e-9)
+    assert (back.steps, back.dt, back.horizon, back.d_min) == (overtake.steps, overtake.dt, overtake.horizon, overtake.d_min)
+    # A 100-step run on each gives the same metrics.
+    summaries = []
+    for scenario in (overtake, back):
+        episode = closed_loop(scenario, solvers.make("random_shooting", ensemble=50), steps=100, seed=3)
+        summaries.append(metrics.summarize(episode))
+    a, b = summaries
+    for name in ("collisions", "margin_violations", "off_road", "failures", "not_ok", "steps"):
+        assert a[name] == b[name], name
+    for name in ("total_cost", "min_obstacle_distance_m", "max_violation"):
+        assert b[name] == pytest.approx(a[name], rel=1e-6, abs=1e-9), name
+
+
+def test_import_config_is_json_and_names_the_file(exported):
+    import json
+
+    back = scenarios.load(str(exported))
+    text = json.dumps(back.config)
+    assert crio.hashlib.sha256(exported.read_bytes()).hexdigest() in text
+    assert back.config["commonroad"]["fit_tolerance_m"] == crio.FIT_TOL
+
+
+# --- a scenario built with commonroad-io -------------------------------------------------------
+def test_commonroad_built_scenario_loads_and_runs_with_every_planner(tmp_path):
+    path = _write_cr(tmp_path / "curve.xml")
+    sc = scenarios.load(str(path))
+    # The fitted road follows the analytic one within the fitting tolerance.
+    s = np.linspace(0, 240, 2401)
+    _, e = sc.road.project(_centre_line(s)[0])
+    assert np.max(np.abs(e)) <= crio.FIT_TOL
+    assert sc.road.length == pytest.approx(240.0, abs=0.1)
+    assert sc.road.lanes == 2 and sc.road.lane_width == pytest.approx(LANE, abs=1e-6)
+    # The obstacles are the file's trajectories, exactly, and vanish after their last state.
+    for m, (s0, lane, v) in enumerate([(20.0, 0, 8.0), (60.0, 1, 10.0)]):
+        k = np.array([0, 7, 50])
+        sk = s0 + v * 0.1 * k
+        expected = _offset(sk, np.full_like(sk, (lane - 0.5) * LANE))
+        np.testing.assert_allclose(sc.obstacles_at(k)[:, m, :2], expected, atol=1e-6)
+    assert np.all(np.abs(sc.obstacles_at(250)[:, :2]) > 1e5)
+    assert sc.steps == math.floor((sc.road.length - sc.config["ego"]["s"]) / (14.0 * 0.1) + 1e-9) - 40
+    np.testing.assert_allclose(sc.x0, [5.0, -LANE / 2, 0.0, 10.0], atol=1e-9)
+    for name in solvers.available():
+        options = {"ensemble": 20} if solvers.takes(name, "ensemble") else {}
+        episode = closed_loop(sc, solvers.make(name, **options), steps=3, horizon=10)
+        assert np.all(np.isfinite(episode.states)), name
+        assert episode.obstacle_gap.shape == (4, 2)
+        assert not episode.failed.all(), name
+
+
+def test_intersection_is_refused_with_exit_2_and_one_line(tmp_path, capsys):
+    path = _write_cr(tmp_path / "fork.xml", successors_of_first=True)
+    with pytest.raises(scenarios.ScenarioError, match="lanelet 10 has 2 successors"):
+        scenarios.load(str(path))
+    capsys.readouterr()
+    assert main(["run", "--scenario", str(path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "successors" in err and "intersection" in err
+
+
+def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
+    with pytest.raises(scenarios.ScenarioError, match="no adjacent lane"):
+        scenarios.load(str(_write_cr(tmp_path / "one.xml", lanes=1, obstacles=())))
+    # A route with a right-angle corner: no chain of arcs of radius >= 10 m follows it.
+    from commonroad.common.file_reader import CommonRoadFileReader
+    from commonroad.common.file_writer import CommonRoadFileWriter
+    from commonroad.common.util import FileFormat
+    from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
+    from commonroad.scenario.lanelet import Lanelet
+    from commonroad.scenario.scenario import Scenario, ScenarioID
+
+    _, pps = CommonRoadFileReader(str(_write_cr(tmp_path / "base.xml", obstacles=()))).open()
+    sc = Scenario(dt=0.1, scenario_id=ScenarioID(map_name="corner"))
+    pts = lambda e: np.array([[0.0, e], [50.0 - e, e], [50.0 - e, 100.0]])  # noqa: E731
+    for i in (0, 1):
+        c = i * LANE - LANE / 2
+        sc.lanelet_network.add_lanelet(Lanelet(pts(c + LANE / 2), pts(c), pts(c - LANE / 2), 10 * (i + 1),
+                                               adjacent_left=20 if i == 0 else None, adjacent_left_same_direction=True if i == 0 else None,
+                                               adjacent_right=10 if i == 1 else None, adjacent_right_same_direction=True if i == 1 else None))
+    bad = tmp_path / "corner.xml"
+    CommonRoadFileWriter(sc, pps, author="t", affiliation="t", source="t", tags=set(),
+                         file_format=FileFormat.XML).write_to_file(str(bad), OverwriteExistingFile.ALWAYS)
+    with pytest.raises(scenarios.ScenarioError, match="cannot be fitted|tighter than|from the fitted road"):
+        scenarios.load(str(bad))
+
+
+# --- verification ------------------------------------------------------------------------------
+def _lane_states(scenario, lane, T=100, speed=14.0):
+    """(T+1, 4) states along a lane centre at constant speed, heading along the road."""
+    s = 5.0 + speed * scenario.dt * np.arange(T + 1)
+    p, th = scenario.road.point(s, np.full_like(s, scenario.road.lane_offset(lane)))
+    return np.column_stack([p, th, np.full_like(s, speed)])
+
+
+def test_checker_agrees_on_an_episode_without_contact(overtake):
+    report = verify_episode(overtake, _lane_states(overtake, lane=1))
+    assert report["agree"] and report["touching_steps"] == []
+    assert (report["collisions"], report["cr_collisions"], report["off_road"], report["cr_off_road"]) == (0, 0, 0, 0)
+    episode = closed_loop(overtake, solvers.make("random_shooting", ensemble=30), steps=40)
+    report = verify_episode(overtake, episode.states)
+    summary = metrics.summarize(episode)
+    assert report["agree"]
+    assert (report["collisions"], report["off_road"]) == (summary["collisions"], summary["off_road"])
+
+
+def test_checker_agrees_on_a_contact_made_on_purpose(overtake):
+    states = _lane_states(overtake, lane=1)
+    k = np.arange(20, 31)
+    ob = overtake.obstacles_at(k)[:, 0]  # the first slow vehicle
+    states[k, :3] = ob[:, :3] + np.column_stack([-2.0 * np.cos(ob[:, 2]), -2.0 * np.sin(ob[:, 2]), np.zeros(len(k))])
+    report = verify_episode(overtake, states)
+    assert report["collisions"] == report["cr_collisions"] == 11
+    assert report["agree"] and report["collision_steps"] == []
+
+
+def test_checker_agrees_on_an_off_road_excursion_made_on_purpose(overtake):
+    states = _lane_states(overtake, lane=1)
+    k = np.arange(40, 50)
+    s, _ = overtake.road.project(states[k, :2])
+    p, th = overtake.road.point(s, np.full_like(s, overtake.road.half_width + 0.5))
+    states[k, :3] = np.column_stack([p, th])
+    report = verify_episode(overtake, states)
+    assert report["off_road"] == report["cr_off_road"] == 10
+    assert report["agree"] and report["off_road_steps"] == []
+
+
+def test_touching_within_tolerance_is_not_a_disagreement(overtake):
+    states = _lane_states(overtake, lane=0, T=0)
+    ob = overtake.obstacles_at(0)[0]
+    # Nose to tail with the first vehicle, exactly one length behind it on the straight.
+    states[0, :3] = [ob[0] - 4.5, ob[1], 0.0]
+    assert overtake.footprint_gaps(states[0], 0)[0] == 0.0
+    report = verify_episode(overtake, states)
+    assert report["agree"]
+    assert report["collisions"] == 1
+    assert report["cr_collisions"] == 1 or report["touching_steps"] == [0]
+
+
+def test_verify_and_export_commands_read_a_stored_run(tmp_path, overtake, capsys):
+    from commonroad.common.solution import CommonRoadSolutionReader
+
+    from enkmp.store import ResultsStore
+    from enkmp.sweep import RunSpec, execute
+
+    db = tmp_path / "runs.db"
+    spec = RunSpec("overtake", overtake.config, overtake.source, "random_shooting", horizon=40, ensemble=20, steps=15)
+    with ResultsStore(db) as store:
+        key = store.put(*execute(spec))
+        states = store.series(key)["states"]
+    report = verify_episode(overtake, states)
+    assert main(["verify", "--db", str(db), "--all"]) == (0 if report["agree"] else 1)
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith(key[:12])]
+    assert len(row) == 1
+    assert f"{report['collisions']:>9} / {report['cr_collisions']:<7}  {report['off_road']:>8} / {report['cr_off_road']:<6}" in row[0]
+    assert ("agree" if report["agree"] else "DISAGREE") in row[0]
+    out_xml = tmp_path / "o.xml"
+    assert main(["export-commonroad", "overtake", str(out_xml), "--db", str(db), "--run", key]) == 0
+    solution = CommonRoadSolutionReader.open(str(tmp_path / "o.solution.xml"))
+    got = np.array([[*st.position, st.orientation, st.velocity] for st in solution.planning_problem_solutions[0].trajectory.state_list])
+    np.testing.assert_allclose(got, states, atol=1e-9)
+    capsys.readouterr()
+    assert main(["verify", "--db", str(db), "--run", "nosuchkey"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+# --- a CommonRoad vehicle's parameters ---------------------------------------------------------
+def test_a_scenario_can_name_a_commonroad_vehicle(tmp_path):
+    from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+
+    raw = tomllib.loads((resources.files("scenarios") / "data" / "overtake.toml").read_text())
+    raw["vehicle"] = "commonroad:2"
+    sc = scenarios.Scenario(scenarios.parse(raw))
+    p = parameters_vehicle2()
+    assert (sc.ego_length, sc.ego_width, sc.plant.lf, sc.plant.lr) == (p.l, p.w, p.a, p.b)
+    raw["vehicle"] = "commonroad:7"
+    with pytest.raises(scenarios.ScenarioError, match="field vehicle"):
+        scenarios.parse(raw)
+    raw["vehicle"], raw["ego"]["speed"] = "commonroad:2", 40.0
+    with pytest.raises(scenarios.ScenarioError, match="training range"):
+        scenarios.Scenario(scenarios.parse(raw))
