@@ -14,9 +14,11 @@
 The lanelet network and the obstacles' occupancies are those of the CommonRoad file a
 scenario was imported from, or of `scenarios.commonroad.to_commonroad(scenario)` otherwise.
 
-Agreement at the boundary: enkmp counts contact at gap <= 0, the checker an overlap. A step
-where the two differ but the checker's verdict flips when the ego's half-extents grow or
-shrink by `TOUCH_TOL` (1e-9 m) is touching, not a disagreement; for the road the tolerance is
+Agreement at the boundary: enkmp counts contact at gap <= 0, the checker an overlap (pycrcc
+counts exact touching as contact too). A step where the two differ, enkmp's smallest gap is
+at most `TOUCH_TOL` (1e-9 m) and the checker's verdict flips when the ego's half-extents grow or
+shrink by TOUCH_TOL is touching, not a disagreement; for the road (enkmp's excess at most the
+tolerance, the checker's verdict flipping within it) the tolerance is
 `ROAD_TOL` (1e-3 m: the lanelet polylines' chords lie up to 1e-4 m inside the true arcs and the
 buffer adds 5e-5 m). enkmp's road figure measures the ego centre's lateral offset against
 half the road width less half the ego width: it ignores the heading, so a yawed car's corner can
@@ -118,11 +120,13 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
         mine = bool(gaps.size and gaps.min() <= 0.0)
         theirs = hits(boxes, x)
         if mine != theirs:
-            (touching if hits(boxes, x, TOUCH_TOL) != hits(boxes, x, -TOUCH_TOL) else collision_steps).append(k)
-        off_mine = scenario.road_excess(x) > 0.0
+            near = gaps.min() <= TOUCH_TOL and hits(boxes, x, TOUCH_TOL) != hits(boxes, x, -TOUCH_TOL)
+            (touching if near else collision_steps).append(k)
+        excess = scenario.road_excess(x)
+        off_mine = excess > 0.0
         off_theirs = not on_road(x)
         if off_mine != off_theirs:
-            if on_road(x, ROAD_TOL) != on_road(x, -ROAD_TOL):
+            if excess <= ROAD_TOL and on_road(x, ROAD_TOL) != on_road(x, -ROAD_TOL):
                 touching.append(k)
             else:
                 off_road_steps.append(k)

@@ -225,7 +225,8 @@ def test_checker_agrees_on_a_contact_made_on_purpose(overtake):
     states = _lane_states(overtake, lane=1)
     k = np.arange(20, 31)
     ob = overtake.obstacles_at(k)[:, 0]  # the first slow vehicle
-    states[k, :3] = ob[:, :3] + np.column_stack([-2.0 * np.cos(ob[:, 2]), -2.0 * np.sin(ob[:, 2]), np.zeros(len(k))])
+    # 4 m behind its centre: 0.5 m of overlap, less than the 0.7 m it drives in a step.
+    states[k, :3] = ob[:, :3] + np.column_stack([-4.0 * np.cos(ob[:, 2]), -4.0 * np.sin(ob[:, 2]), np.zeros(len(k))])
     report = verify_episode(overtake, states)
     assert report["collisions"] == report["cr_collisions"] == 11
     assert report["agree"] and report["collision_steps"] == []
@@ -242,16 +243,32 @@ def test_checker_agrees_on_an_off_road_excursion_made_on_purpose(overtake):
     assert report["agree"] and report["off_road_steps"] == []
 
 
+class _Shifted:
+    """A scenario whose own footprint gaps are off by `delta` m, as rounding could make them."""
+
+    def __init__(self, base, delta):
+        self.base, self.delta = base, delta
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def footprint_gaps(self, x, k):
+        return self.base.footprint_gaps(x, k) + self.delta
+
+
 def test_touching_within_tolerance_is_not_a_disagreement(overtake):
+    from enkmp.verify import TOUCH_TOL
+
     states = _lane_states(overtake, lane=0, T=0)
     ob = overtake.obstacles_at(0)[0]
-    # Nose to tail with the first vehicle, exactly one length behind it on the straight.
-    states[0, :3] = [ob[0] - 4.5, ob[1], 0.0]
+    states[0, :3] = [ob[0] - 4.5, ob[1], 0.0]  # nose to tail with the first vehicle, on the straight
     assert overtake.footprint_gaps(states[0], 0)[0] == 0.0
-    report = verify_episode(overtake, states)
-    assert report["agree"]
-    assert report["collisions"] == 1
-    assert report["cr_collisions"] == 1 or report["touching_steps"] == [0]
+    exact = verify_episode(overtake, states)
+    assert exact["agree"] and exact["collisions"] == exact["cr_collisions"] == 1  # both count touching as contact
+    rounded = verify_episode(_Shifted(overtake, TOUCH_TOL / 1000), states)
+    assert rounded["agree"] and rounded["touching_steps"] == [0] and rounded["collision_steps"] == []
+    wrong = verify_episode(_Shifted(overtake, 1e-6), states)
+    assert not wrong["agree"] and wrong["collision_steps"] == [0]
 
 
 def test_verify_and_export_commands_read_a_stored_run(tmp_path, overtake, capsys):
