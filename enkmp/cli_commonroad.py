@@ -22,6 +22,17 @@ def _solution_path(out: str) -> Path:
     return path.with_name(f"{path.stem}.solution{path.suffix or '.xml'}")
 
 
+def _open_store(db: str):
+    from .store import ResultsStore, StoreError
+
+    if not Path(db).is_file():
+        raise _usage(f"--db: no results store {db}")
+    try:
+        return ResultsStore(db)
+    except StoreError as exc:
+        raise _usage(exc) from None
+
+
 def _run_record(store, key: str) -> dict:
     records = store.runs(key=key)
     if not records:
@@ -54,7 +65,6 @@ def cmd_export_commonroad(args) -> int:
     from scenarios.commonroad import write_commonroad, write_solution
 
     from .cli import _writable_target
-    from .store import ResultsStore, StoreError
 
     _writable_target(args.out, "OUT")
     try:
@@ -66,13 +76,10 @@ def cmd_export_commonroad(args) -> int:
     if args.run:
         solution = Path(args.solution) if args.solution else _solution_path(args.out)
         _writable_target(str(solution), "--solution")
-        try:
-            with ResultsStore(args.db) as store:
-                record = _run_record(store, args.run)
-                _scenario_of_run(record, scenario)
-                series = store.series(record["key"])
-        except StoreError as exc:
-            raise _usage(exc) from None
+        with _open_store(args.db) as store:
+            record = _run_record(store, args.run)
+            _scenario_of_run(record, scenario)
+            series = store.series(record["key"])
         states, controls = series["states"], series["controls"]
         steps = len(states) - 1
     try:
@@ -94,7 +101,6 @@ def cmd_export_commonroad(args) -> int:
 def cmd_verify(args) -> int:
     import scenarios
 
-    from .store import ResultsStore, StoreError
     from .verify import verify_episode
 
     if not args.all and not args.run:
@@ -105,10 +111,7 @@ def cmd_verify(args) -> int:
             given = scenarios.load(args.scenario)
         except ValueError as exc:
             raise _usage(exc) from None
-    try:
-        store = ResultsStore(args.db)
-    except StoreError as exc:
-        raise _usage(exc) from None
+    store = _open_store(args.db)
     rows = []
     with store:
         records = store.runs() if args.all else [_run_record(store, k) for k in args.run]

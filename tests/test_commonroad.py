@@ -313,3 +313,12 @@ def test_a_scenario_can_name_a_commonroad_vehicle(tmp_path):
     raw["vehicle"], raw["ego"]["speed"] = "commonroad:2", 40.0
     with pytest.raises(scenarios.ScenarioError, match="training range"):
         scenarios.Scenario(scenarios.parse(raw))
+
+
+def test_export_errors_are_one_line_and_write_nothing(tmp_path, capsys):
+    assert main(["export-commonroad", "nosuch", str(tmp_path / "x.xml")]) == 2
+    assert main(["export-commonroad", "overtake", str(tmp_path)]) == 2  # a directory
+    assert main(["export-commonroad", "overtake", str(tmp_path / "y.xml"), "--db", str(tmp_path / "r.db"), "--run", "nokey"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("enkmp: error: ") for line in err)
+    assert list(tmp_path.iterdir()) == []
