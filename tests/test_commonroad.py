@@ -198,7 +198,7 @@ def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
     bad = tmp_path / "corner.xml"
     CommonRoadFileWriter(sc, pps, author="t", affiliation="t", source="t", tags=set(),
                          file_format=FileFormat.XML).write_to_file(str(bad), OverwriteExistingFile.ALWAYS)
-    with pytest.raises(scenarios.ScenarioError, match="cannot be fitted|tighter than|from the fitted road"):
+    with pytest.raises(scenarios.ScenarioError, match=f"cannot be fitted by straights and arcs within {crio.FIT_TOL} m"):
         scenarios.load(str(bad))
 
 
