@@ -322,3 +322,31 @@ def test_export_errors_are_one_line_and_write_nothing(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("enkmp: error: ") for line in err)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sidecar_sets_the_nmpc_settings_and_not_the_road(tmp_path):
+    path = _write_cr(tmp_path / "curve.xml")
+    side = crio.sidecar_of(path)
+    assert side.name == "curve.enkmp.toml"
+    side.write_text('horizon = 20\nsteps = 30\nvehicle = "commonroad:2"\n[weights]\ninput = [2.0, 10.0]\n[safety]\nd_min = 1.5\n')
+    sc = scenarios.load(str(path))
+    assert (sc.horizon, sc.steps, sc.d_min, sc.ego_width) == (20, 30, 1.5, crio.vehicle_parameters("commonroad:2")["width"])
+    np.testing.assert_array_equal(np.diag(sc.input_weight), [2.0, 10.0])
+    assert sc.config["commonroad"]["sidecar_sha256"] == crio.hashlib.sha256(side.read_bytes()).hexdigest()
+    side.write_text('[road]\nlanes = 3\n')
+    with pytest.raises(scenarios.ScenarioError, match="field road comes from the CommonRoad file"):
+        scenarios.load(str(path))
+
+
+def test_an_imported_scenario_is_verified_against_its_own_file(overtake, exported):
+    back = scenarios.load(str(exported))
+    assert back.commonroad is not None
+    states = _lane_states(overtake, lane=1)
+    k = np.arange(40, 50)
+    s, _ = overtake.road.project(states[k, :2])
+    p, th = overtake.road.point(s, np.full_like(s, overtake.road.half_width + 0.5))
+    states[k, :3] = np.column_stack([p, th])
+    mine, theirs = verify_episode(overtake, states), verify_episode(back, states)
+    for name in ("cr_collisions", "cr_off_road", "collisions", "off_road", "agree"):
+        assert mine[name] == theirs[name], name
+    assert theirs["off_road"] == 10
