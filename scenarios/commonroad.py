@@ -1,8 +1,9 @@
 """CommonRoad scenarios in and out (the optional extra ``pip install -e '.[commonroad]'``).
 
 Export (`to_commonroad`, `write_commonroad`, `write_solution`): an enkmp scenario becomes a
-CommonRoad scenario: one lanelet per lane and road segment (adjacent lanes linked in the same
-direction, successors and predecessors along the road), every obstacle vehicle a
+CommonRoad scenario: one lanelet per lane and road segment, plus a `LEAD_IN` (10 m) section
+before s = 0 under the ego's rear (adjacent lanes linked in the same direction, successors and
+predecessors along the road), every obstacle vehicle a
 `DynamicObstacle` whose trajectory is `scenario.obstacles_at(k)` for k = 0..steps + horizon
 (so that a re-import predicts exactly what the original did), and a planning problem with the
 ego's initial state and a goal region over the last 20 m of the road. Arcs are sampled so that
@@ -10,11 +11,12 @@ the chord sagitta stays below `CHORD_TOL` (0.1 mm); coordinates are written with
 
 Import (`load_commonroad`, reached through ``scenarios.load("file.xml")``): a road-following
 scenario. The route starts at the lanelet holding the planning problem's initial position and
-runs along successors; every section has the same number of adjacent same-direction lanes (at
-least two). Its centre line (the middle of the road) is fitted by straights and arcs that join
-with a continuous heading (greedy, one piece as long as the deviation allows, by least squares
-on the exact arc offset of `scenarios.road`), and every lanelet bound must lie within
-`FIT_TOL` (5 cm) of where the fitted road puts it. Refused with a `ScenarioError` naming the
+runs along successors (back to where the ego's lane begins); every section has the same number
+of adjacent same-direction lanes (at least two). Its centre line (the middle of the road) is
+fitted by straights and arcs that join with a continuous heading (`fit_pieces`: breakpoints
+from Douglas-Peucker on heading against arc length, then least squares on the exact lateral
+offsets of `scenarios.road`), every centre point within `FIT_TOL` (5 cm), and every lanelet
+bound must lie within FIT_TOL of where the fitted road puts it. Refused with a `ScenarioError` naming the
 reason: an intersection or merge (a route lanelet with several successors or predecessors), a
 lane without an adjacent same-direction lane, lanes that end or split, a route that cannot be
 fitted, obstacles that are not rectangles with a trajectory.
@@ -22,13 +24,14 @@ fitted, obstacles that are not rectangles with a trajectory.
 Dynamic obstacles become the vehicles the planner is given, exactly: their states are
 interpolated linearly in time (at CommonRoad's time steps they are exact) and an obstacle is
 absent before its first and after its last state (parked far away: no constraint, no gap).
-Constant-velocity extrapolation past the end of a trajectory is not implemented yet.
+Constant-velocity extrapolation past the end of a trajectory is not implemented yet. The
+lane-change rule of `Scenario.reference_at` reads each obstacle's lane at its first state.
 
 The NMPC settings (dt, steps, horizon, weights, bounds, d_min, reference speed, lane-change
 thresholds, the ego's size and axle distances or ``vehicle = "commonroad:N"``) are the defaults of
 `scenarios.scenario.SCHEMA`, overridden by an optional sidecar TOML next to the file
 (``file.enkmp.toml``: any SCHEMA field except road, obstacles and the ego's s, lane and speed,
-which come from the file). Without a sidecar, `steps` is the SCHEMA default, or fewer where the
+which come from the file). Unless the sidecar sets it, `steps` is the SCHEMA default, or fewer where the
 route is shorter than ego.s + reference_speed * dt * (steps + horizon).
 """
 from __future__ import annotations
