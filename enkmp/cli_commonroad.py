@@ -92,9 +92,10 @@ def cmd_export_commonroad(args) -> int:
           f"obstacles over time steps 0..{k_end}, planning problem {next(iter(problems.planning_problem_dict))} "
           f"(dt = {scenario.dt} s)")
     if states is not None:
-        write_solution(states, controls, cr.scenario_id, scenario.dt, solution)
+        vehicle = scenario.config.get("vehicle") or "commonroad:2"
+        write_solution(states, controls, cr.scenario_id, scenario.dt, solution, int(vehicle.partition(":")[2]))
         print(f"wrote {solution}: the ego's {len(states)} driven states of run {args.run[:12]} "
-              "(KS trajectory, vehicle type BMW_320i, cost function SM1)")
+              f"(KS trajectory, CommonRoad vehicle type {vehicle.partition(':')[2]}, cost function SM1)")
     return 0
 
 

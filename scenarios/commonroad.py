@@ -204,10 +204,11 @@ def write_commonroad(scenario, path, steps: int | None = None):
     return cr, problems
 
 
-def solution_of(states, controls, scenario_id, dt: float):
+def solution_of(states, controls, scenario_id, dt: float, vehicle_type: int = 2):
     """A CommonRoad `Solution`: the ego's driven states (T+1, 4) [px, py, psi, v] as a kinematic
-    single-track (KS) trajectory of vehicle type 2 (BMW 320i), steering angle from the applied
-    controls (T, 2) [a, delta] (the last state repeats the last one)."""
+    single-track (KS) trajectory of CommonRoad vehicle type `vehicle_type` (the format names one
+    of its four cars; 2, the BMW 320i, unless the scenario said ``vehicle = "commonroad:N"``),
+    steering angle from the applied controls (T, 2) [a, delta] (the last state repeats the last one)."""
     from commonroad.common.solution import CostFunction, PlanningProblemSolution, Solution, VehicleModel, VehicleType
     from commonroad.scenario.state import KSState
     from commonroad.scenario.trajectory import Trajectory
@@ -219,16 +220,16 @@ def solution_of(states, controls, scenario_id, dt: float):
     trajectory = Trajectory(0, [KSState(time_step=k, position=states[k, :2].copy(), steering_angle=float(delta[k]),
                                         velocity=float(states[k, 3]), orientation=float(states[k, 2]))
                                 for k in range(len(states))])
-    pps = PlanningProblemSolution(PROBLEM_ID, VehicleModel.KS, VehicleType.BMW_320i, CostFunction.SM1, trajectory)
+    pps = PlanningProblemSolution(PROBLEM_ID, VehicleModel.KS, VehicleType(vehicle_type), CostFunction.SM1, trajectory)
     return Solution(scenario_id, [pps])
 
 
-def write_solution(states, controls, scenario_id, dt: float, path) -> None:
+def write_solution(states, controls, scenario_id, dt: float, path, vehicle_type: int = 2) -> None:
     """Write `solution_of(...)` as a CommonRoad solution XML file to `path`, atomically."""
     require()
     from commonroad.common.solution import CommonRoadSolutionWriter
 
-    writer = CommonRoadSolutionWriter(solution_of(states, controls, scenario_id, dt))
+    writer = CommonRoadSolutionWriter(solution_of(states, controls, scenario_id, dt, vehicle_type))
     path = Path(path)
 
     def write(tmp):
