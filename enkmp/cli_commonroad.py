@@ -132,6 +132,8 @@ def cmd_verify(args) -> int:
             verdict = "agree" + (f" (touching within tolerance at steps {r['touching_steps']})" if r["touching_steps"] else "")
         else:
             verdict = f"DISAGREE: collisions at steps {r['collision_steps']}, off road at steps {r['off_road_steps']}"
+            if r["touching_steps"]:
+                verdict += f"; {len(r['touching_steps'])} more within tolerance"
             if r["off_road_detail"]:
                 worst = max(r["off_road_detail"], key=lambda d: abs(d["footprint_excess_m"] - d["road_excess_m"]))
                 verdict += (f" (step {worst['step']}: a corner {worst['footprint_excess_m']:+.3f} m beyond the edge, "

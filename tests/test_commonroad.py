@@ -350,3 +350,16 @@ def test_an_imported_scenario_is_verified_against_its_own_file(overtake, exporte
     for name in ("cr_collisions", "cr_off_road", "collisions", "off_road", "agree"):
         assert mine[name] == theirs[name], name
     assert theirs["off_road"] == 10
+
+
+def test_a_yawed_corner_off_the_road_is_reported_as_a_disagreement(overtake):
+    # On the first straight, the centre 5 cm inside enkmp's limit, heading 0.2 rad to the left:
+    # the front-left corner is off the road, which enkmp's centre-based figure does not see.
+    e = overtake.e_max - 0.05
+    p, th = overtake.road.point(np.array([50.0]), np.array([e]))
+    states = np.array([[p[0, 0], p[0, 1], th[0] + 0.2, 14.0]])
+    report = verify_episode(overtake, states)
+    assert (report["off_road"], report["cr_off_road"]) == (0, 1)
+    assert not report["agree"] and report["off_road_steps"] == [0]
+    corner = e + 2.25 * math.sin(0.2) + 0.9 * math.cos(0.2) - overtake.road.half_width
+    assert report["off_road_detail"][0]["footprint_excess_m"] == pytest.approx(corner, abs=1e-9)
