@@ -62,7 +62,7 @@ def _scenario_of_run(record: dict, given):
 
 def cmd_export_commonroad(args) -> int:
     import scenarios
-    from scenarios.commonroad import write_commonroad, write_solution
+    from scenarios.commonroad import write_commonroad, write_sidecar, write_solution
 
     from .cli import _writable_target
 
@@ -86,11 +86,13 @@ def cmd_export_commonroad(args) -> int:
         cr, problems = write_commonroad(scenario, args.out, steps)
     except ValueError as exc:
         raise _usage(exc) from None
+    side = write_sidecar(scenario, args.out)
     k_end = (scenario.steps if steps is None else steps) + scenario.horizon
     print(f"wrote {args.out}: {len(cr.lanelet_network.lanelets)} lanelets ({scenario.road.lanes} lanes x "
           f"{len(cr.lanelet_network.lanelets) // scenario.road.lanes} sections), {len(cr.dynamic_obstacles)} dynamic "
           f"obstacles over time steps 0..{k_end}, planning problem {next(iter(problems.planning_problem_dict))} "
           f"(dt = {scenario.dt} s)")
+    print(f"wrote {side}: the NMPC settings the CommonRoad file cannot carry (weights, bounds, d_min, H, steps, ego)")
     if states is not None:
         vehicle = scenario.config.get("vehicle") or "commonroad:2"
         write_solution(states, controls, cr.scenario_id, scenario.dt, solution, int(vehicle.partition(":")[2]))

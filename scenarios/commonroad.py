@@ -204,6 +204,40 @@ def write_commonroad(scenario, path, steps: int | None = None):
     return cr, problems
 
 
+SETTINGS = {"": ("name", "description", "dt", "steps", "horizon", "plant", "model", "vehicle"),
+            "ego": ("length", "width", "lf", "lr", "reference_speed"), "weights": None, "bounds": None,
+            "safety": None, "lane_change": None}
+
+
+def sidecar_text(scenario) -> str:
+    """The scenario's NMPC settings as sidecar TOML (see the module docstring): what a
+    CommonRoad file cannot carry, so that an export loads back as the same scenario."""
+    import json
+
+    cfg = scenario.config
+    lines = ["# enkmp settings for the CommonRoad file beside this one (written by enkmp export-commonroad)"]
+    for table, fields in SETTINGS.items():
+        values = cfg if not table else cfg[table]
+        names = fields if fields is not None else tuple(values)
+        if table == "ego" and cfg.get("vehicle"):
+            names = ("reference_speed",)  # the named vehicle sets the rest
+        if table:
+            lines.append(f"\n[{table}]")
+        for name in names:
+            value = values[name]
+            if table == "" and name == "model" and value not in ("nn", "bicycle"):
+                value = str((Path(scenario.source).parent / value).resolve())
+            lines.append(f"{name} = {json.dumps(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def write_sidecar(scenario, path) -> Path:
+    """Write `sidecar_text(scenario)` next to the CommonRoad file `path`, atomically; returns its path."""
+    side = sidecar_of(path)
+    _atomic(side, lambda tmp: Path(tmp).write_text(sidecar_text(scenario)))
+    return side
+
+
 def solution_of(states, controls, scenario_id, dt: float, vehicle_type: int = 2):
     """A CommonRoad `Solution`: the ego's driven states (T+1, 4) [px, py, psi, v] as a kinematic
     single-track (KS) trajectory of CommonRoad vehicle type `vehicle_type` (the format names one

@@ -1,4 +1,5 @@
 """CommonRoad import, export and independent verification (the commonroad extra)."""
+import json
 import math
 import tomllib
 from importlib import resources
@@ -118,6 +119,7 @@ def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exp
     assert [(v.length, v.width, v.lane) for v in back.vehicles] == [(v.length, v.width, v.lane) for v in overtake.vehicles]
     np.testing.assert_allclose(back.x0, overtake.x0, atol=1e-9)
     assert (back.steps, back.dt, back.horizon, back.d_min) == (overtake.steps, overtake.dt, overtake.horizon, overtake.d_min)
+    assert _settings(back.config) == _settings(overtake.config)
     # A 100-step run on each gives the same metrics.
     summaries = []
     for scenario in (overtake, back):
@@ -130,9 +132,29 @@ def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exp
         assert b[name] == pytest.approx(a[name], rel=1e-6, abs=1e-9), name
 
 
-def test_import_config_is_json_and_names_the_file(exported):
-    import json
+def _settings(config):
+    """A scenario config less what the CommonRoad file itself carries."""
+    out = {k: v for k, v in config.items() if k not in ("road", "obstacles", "commonroad")}
+    out["ego"] = {k: v for k, v in config["ego"].items() if k not in ("s", "lane", "speed")}
+    return out
 
+
+def test_an_export_carries_its_settings_in_the_sidecar(tmp_path):
+    text = (resources.files("scenarios") / "data" / "overtake.toml").read_text()
+    for old, new in [('name = "overtake"', 'name = "mine"\nvehicle = "commonroad:2"'), ("horizon = 40", "horizon = 30"),
+                     ("steps = 500", "steps = 200"), ("input = [1.0, 20.0]", "input = [2.0, 40.0]"), ("d_min = 1.0", "d_min = 1.5")]:
+        assert old in text
+        text = text.replace(old, new, 1)
+    toml = tmp_path / "mine.toml"
+    toml.write_text(text)
+    original = scenarios.load(str(toml))
+    assert main(["export-commonroad", str(toml), str(tmp_path / "mine.xml")]) == 0
+    back = scenarios.load(str(tmp_path / "mine.xml"))
+    assert _settings(back.config) == _settings(original.config)
+    assert (back.horizon, back.steps, back.d_min, back.ego_length) == (30, 200, 1.5, crio.vehicle_parameters("commonroad:2")["length"])
+
+
+def test_import_config_is_json_and_names_the_file(exported):
     back = scenarios.load(str(exported))
     text = json.dumps(back.config)
     assert crio.hashlib.sha256(exported.read_bytes()).hexdigest() in text
