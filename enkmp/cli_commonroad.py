@@ -86,7 +86,7 @@ def cmd_export_commonroad(args) -> int:
         cr, problems = write_commonroad(scenario, args.out, steps)
     except ValueError as exc:
         raise _usage(exc) from None
-    side = write_sidecar(scenario, args.out)
+    side = write_sidecar(scenario, args.out, steps)
     k_end = (scenario.steps if steps is None else steps) + scenario.horizon
     print(f"wrote {args.out}: {len(cr.lanelet_network.lanelets)} lanelets ({scenario.road.lanes} lanes x "
           f"{len(cr.lanelet_network.lanelets) // scenario.road.lanes} sections), {len(cr.dynamic_obstacles)} dynamic "
@@ -147,10 +147,12 @@ def cmd_verify(args) -> int:
 
 def add_commands(sub) -> None:
     """Register `export-commonroad` and `verify` on the `enkmp` subparsers."""
+    from .cli import _positive_int
+
     ex = sub.add_parser("export-commonroad", help="write a scenario (and a stored run's trajectory) as CommonRoad XML")
     ex.add_argument("scenario", help="built-in name, TOML or CommonRoad file")
     ex.add_argument("out", help="CommonRoad scenario file to write (.xml)")
-    ex.add_argument("--steps", type=int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
+    ex.add_argument("--steps", type=_positive_int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
     ex.add_argument("--db", default="results.db", help="results store of --run (default: results.db)")
     ex.add_argument("--run", default=None, metavar="KEY", help="also write this stored run's ego trajectory as a solution")
     ex.add_argument("--solution", default=None, help="solution file (default: OUT with .solution before the suffix)")

@@ -209,9 +209,10 @@ SETTINGS = {"": ("name", "description", "dt", "steps", "horizon", "plant", "mode
             "safety": None, "lane_change": None}
 
 
-def sidecar_text(scenario) -> str:
+def sidecar_text(scenario, steps: int | None = None) -> str:
     """The scenario's NMPC settings as sidecar TOML (see the module docstring): what a
-    CommonRoad file cannot carry, so that an export loads back as the same scenario."""
+    CommonRoad file cannot carry, so that an export loads back as the same scenario
+    (with `steps`, the episode length the export's trajectories were written for)."""
     import json
 
     cfg = scenario.config
@@ -225,16 +226,18 @@ def sidecar_text(scenario) -> str:
             lines.append(f"\n[{table}]")
         for name in names:
             value = values[name]
+            if table == "" and name == "steps" and steps is not None:
+                value = int(steps)
             if table == "" and name == "model" and value not in ("nn", "bicycle"):
                 value = str((Path(scenario.source).parent / value).resolve())
             lines.append(f"{name} = {json.dumps(value)}")
     return "\n".join(lines) + "\n"
 
 
-def write_sidecar(scenario, path) -> Path:
-    """Write `sidecar_text(scenario)` next to the CommonRoad file `path`, atomically; returns its path."""
+def write_sidecar(scenario, path, steps: int | None = None) -> Path:
+    """Write `sidecar_text(scenario, steps)` next to the CommonRoad file `path`, atomically; returns its path."""
     side = sidecar_of(path)
-    _atomic(side, lambda tmp: Path(tmp).write_text(sidecar_text(scenario)))
+    _atomic(side, lambda tmp: Path(tmp).write_text(sidecar_text(scenario, steps)))
     return side
 
 

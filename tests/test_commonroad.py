@@ -385,3 +385,10 @@ def test_a_yawed_corner_off_the_road_is_reported_as_a_disagreement(overtake):
     assert not report["agree"] and report["off_road_steps"] == [0]
     corner = e + 2.25 * math.sin(0.2) + 0.9 * math.cos(0.2) - overtake.road.half_width
     assert report["off_road_detail"][0]["footprint_excess_m"] == pytest.approx(corner, abs=1e-9)
+
+
+def test_a_shorter_export_loads_back_with_its_own_episode_length(tmp_path):
+    assert main(["export-commonroad", "overtake", str(tmp_path / "short.xml"), "--steps", "60"]) == 0
+    back = scenarios.load(str(tmp_path / "short.xml"))
+    assert back.steps == 60
+    assert np.all(np.abs(back.obstacles_at(60 + back.horizon)[:, :2]) < 1e4)  # still there at the last prediction
