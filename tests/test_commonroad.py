@@ -51,6 +51,7 @@ def _offset(s, e):
 def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0), (60.0, 1, 10.0))):
     """Write a two-lane road (one lanelet per lane over the whole curve, or two sections when
     `successors_of_first` asks for a fork) with obstacles (s, lane, speed) to `path`."""
+    from commonroad.common.common_lanelet import LaneletType
     from commonroad.common.file_writer import CommonRoadFileWriter
     from commonroad.common.util import FileFormat, Interval
     from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
@@ -72,7 +73,8 @@ def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0)
         left, right = centre(i) + LANE / 2, centre(i) - LANE / 2
         adj = dict(adjacent_left=10 * (i + 2) if i + 1 < lanes else None,
                    adjacent_left_same_direction=True if i + 1 < lanes else None,
-                   adjacent_right=10 * i if i > 0 else None, adjacent_right_same_direction=True if i > 0 else None)
+                   adjacent_right=10 * i if i > 0 else None, adjacent_right_same_direction=True if i > 0 else None,
+                   lanelet_type={LaneletType.COUNTRY})
         part = s[:split]
         succ = [] if not successors_of_first else ([100, 200] if i == 0 else [300 + i])
         sc.lanelet_network.add_lanelet(Lanelet(_offset(part, np.full_like(part, left)), _offset(part, np.full_like(part, centre(i))),
@@ -83,7 +85,8 @@ def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0)
             for t in targets:
                 sc.lanelet_network.add_lanelet(Lanelet(_offset(rest, np.full_like(rest, left)),
                                                        _offset(rest, np.full_like(rest, centre(i))),
-                                                       _offset(rest, np.full_like(rest, right)), t, predecessor=[10 * (i + 1)]))
+                                                       _offset(rest, np.full_like(rest, right)), t, predecessor=[10 * (i + 1)],
+                                                       lanelet_type={LaneletType.COUNTRY}))
     for m, (s0, lane, v) in enumerate(obstacles):
         k = np.arange(0, 200)
         sk = s0 + v * 0.1 * k
@@ -202,6 +205,7 @@ def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
     with pytest.raises(scenarios.ScenarioError, match="no adjacent lane"):
         scenarios.load(str(_write_cr(tmp_path / "one.xml", lanes=1, obstacles=())))
     # A route with a right-angle corner: no chain of arcs of radius >= 10 m follows it.
+    from commonroad.common.common_lanelet import LaneletType
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.file_writer import CommonRoadFileWriter
     from commonroad.common.util import FileFormat
@@ -216,7 +220,8 @@ def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
         c = i * LANE - LANE / 2
         sc.lanelet_network.add_lanelet(Lanelet(pts(c + LANE / 2), pts(c), pts(c - LANE / 2), 10 * (i + 1),
                                                adjacent_left=20 if i == 0 else None, adjacent_left_same_direction=True if i == 0 else None,
-                                               adjacent_right=10 if i == 1 else None, adjacent_right_same_direction=True if i == 1 else None))
+                                               adjacent_right=10 if i == 1 else None, adjacent_right_same_direction=True if i == 1 else None,
+                                               lanelet_type={LaneletType.COUNTRY}))
     bad = tmp_path / "corner.xml"
     CommonRoadFileWriter(sc, pps, author="t", affiliation="t", source="t", tags=set(),
                          file_format=FileFormat.XML).write_to_file(str(bad), OverwriteExistingFile.ALWAYS)
