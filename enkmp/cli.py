@@ -324,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "a scenario names it in its model field)")
     tm.add_argument("--quiet", action="store_true")
     tm.set_defaults(func=cmd_train_model)
+
+    from .cli_commonroad import add_commands  # export-commonroad, verify (the commonroad extra)
+    add_commands(sub)
     return parser
 
 
