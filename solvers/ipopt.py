@@ -1,5 +1,11 @@
-"""Gradient NMPC: multiple shooting with CasADi and Ipopt, the strongest honest baseline."""
+"""Gradient NMPC: multiple shooting with CasADi and Ipopt, the strongest honest baseline.
+
+`Shooting` (the multiple-shooting layout, its stage functions and its warm start) is shared
+with the real-time-iteration planner `solvers.sqp_rti`.
+"""
 from __future__ import annotations
+
+from collections import OrderedDict
 
 import numpy as np
 
@@ -7,99 +13,230 @@ from . import stable_name
 from .base import Plan, Problem, check_integer, check_number, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+CACHE_SIZE = 8  # NLPs kept per planner; only constraints without casadi_param make more than one per problem
+
+
+def is_parametric(constraint) -> bool:
+    """Whether `constraint` offers its per-step data as a parameter (``casadi_param``,
+    ``params``, ``param_size``, as `solvers.constraints.AffineFeatureConstraint` does)."""
+    return all(hasattr(constraint, a) for a in ("casadi_param", "params", "param_size"))
+
+
+def structure_key(problem: Problem) -> tuple:
+    """What a CasADi build for `problem` depends on: the model, H and each constraint's
+    form. A parametric constraint is named by its symbolic graph (so constants baked into
+    it, such as a safety margin, are part of the key); any other constraint by its identity,
+    since its numeric per-step `casadi` form carries its data."""
+    import casadi as ca
+
+    xs, us = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
+    parts = []
+    for c in problem.constraints:
+        if is_parametric(c):
+            parts.append(("param", c.ng, c.param_size, str(c.casadi_param(xs, us, ca.SX.sym("theta", c.param_size)))))
+        else:
+            parts.append(("fixed", id(c)))
+    return (id(problem.model), problem.horizon, tuple(parts))
+
+
+class Shooting:
+    """The direct multiple-shooting layout (Bock and Plitt, 1984) of one problem structure
+    and its CasADi SX stage functions, built once.
+
+    Decision vector w = [vec(X) (nx, H+1); vec(U) (nu, H+1)], column-major (one column per
+    step), i.e. ``[states.ravel(); controls.ravel()]`` for states (H+1, nx), controls (H+1, nu).
+    Constraint rows, in this order:
+
+        x0 row        X_0 - x0                              (nx)
+        dynamics rows f(X_t, U_t) - X_{t+1}, t = 0..H-1     (nx H)
+        constraint c  vec(G_c), G_c[:, t] = g_c(X_t, U_t)   (ng_c (H+1)) for each c
+
+    step:        Function (nx, 1), (nu, 1) -> (nx, 1), the model's ``casadi_step``.
+    step_jac:    (with `jacobians`) Function mapped over H stages:
+                 X (nx, H), U (nu, H) -> f (nx, H), [A_t B_t] stacked (nx, H (nx+nu)).
+    constraints: per constraint, Function X (nx, H+1), U (nu, H+1), Theta (p_c, H+1) ->
+                 G_c (ng_c, H+1) [and, with `jacobians`, dG_c/d(x_t, u_t) stacked
+                 (ng_c, (H+1)(nx+nu))]. A parametric constraint is one mapped SX function of
+                 its step data theta (p_c = param_size); any other is built from its numeric
+                 ``casadi(x, u, t)`` at each t (p_c = 0), so its data is baked in.
+    """
+
+    def __init__(self, problem: Problem, jacobians: bool = False):
+        import casadi as ca
+
+        H, nx, nu = problem.horizon, problem.nx, problem.nu
+        self.H, self.nx, self.nu = H, nx, nu
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        z = ca.vertcat(xs, us)
+        outputs = (lambda g: [g, ca.jacobian(g, z)]) if jacobians else (lambda g: [g])
+        fx = problem.model.casadi_step(xs, us)
+        self.step = ca.Function("f", [xs, us], [fx])
+        if jacobians:  # a single-stage SX Jacobian mapped over the horizon: far cheaper than one of the mapped graph
+            self.step_jac = ca.Function("fJ", [xs, us], outputs(fx)).map(H)
+        self.constraints, self.param_sizes, self.constraint_sizes = [], [], []
+        for i, c in enumerate(problem.constraints):
+            if is_parametric(c):
+                th = ca.SX.sym("theta", c.param_size)
+                fun = ca.Function(f"g{i}", [xs, us, th], outputs(c.casadi_param(xs, us, th))).map(H + 1)
+                size = c.param_size
+            else:
+                X, U = ca.SX.sym("X", nx, H + 1), ca.SX.sym("U", nu, H + 1)
+                stages = [ca.Function(f"g{i}_{t}", [xs, us], outputs(c.casadi(xs, us, t)))(X[:, t], U[:, t])
+                          for t in range(H + 1)]
+                fun = ca.Function(f"g{i}", [X, U, ca.SX.sym("theta", 0, H + 1)],
+                                  [ca.horzcat(*[s[k] for s in stages]) for k in range(len(stages[0]))])
+                size = 0
+            if fun.size_out(0) != (c.ng, H + 1):
+                raise ValueError(f"Problem.constraints[{i}]: {type(c).__name__}.casadi gives {fun.size_out(0)[0]} "
+                                 f"outputs per step, ng = {c.ng}")
+            self.constraints.append(fun)
+            self.param_sizes.append(size)
+            self.constraint_sizes.append(c.ng)
+        self.n_eq = nx * (H + 1)
+        self.n_ineq = sum(self.constraint_sizes) * (H + 1)
+
+    # --- numeric data ---------------------------------------------------------------------
+    def theta(self, problem: Problem) -> list[np.ndarray]:
+        """Each constraint's step data, (p_c, H+1)."""
+        H = self.H
+        return [np.stack([c.params(t) for t in range(H + 1)], axis=1) if size else np.zeros((0, H + 1))
+                for c, size in zip(problem.constraints, self.param_sizes)]
+
+    def constraint_upper(self, problem: Problem) -> np.ndarray:
+        """(n_ineq,) the upper bound of every constraint row: 0 where `problem.binding`,
+        +inf where not (state-only constraints at t = 0), in the row layout above."""
+        binding, parts, col = problem.binding, [], 0
+        for ng in self.constraint_sizes:
+            parts.append(np.where(binding[:, col:col + ng].ravel(), 0.0, np.inf))
+            col += ng
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def unpack(self, w: np.ndarray):
+        """w -> states (H+1, nx), controls (H+1, nu)."""
+        n_x = self.nx * (self.H + 1)
+        return w[:n_x].reshape(self.H + 1, self.nx), w[n_x:].reshape(self.H + 1, self.nu)
+
+    @staticmethod
+    def pack(states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        return np.concatenate([states.ravel(), controls.ravel()])
+
+    # --- warm start -----------------------------------------------------------------------
+    def initial_guess(self, problem: Problem, previous=None):
+        """The point a solve starts from: states (H+1, nx), controls (H+1, nu).
+
+        With `previous` = (states, controls) of the last solve, that solution shifted by one
+        step: controls as `shift`, states X_{t+1} at t with X_0 = ``problem.x0`` (the
+        measured state, not the old prediction) and the new last state f(X_H, U_H), so the
+        tail obeys the model. Otherwise ``problem.warm_start`` (or zero controls), clipped
+        to the bounds and rolled out from x0.
+        """
+        if previous is not None:
+            states, controls = previous
+            last = np.asarray(problem.model.step(states[-1], controls[-1]), dtype=np.float64)
+            return np.vstack([problem.x0, states[2:], last]), shift(controls)
+        controls = problem.warm_start if problem.warm_start is not None else np.zeros((self.H + 1, self.nu))
+        controls = np.clip(controls, problem.u_min, problem.u_max)
+        return problem.rollout(controls), controls
+
+    def shift_duals(self, lam_g: np.ndarray, problem: Problem) -> np.ndarray:
+        """The multipliers of the constraint rows of the last solve, moved one step earlier
+        for the next problem.
+
+        Write mu_t for the multiplier of the row that pins X_t with coefficient -1: the
+        dynamics row t-1 holds mu_t, and the x0 row, which has coefficient +1, holds -mu_0.
+        Stationarity in X_t then reads dJ/dX_t - mu_t + A_t' mu_{t+1} + ... = 0 at every t,
+        and the next problem's mu'_t = mu_{t+1}: its x0 row gets -mu_1 (minus the old first
+        dynamics row), its dynamics row t the old row t+1, the last repeated. Constraint
+        rows shift per step, the last repeated; rows not `binding` in the next problem get 0.
+        """
+        nx, H = self.nx, self.H
+        mu = lam_g[:self.n_eq].reshape(H + 1, nx).copy()
+        mu[0] = -mu[0]
+        mu = shift(mu)
+        mu[0] = -mu[0]
+        blocks, start = [mu.ravel()], self.n_eq
+        for ng in self.constraint_sizes:
+            size = ng * (H + 1)
+            blocks.append(shift(lam_g[start:start + size].reshape(H + 1, ng)).ravel())
+            start += size
+        out = np.concatenate(blocks)
+        out[self.n_eq:][np.isinf(self.constraint_upper(problem))] = 0.0
+        return out
+
+    def shift_control_duals(self, lam_u: np.ndarray) -> np.ndarray:
+        """The multipliers of the control bounds, (nu (H+1),), moved one step earlier."""
+        return shift(lam_u.reshape(self.H + 1, self.nu)).ravel()
 
 
 class _NLP:
-    """The multiple-shooting NLP of one problem structure (model, H, constraint kinds), built
-    once; everything that changes between solves is a parameter:
+    """The multiple-shooting NLP of one problem structure, built once; everything that
+    changes between solves is a parameter:
 
         min  sum_t (x_t - r_t)' R (x_t - r_t) + u_t' Q u_t
-        s.t. x_0 = x0,  x_{t+1} = f(x_t, u_t),  g_c(x_t, u_t, theta_c,t) <= 0,  u_min <= u_t <= u_max
+        s.t. x_0 = x0,  x_{t+1} = f(x_t, u_t),  g_c(x_t, u_t, theta_c,t) <= 0 where binding,
+             u_min <= u_t <= u_max
 
-    Decision vector w = [vec(X) (nx, H+1); vec(U) (nu, H+1)], column-major (one column per
-    step); parameters p = [x0; vec(ref); vec(R); vec(Q); vec(theta_1); ...].
+    w and the rows as in `Shooting`; parameters p = [x0; vec(ref); vec(R); vec(Q);
+    vec(Theta_1); ...].
     """
 
     def __init__(self, problem: Problem, opts: dict):
         import casadi as ca
 
-        model, H, nx, nu = problem.model, problem.horizon, problem.nx, problem.nu
-        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-        f = ca.Function("f", [xs, us], [model.casadi_step(xs, us)])
+        self.shooting = sh = Shooting(problem)
+        H, nx, nu = sh.H, sh.nx, sh.nu
         X, U = ca.MX.sym("X", nx, H + 1), ca.MX.sym("U", nu, H + 1)
         x0, ref = ca.MX.sym("x0", nx), ca.MX.sym("ref", nx, H + 1)
         R, Q = ca.MX.sym("R", nx, nx), ca.MX.sym("Q", nu, nu)
         E = X - ref
         cost = ca.sum1(ca.sum2(E * ca.mtimes(R, E))) + ca.sum1(ca.sum2(U * ca.mtimes(Q, U)))
-        g = [X[:, 0] - x0, ca.vec(f.map(H)(X[:, :H], U[:, :H]) - X[:, 1:])]
+        g = [X[:, 0] - x0, ca.vec(sh.step.map(H)(X[:, :H], U[:, :H]) - X[:, 1:])]
         params = [x0, ca.vec(ref), ca.vec(R), ca.vec(Q)]
-        self.constraint_sizes = []
-        for i, c in enumerate(problem.constraints):
-            th = ca.SX.sym("theta", c.param_size)
-            gc = ca.Function(f"g{i}", [xs, us, th], [c.casadi_param(xs, us, th)])
-            theta = ca.MX.sym(f"theta{i}", c.param_size, H + 1)
-            g.append(ca.vec(gc.map(H + 1)(X, U, theta)))
+        for i, (fun, size) in enumerate(zip(sh.constraints, sh.param_sizes)):
+            theta = ca.MX.sym(f"theta{i}", size, H + 1)
+            g.append(ca.vec(fun(X, U, theta)))
             params.append(ca.vec(theta))
-            self.constraint_sizes.append(c.ng)
-        self.n_eq = nx * (H + 1)
-        self.n_ineq = sum(self.constraint_sizes) * (H + 1)
         nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
-        self.nx, self.nu, self.H = nx, nu, H
-        self.lbg = np.concatenate([np.zeros(self.n_eq), np.full(self.n_ineq, -np.inf)])
-        self.ubg = np.zeros(self.n_eq + self.n_ineq)
+        self.lbg = np.concatenate([np.zeros(sh.n_eq), np.full(sh.n_ineq, -np.inf)])
 
     def parameters(self, problem: Problem) -> np.ndarray:
-        H = self.H
-        parts = [problem.x0, problem.reference.T.ravel(order="F"), problem.state_weight.ravel(order="F"),
+        parts = [problem.x0, problem.reference.ravel(), problem.state_weight.ravel(order="F"),
                  problem.input_weight.ravel(order="F")]
-        for c in problem.constraints:
-            parts.append(np.stack([c.params(t) for t in range(H + 1)], axis=1).ravel(order="F"))
-        return np.concatenate(parts)
+        return np.concatenate(parts + [th.ravel(order="F") for th in self.shooting.theta(problem)])
 
-    def bounds(self, problem: Problem):
-        n_x = self.nx * (self.H + 1)
-        lbx = np.concatenate([np.full(n_x, -np.inf), np.tile(problem.u_min, self.H + 1)])
-        ubx = np.concatenate([np.full(n_x, np.inf), np.tile(problem.u_max, self.H + 1)])
-        return lbx, ubx
-
-    def unpack(self, w: np.ndarray):
-        n_x = self.nx * (self.H + 1)
-        return w[:n_x].reshape(self.H + 1, self.nx), w[n_x:].reshape(self.H + 1, self.nu)
-
-    def pack(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        return np.concatenate([states.ravel(), controls.ravel()])
-
-    def shift_duals(self, lam_g: np.ndarray) -> np.ndarray:
-        """The multipliers of the previous solve moved one step earlier, block by block."""
-        blocks, start = [], 0
-        for rows in [self.nx] + [s for s in self.constraint_sizes]:
-            size = rows * (self.H + 1)
-            blocks.append(shift(lam_g[start:start + size].reshape(self.H + 1, rows)).ravel())
-            start += size
-        return np.concatenate(blocks)
+    def bounds(self, problem: Problem) -> dict:
+        sh = self.shooting
+        n_x = sh.nx * (sh.H + 1)
+        return dict(lbx=np.concatenate([np.full(n_x, -np.inf), np.tile(problem.u_min, sh.H + 1)]),
+                    ubx=np.concatenate([np.full(n_x, np.inf), np.tile(problem.u_max, sh.H + 1)]),
+                    lbg=self.lbg, ubg=np.concatenate([np.zeros(sh.n_eq), sh.constraint_upper(problem)]))
 
 
 class Ipopt:
     """Gradient-based NMPC (the paper's "Optimization" baseline): direct multiple shooting
     (Bock and Plitt, 1984) over ``problem.model.casadi_step`` with CasADi (Andersson et al.,
     Math. Prog. Comp., 2019), solved by the interior-point method Ipopt (Waechter and
-    Biegler, Math. Prog., 2006) with MUMPS, every constraint hard.
+    Biegler, Math. Prog., 2006) with MUMPS, every binding constraint hard (`Problem.binding`:
+    state-only constraints are not imposed at t = 0).
 
-    The NLP is built once per (model, horizon, constraint structure): x0, the reference,
-    the weights and each constraint's step data (``casadi_param``) are parameters, so a
-    solve rebuilds nothing. Each solve is warm-started, primal and dual, from the previous
-    solution shifted by one step when the problem carries a warm start; otherwise from
-    the problem's warm start (or zero controls) rolled out through the model. By default
-    only the primal point is warm-started and the barrier parameter is adaptive: on
-    `overtake` that took 8-9 iterations per step at both H = 40 and H = 60, where the
-    dual warm start (``dual_warm_start=True``, Ipopt's warm_start_init_point) took 3 at
-    H = 40 but 10-25 at H = 60, and the monotone default 7-40.
+    The NLP is built once per structure (`structure_key`): x0, the reference, the weights
+    and each parametric constraint's step data (``casadi_param``) are parameters, so a
+    solve rebuilds nothing. A constraint with only the numeric ``casadi(x, u, t)`` form is
+    built into the NLP with its data, so a problem with a new such constraint object costs
+    a new NLP build (~0.5 s with the NN model; the last few are cached by identity).
+
+    Each solve starts from the previous solution shifted by one step (x_0 the measured
+    state; `Shooting.initial_guess`) when the problem carries a warm start, otherwise from
+    the problem's warm start (or zero controls) rolled out through the model. With
+    ``dual_warm_start`` the multipliers are shifted too (`Shooting.shift_duals`) and Ipopt
+    starts from them (warm_start_init_point), barely pushed off the bounds. By default only
+    the primal point is warm-started and the barrier parameter is adaptive (see the README
+    for the iteration counts of both on `overtake`).
 
     A solve that Ipopt does not report as successful returns its last iterate (or, if that
-    is not finite, the shifted previous plan) with Ipopt's return status as the status;
-    nothing is raised. Constraints must offer ``casadi_param`` (as
-    `solvers.constraints.AffineFeatureConstraint` does).
+    is not finite, the problem's warm start) with Ipopt's return status as the status;
+    nothing is raised.
 
     max_iter:      Ipopt iteration limit.
     max_cpu_time:  Ipopt's CPU-time limit (s); CPU, not wall-clock, time.
@@ -129,11 +266,11 @@ class Ipopt:
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
                                 dual_warm_start=self.dual_warm_start)
-        self._nlps: dict = {}
+        self._nlps: OrderedDict = OrderedDict()
         self.reset(0)
 
     def reset(self, seed: int) -> None:
-        self._last = None  # (structure key, w, lam_x, lam_g) of the previous solve
+        self._last = None  # (structure key, states, controls, lam_x, lam_g) of the previous solve
 
     def _options(self) -> dict:
         opts = {
@@ -152,48 +289,47 @@ class Ipopt:
                          "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6})
         return opts
 
-    @staticmethod
-    def _structure(problem: Problem):
-        for i, c in enumerate(problem.constraints):
-            if not hasattr(c, "casadi_param") or not hasattr(c, "params"):
-                raise ValueError(f"ipopt: Problem.constraints[{i}] ({type(c).__name__}) offers no casadi_param/params")
-        return (id(problem.model), problem.horizon, tuple((type(c), c.ng, c.param_size) for c in problem.constraints))
+    def _nlp(self, problem: Problem):
+        key = structure_key(problem)
+        if key not in self._nlps:
+            # the model and constraints are kept so that the ids in the key stay valid
+            self._nlps[key] = (problem.model, problem.constraints, _NLP(problem, self._options()))
+            while len(self._nlps) > CACHE_SIZE:
+                self._nlps.popitem(last=False)
+        self._nlps.move_to_end(key)
+        return key, self._nlps[key][2]
 
     def prepare(self, problem: Problem) -> None:
         """Build (untimed, once) the NLP for this problem's structure."""
-        key = self._structure(problem)
-        if key not in self._nlps:
-            self._nlps[key] = (problem.model, _NLP(problem, self._options()))  # the model is kept so its id stays valid
+        self._nlp(problem)
+
+    def start(self, problem: Problem, key, nlp: _NLP) -> dict:
+        """The initial point of the solve of `problem`: x0, and with ``dual_warm_start``
+        lam_x0 and lam_g0 (the previous solve's, shifted)."""
+        sh = nlp.shooting
+        warm = self._last is not None and self._last[0] == key and problem.warm_start is not None
+        states, controls = sh.initial_guess(problem, self._last[1:3] if warm else None)
+        args = {"x0": sh.pack(states, controls)}
+        if warm and self.dual_warm_start:
+            lam_x, lam_g = self._last[3:]
+            n_x = sh.nx * (sh.H + 1)
+            args["lam_x0"] = np.concatenate([np.zeros(n_x), sh.shift_control_duals(lam_x[n_x:])])
+            args["lam_g0"] = sh.shift_duals(lam_g, problem)
+        return args
 
     def plan(self, problem: Problem) -> Plan:
-        key = self._structure(problem)
-        self.prepare(problem)
-        nlp = self._nlps[key][1]
-        args = dict(p=nlp.parameters(problem), lbg=nlp.lbg, ubg=nlp.ubg)
-        args["lbx"], args["ubx"] = nlp.bounds(problem)
-        if self._last is not None and self._last[0] == key and problem.warm_start is not None:
-            _, w, lam_x, lam_g = self._last
-            states, controls = nlp.unpack(w)
-            args["x0"] = nlp.pack(shift(states), shift(controls))
-            if self.dual_warm_start:
-                args["lam_x0"] = np.concatenate([shift(a.reshape(nlp.H + 1, -1)).ravel()
-                                                 for a in np.split(lam_x, [nlp.nx * (nlp.H + 1)])])
-                args["lam_g0"] = nlp.shift_duals(lam_g)
-        else:
-            controls = problem.warm_start if problem.warm_start is not None else np.zeros((problem.horizon + 1, problem.nu))
-            controls = np.clip(controls, problem.u_min, problem.u_max)
-            args["x0"] = nlp.pack(problem.rollout(controls), controls)
-        sol = nlp.solver(**args)
+        key, nlp = self._nlp(problem)
+        sh = nlp.shooting
+        sol = nlp.solver(p=nlp.parameters(problem), **nlp.bounds(problem), **self.start(problem, key, nlp))
         stats = nlp.solver.stats()
         return_status = stats.get("return_status", "unknown")
-        w = np.array(sol["x"]).ravel()
         status = "ok" if stats.get("success", False) and return_status in SUCCESS else return_status
-        states, controls = nlp.unpack(w)
-        if not np.all(np.isfinite(controls)):
-            controls = shift(problem.warm_start) if problem.warm_start is not None else np.zeros_like(controls)
-            self._last = None
+        states, controls = sh.unpack(np.array(sol["x"]).ravel())
+        if np.all(np.isfinite(controls)) and np.all(np.isfinite(states)):
+            self._last = (key, states, controls, np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
         else:
-            self._last = (key, w, np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
+            controls = problem.warm_start if problem.warm_start is not None else np.zeros_like(controls)
+            self._last = None
         controls = np.clip(controls, problem.u_min, problem.u_max)
         return Plan.from_controls(problem, controls, status=status, iterations=int(stats.get("iter_count", -1)),
                                   ipopt_status=return_status, objective=float(sol["f"]),
