@@ -81,7 +81,7 @@ class Shooting:
                 size = c.param_size
             else:
                 X, U = ca.SX.sym("X", nx, H + 1), ca.SX.sym("U", nu, H + 1)
-                stages = [ca.Function(f"g{i}_{t}", [xs, us], outputs(c.casadi(xs, us, t)))(X[:, t], U[:, t])
+                stages = [ca.Function(f"g{i}_{t}", [xs, us], outputs(c.casadi(xs, us, t))).call([X[:, t], U[:, t]])
                           for t in range(H + 1)]
                 fun = ca.Function(f"g{i}", [X, U, ca.SX.sym("theta", 0, H + 1)],
                                   [ca.horzcat(*[s[k] for s in stages]) for k in range(len(stages[0]))])

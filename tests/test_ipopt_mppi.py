@@ -45,6 +45,157 @@ def test_ipopt_reports_an_infeasible_problem():
     assert np.all(np.isfinite(plan.controls))
 
 
+def _next_problem(p, plan, x0=None):
+    """The problem one step later on a stationary reference: x0 the plan's x1 (or `x0`)."""
+    return dataclasses.replace(p, x0=plan.states[1] if x0 is None else x0, warm_start=solvers.shift(plan.controls))
+
+
+@pytest.mark.parametrize("box", [1e3, 0.5])
+def test_ipopt_dual_warm_start_starts_from_the_next_problems_multipliers(box):
+    # LQ tracking: the shifted problem is the tail of this one plus one step at the end, so
+    # its true multipliers equal the shifted ones away from the horizon's tail
+    H = 40
+    p0 = tracking_problem(H=H, box=box, input_weight=0.01)
+    planner = solvers.make("ipopt", tol=1e-10, dual_warm_start=True)
+    plan = planner.plan(p0)
+    p1 = _next_problem(p0, plan)
+    key, nlp = planner._nlp(p1)
+    start = planner.start(p1, key, nlp)
+    exact = solvers.make("ipopt", tol=1e-10)
+    exact.plan(p1)
+    lam_x, lam_g = exact._last[3:]
+    head = slice(0, 2 * (H // 2))  # the x0 row and the dynamics rows of the first half
+    assert np.abs(lam_g[:2]).max() > 1.0  # the x0 row's multiplier is not trivially zero
+    np.testing.assert_allclose(start["lam_g0"][head], lam_g[head], atol=1e-3)  # interior point: mu ~ tol
+    n_x = 2 * (H + 1)
+    if box < 1:
+        assert np.abs(lam_x[n_x:n_x + 3]).min() > 1e-2  # the box binds at the start
+    np.testing.assert_allclose(start["lam_x0"][n_x:n_x + H // 2], lam_x[n_x:n_x + H // 2], atol=1e-3)
+
+
+def test_ipopt_primal_start_begins_at_the_measured_state():
+    p0 = tracking_problem(H=10, box=1e3, input_weight=0.01)
+    planner = solvers.make("ipopt", tol=1e-10)
+    plan = planner.plan(p0)
+    p1 = _next_problem(p0, plan, x0=plan.states[1] + [0.05, -0.1])  # the plant drifted off the prediction
+    key, nlp = planner._nlp(p1)
+    states, controls = nlp.shooting.unpack(planner.start(p1, key, nlp)["x0"])
+    np.testing.assert_array_equal(states[0], p1.x0)
+    np.testing.assert_allclose(states[1:-1], plan.states[2:], atol=1e-8)
+    np.testing.assert_allclose(states[-1], p1.model.step(plan.states[-1], plan.controls[-1]), atol=1e-8)
+    np.testing.assert_allclose(controls, solvers.shift(plan.controls), atol=1e-12)
+
+
+def test_ipopt_non_finite_solution_falls_back_to_the_warm_start_as_given(monkeypatch):
+    p0 = tracking_problem(H=10, box=0.5, input_weight=0.01)
+    warm = np.linspace(-0.4, 0.4, 11)[:, None]
+    p = dataclasses.replace(p0, warm_start=warm)
+    planner = solvers.make("ipopt")
+    _, nlp = planner._nlp(p)
+    n = nlp.shooting.n_eq + 11
+    monkeypatch.setattr(nlp, "solver", _NaNSolver(n, nlp.shooting.n_eq + nlp.shooting.n_ineq))
+    plan = planner.plan(p)
+    assert plan.status == "Invalid_Number_Detected"
+    np.testing.assert_array_equal(plan.controls, warm)
+
+
+class _NaNSolver:
+    """Stands in for the CasADi solver: returns NaNs, as an Ipopt that met a NaN does."""
+
+    def __init__(self, n, m):
+        self.n, self.m = n, m
+
+    def __call__(self, **args):
+        return {"x": np.full(self.n, np.nan), "lam_x": np.zeros(self.n), "lam_g": np.zeros(self.m), "f": np.nan}
+
+    def stats(self):
+        return {"return_status": "Invalid_Number_Detected", "success": False, "iter_count": 3}
+
+
+class Cap:
+    """A user's own constraint with only the documented forms (no casadi_param): the
+    position x_0 <= cap_t, cap_t = cap + slope t, so its data differ per step."""
+
+    ng = 1
+
+    def __init__(self, cap, slope=0.0):
+        self.cap, self.slope = cap, slope
+
+    def __call__(self, x, u, t):
+        return np.asarray(x)[..., :1] - (self.cap + self.slope * np.asarray(t))[..., None]
+
+    def casadi(self, x, u, t):
+        return x[0] - (self.cap + self.slope * t)
+
+    def torch(self, x, u, t):
+        return x[..., :1] - (self.cap + self.slope * t)
+
+
+def _capped_qp(p, cap, slope):
+    import cvxpy as cp
+
+    H, A, B = p.horizon, p.model.A, p.model.B
+    U, X = cp.Variable((H + 1, 1)), cp.Variable((H + 1, 2))
+    cons = [X[0] == p.x0, U >= p.u_min, U <= p.u_max]
+    cons += [X[t + 1] == A @ X[t] + B @ U[t] for t in range(H)]
+    cons += [X[t, 0] <= cap + slope * t for t in range(1, H + 1)]
+    obj = sum(cp.quad_form(X[t] - p.reference[t], p.state_weight) + cp.quad_form(U[t], p.input_weight) for t in range(H + 1))
+    cp.Problem(cp.Minimize(obj), cons).solve(solver=cp.OSQP, eps_abs=1e-11, eps_rel=1e-11, max_iter=1_000_000)
+    return U.value
+
+
+def test_ipopt_takes_a_constraint_with_only_a_casadi_form():
+    p0 = tracking_problem(H=20, box=2.0, input_weight=0.01)
+    planner = solvers.make("ipopt", tol=1e-10)
+    for cap, slope in ((0.6, 0.0), (0.4, 0.01)):  # a new object with other data: a new NLP, not the cached one
+        p = dataclasses.replace(p0, constraints=(Cap(cap, slope),))
+        plan = planner.plan(p)
+        assert plan.status == "ok"
+        assert plan.states[:, 0].max() == pytest.approx(cap + slope * plan.states[:, 0].argmax(), abs=1e-6)  # binds
+        np.testing.assert_allclose(plan.controls, _capped_qp(p, cap, slope), atol=1e-5)
+
+
+class CapFeature(AffineFeatureConstraint):
+    """x_0 <= cap with cap a constant baked into `from_features`, not part of theta."""
+
+    ng = 1
+
+    def __init__(self, H, cap):
+        F = np.zeros((H + 1, 3, 1))
+        F[:, 0, 0] = 1.0
+        super().__init__(F, np.zeros((H + 1, 1)), nx=2)
+        self.cap = cap
+
+    def from_features(self, q, xp):
+        return q - self.cap
+
+
+def test_ipopt_rebuilds_for_a_parametric_constraint_with_other_constants():
+    p0 = tracking_problem(H=20, box=2.0, input_weight=0.01)
+    planner = solvers.make("ipopt", tol=1e-10)
+    for cap in (0.6, 0.4):
+        plan = planner.plan(dataclasses.replace(p0, constraints=(CapFeature(20, cap),)))
+        assert plan.status == "ok" and plan.states[:, 0].max() == pytest.approx(cap, abs=1e-6)
+
+
+def _past_the_road_edge(sc, excess=0.3):
+    """The scenario's x0 moved across the road until its side sticks out by `excess` m."""
+    x = np.array(sc.x0, dtype=float)
+    s, _ = sc.road.project(x[:2])
+    x[:2], _ = sc.road.point(s, -(sc.e_max + excess))
+    return x
+
+
+def test_ipopt_does_not_impose_state_only_constraints_at_t0(overtake):
+    x = _past_the_road_edge(overtake)
+    assert overtake.road_excess(x) == pytest.approx(0.3, abs=1e-9)
+    p = overtake.problem_at(0, x, horizon=20)
+    plan = solvers.make("ipopt").plan(p)
+    assert plan.status == "ok", plan.status
+    assert p.violation(plan.states, plan.controls) < 1e-6
+    assert p.constraint_values(plan.states, plan.controls)[0].max() > 0.29  # t = 0 still violates, as given
+
+
 def test_closed_loop_goes_on_when_ipopt_fails(tmp_path):
     # one lane, a stopped car 20 m ahead of an ego doing 14 m/s: no plan keeps d_min
     (tmp_path / "wall.toml").write_text(
