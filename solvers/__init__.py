@@ -24,6 +24,7 @@ _REGISTRY: dict[str, str] = {
     "mppi": "solvers.mppi:MPPI",
     "particle": "solvers.particle:ParticlePlanner",
     "random_shooting": "solvers.random_shooting:RandomShooting",
+    "sqp_rti": "solvers.sqp_rti:SQPRTI",
 }
 
 

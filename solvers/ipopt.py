@@ -52,7 +52,7 @@ class Shooting:
         constraint c  vec(G_c), G_c[:, t] = g_c(X_t, U_t)   (ng_c (H+1)) for each c
 
     step:        Function (nx, 1), (nu, 1) -> (nx, 1), the model's ``casadi_step``.
-    step_jac:    (with `jacobians`) Function mapped over H stages:
+    step_jac:    (with `jacobians`) Function mapped over H stages, in MX:
                  X (nx, H), U (nu, H) -> f (nx, H), [A_t B_t] stacked (nx, H (nx+nu)).
     constraints: per constraint, Function X (nx, H+1), U (nu, H+1), Theta (p_c, H+1) ->
                  G_c (ng_c, H+1) [and, with `jacobians`, dG_c/d(x_t, u_t) stacked
@@ -71,8 +71,14 @@ class Shooting:
         outputs = (lambda g: [g, ca.jacobian(g, z)]) if jacobians else (lambda g: [g])
         fx = problem.model.casadi_step(xs, us)
         self.step = ca.Function("f", [xs, us], [fx])
-        if jacobians:  # a single-stage SX Jacobian mapped over the horizon: far cheaper than one of the mapped graph
-            self.step_jac = ca.Function("fJ", [xs, us], outputs(fx)).map(H)
+        if jacobians:
+            # One stage's Jacobian in MX, mapped over the horizon: MX keeps a network's layers as
+            # matrix products, where SX unrolls them into scalar operations (with the 2 x 128 NN,
+            # ~240k instructions a stage, ~5x slower to evaluate), and the stage map avoids the
+            # Jacobian of the whole mapped graph (~1.5x slower).
+            xm, um = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+            fm = problem.model.casadi_step(xm, um)
+            self.step_jac = ca.Function("fJ", [xm, um], [fm, ca.jacobian(fm, ca.vertcat(xm, um))]).map(H)
         self.constraints, self.param_sizes, self.constraint_sizes = [], [], []
         for i, c in enumerate(problem.constraints):
             if is_parametric(c):
