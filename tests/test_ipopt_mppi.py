@@ -113,22 +113,24 @@ class _NaNSolver:
 
 
 class Cap:
-    """A user's own constraint with only the documented forms (no casadi_param): the
-    position x_0 <= cap_t, cap_t = cap + slope t, so its data differ per step."""
+    """A user's own constraint with only the documented forms (no casadi_param): the state
+    entry x_i <= cap_t, cap_t = cap + slope t, so its data differ per step."""
 
     ng = 1
 
-    def __init__(self, cap, slope=0.0):
-        self.cap, self.slope = cap, slope
+    def __init__(self, cap, slope=0.0, index=0):
+        self.cap, self.slope, self.index = cap, slope, index
 
     def __call__(self, x, u, t):
-        return np.asarray(x)[..., :1] - (self.cap + self.slope * np.asarray(t))[..., None]
+        return np.asarray(x)[..., self.index:self.index + 1] - (self.cap + self.slope * np.asarray(t))[..., None]
 
     def casadi(self, x, u, t):
-        return x[0] - (self.cap + self.slope * t)
+        return x[self.index] - (self.cap + self.slope * t)
 
     def torch(self, x, u, t):
-        return x[..., :1] - (self.cap + self.slope * t)
+        import torch
+
+        return x[..., self.index:self.index + 1] - (self.cap + self.slope * torch.as_tensor(t, dtype=x.dtype))[..., None]
 
 
 def _capped_qp(p, cap, slope):

@@ -1,0 +1,134 @@
+"""The real-time-iteration planner (sqp_rti) against exact QPs, Ipopt's optima and the closed loop."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import enkmp
+import solvers
+from conftest import qp_optimum, tracking_problem
+from test_ipopt_mppi import Cap, _next_problem, _past_the_road_edge
+
+TIGHT = dict(eps_abs=1e-7, eps_rel=1e-7, qp_max_iter=100_000)
+
+
+def _lq(H=20):
+    return tracking_problem(H, box=0.5, input_weight=0.01)
+
+
+def test_one_rti_step_is_the_qp_optimum_from_any_start():
+    # linear model, quadratic cost: the Gauss-Newton QP is the problem itself, whatever
+    # the linearisation point
+    p = _lq()
+    exact = qp_optimum(p, bounded=True)
+    assert np.isclose(exact.max(), 0.5, atol=1e-6)  # the box is active
+    rng = np.random.default_rng(0)
+    planner = solvers.make("sqp_rti", **TIGHT)
+    starts = [p, dataclasses.replace(p, warm_start=rng.uniform(-0.5, 0.5, (21, 1)))]
+    for problem in starts:
+        planner.reset(0)
+        plan = planner.plan(problem)
+        assert plan.status == "ok" and plan.info["sqp_iterations"] == 1
+        np.testing.assert_allclose(plan.controls, exact, atol=1e-4)
+    # from the previous solution of another problem, shifted (the states then miss x0 and
+    # the dynamics: the QP closes those gaps in one step)
+    planner.reset(0)
+    other = planner.plan(dataclasses.replace(p, x0=np.array([-2.0, 1.0])))
+    plan = planner.plan(dataclasses.replace(p, warm_start=solvers.shift(other.controls)))
+    np.testing.assert_allclose(plan.controls, exact, atol=1e-4)
+
+
+def test_the_shifted_multipliers_warm_start_the_qp():
+    H = 40
+    p0 = _lq(H)
+    warm, cold = solvers.make("sqp_rti", **TIGHT), solvers.make("sqp_rti", warm_start=False, **TIGHT)
+    plans = [planner.plan(p0) for planner in (warm, cold)]
+    p1 = _next_problem(p0, plans[0])
+    key, qp = warm._qp(p1)
+    y0 = qp.shift_duals(warm._last[3], p1)
+    iterations = [planner.plan(p1).info["qp_iterations"] for planner in (warm, cold)]
+    assert iterations[0] < iterations[1], iterations
+    # the shifted multipliers are the next QP's own, away from the horizon's tail (as for Ipopt)
+    y1, head = warm._last[3], slice(0, 2 * (H // 2))
+    assert np.abs(y1[:2]).max() > 1.0
+    np.testing.assert_allclose(y0[head], y1[head], atol=1e-3)
+    bounds = slice(qp.m - (H + 1), qp.m - (H + 1) + H // 2)
+    assert np.abs(y1[bounds][:3]).min() > 1e-2  # the box binds at the start
+    np.testing.assert_allclose(y0[bounds], y1[bounds], atol=1e-3)
+
+
+class Pendulum:
+    """theta' = omega, omega' = -g sin(theta) + u, explicit Euler: a small nonlinear model."""
+
+    nx, nu, dt = 2, 1, 0.1
+
+    def step(self, x, u):
+        x, u = np.asarray(x), np.asarray(u)
+        th, om = x[..., 0], x[..., 1]
+        return np.stack([th + self.dt * om, om + self.dt * (-9.81 * np.sin(th) + u[..., 0])], axis=-1)
+
+    def casadi_step(self, x, u):
+        import casadi as ca
+
+        return ca.vertcat(x[0] + self.dt * x[1], x[1] + self.dt * (-9.81 * ca.sin(x[0]) + u[0]))
+
+    def torch_step(self, x, u):
+        import torch
+
+        th, om = x[..., 0], x[..., 1]
+        return torch.stack([th + self.dt * om, om + self.dt * (-9.81 * torch.sin(th) + u[..., 0])], dim=-1)
+
+
+def test_sqp_iterations_converge_to_ipopts_solution_on_a_nonlinear_problem():
+    H = 20
+    ref = np.zeros((H + 1, 2))
+    ref[:, 0] = 1.2
+    p = solvers.Problem(model=Pendulum(), x0=np.zeros(2), reference=ref, state_weight=np.diag([1.0, 0.01]),
+                        input_weight=np.array([[0.01]]), u_min=np.array([-12.0]), u_max=np.array([12.0]),
+                        constraints=(Cap(1.0, index=1),))  # omega <= 1, a user's casadi-only constraint
+    ipopt = solvers.make("ipopt", tol=1e-10).plan(p)
+    assert ipopt.status == "ok" and ipopt.states[:, 1].max() == pytest.approx(1.0, abs=1e-6)  # it binds
+    errors = []
+    for iterations in (1, 4, 40):
+        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-9, **TIGHT).plan(p)
+        assert plan.status == "ok"
+        errors.append(np.abs(plan.controls - ipopt.controls).max())
+    assert errors[0] > 0.1 and errors[1] < errors[0] and errors[2] < 1e-4, errors
+    assert p.violation(plan.states, plan.controls) < 1e-5
+
+
+def test_more_sqp_iterations_approach_ipopt_on_overtake(overtake):
+    p = overtake.problem_at(0, overtake.x0, horizon=20)
+    ipopt = solvers.make("ipopt").plan(p)
+    assert ipopt.status == "ok"
+    gaps = []
+    for iterations in (1, 3, 15):
+        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-7).plan(p)
+        assert plan.status == "ok" and p.violation(plan.states, plan.controls) < 1e-3
+        gaps.append(plan.cost - ipopt.cost)
+    assert gaps[0] > gaps[1] > gaps[2] and abs(gaps[2]) < 1e-3 * ipopt.cost, gaps
+
+
+def test_sqp_rti_closed_loop_overtake(overtake):
+    ep = enkmp.closed_loop(overtake, solvers.make("sqp_rti"), steps=30, horizon=40)
+    m = enkmp.metrics.summarize(ep)
+    assert m["collisions"] == 0 and m["off_road"] == 0 and m["failures"] == 0, m
+    assert set(ep.status) == {"ok"} and all(i["sqp_iterations"] == 1 for i in ep.plan_info)
+
+
+def test_sqp_rti_plans_back_onto_the_road(overtake):
+    x = _past_the_road_edge(overtake)
+    p = overtake.problem_at(0, x, horizon=20)
+    plan = solvers.make("sqp_rti").plan(p)
+    assert plan.status == "ok", plan.status
+    assert p.violation(plan.states, plan.controls) < 1e-2
+
+
+def test_sqp_rti_options():
+    for key, value in (("max_iter", 0), ("qp_max_iter", 1.5), ("eps_abs", 0.0), ("eps_rel", -1.0), ("tol", np.nan),
+                       ("warm_start", "yes")):
+        with pytest.raises(ValueError, match=key):
+            solvers.make("sqp_rti", **{key: value})
+    assert solvers.make("sqp_rti").name == "sqp_rti"
+    assert solvers.make("sqp_rti", max_iter=3).name == "sqp_rti[max_iter=3]"
+    assert not solvers.takes("sqp_rti", "ensemble")
