@@ -89,9 +89,9 @@ class _QP:
         self.solver.setup(self.P.matrix(data["Px"]), data["q"], self.A.matrix(data["Ax"]), data["l"], data["u"],
                           **settings)
 
-    def linearise(self, problem: Problem, states: np.ndarray, controls: np.ndarray) -> dict:
+    def linearise(self, problem: Problem, states: np.ndarray, controls: np.ndarray, constrained: bool = True) -> dict:
         """The QP's values at w_bar = (states (H+1, nx), controls (H+1, nu)), in triplet
-        order: Px, Ax, q, l, u."""
+        order: Px, Ax, q, l, u. Not `constrained`: every constraint row free."""
         sh = self.shooting
         H, nx, nu = sh.H, sh.nx, sh.nu
         X, U = states.T, controls.T
@@ -105,7 +105,7 @@ class _QP:
             Ax.append(JG.reshape(ng, H + 1, nx + nu).transpose(1, 0, 2).ravel())
             g.append(G.T.ravel())
         Ax.append(np.ones(nu * (H + 1)))
-        upper = sh.constraint_upper(problem)
+        upper = sh.constraint_upper(problem) if constrained else np.full(sh.n_ineq, np.inf)
         g_upper = np.where(np.isinf(upper), np.inf, -np.concatenate(g)) if g else upper
         R, Q = problem.state_weight, problem.input_weight
         (ix, iu) = self._triu
@@ -146,7 +146,10 @@ class SQPRTI:
     and the QP's fixed sparsity pattern are built in `prepare` (untimed; parametric
     constraints once per structure, others per constraint object as in `solvers.ipopt`);
     `plan` only evaluates, updates values and solves. The first step, or one without a warm
-    start, linearises around ``problem.warm_start`` (or zero controls) rolled out.
+    start, linearises around ``problem.warm_start`` (or zero controls) rolled out, and first
+    takes ``cold_iter`` steps with the constraints left out, towards the reference: on
+    `overtake` at H = 60 the zero-control rollout runs through the slow vehicles, where the
+    collision constraint's gradient vanishes and the linearised QP is infeasible.
 
     Status "ok" when OSQP reports "solved" or "solved inaccurate" (its tolerances met only
     at its relaxed level within qp_max_iter: the step of a real-time iteration is an
@@ -159,12 +162,14 @@ class SQPRTI:
     eps_abs, eps_rel: OSQP's absolute and relative tolerances.
     qp_max_iter: OSQP's ADMM iteration limit.
     warm_start:  start OSQP from the shifted multipliers of the previous QP (else zeros).
+    cold_iter:   constraint-free SQP steps before the first one on a cold start (see above).
     """
 
     def __init__(self, max_iter: int = 1, tol: float = 1e-8, eps_abs: float = 1e-5, eps_rel: float = 1e-5,
-                 qp_max_iter: int = 4000, warm_start: bool = True):
+                 qp_max_iter: int = 4000, warm_start: bool = True, cold_iter: int = 3):
         self.max_iter = check_integer("sqp_rti", "max_iter", max_iter, 1)
         self.qp_max_iter = check_integer("sqp_rti", "qp_max_iter", qp_max_iter, 1)
+        self.cold_iter = check_integer("sqp_rti", "cold_iter", cold_iter, 0)
         self.tol = check_number("sqp_rti", "tol", tol, strict=False)
         self.eps_abs = check_number("sqp_rti", "eps_abs", eps_abs)
         self.eps_rel = check_number("sqp_rti", "eps_rel", eps_rel)
@@ -172,7 +177,8 @@ class SQPRTI:
             raise ValueError(f"sqp_rti: warm_start must be True or False, got {warm_start!r}")
         self.warm_start = bool(warm_start)
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
-                                eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start)
+                                eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
+                                cold_iter=self.cold_iter)
         self._qps: OrderedDict = OrderedDict()
         self.reset(0)
 
@@ -199,23 +205,33 @@ class SQPRTI:
 
     def plan(self, problem: Problem) -> Plan:
         key, qp = self._qp(problem)
-        sh = qp.shooting
         warm = self._last is not None and self._last[0] == key and problem.warm_start is not None
-        states, controls = sh.initial_guess(problem, self._last[1:3] if warm else None)
+        point = qp.shooting.initial_guess(problem, self._last[1:3] if warm else None)
         y = qp.shift_duals(self._last[3], problem) if warm and self.warm_start else np.zeros(qp.m)
-        qp_iterations, sqp_iterations, qp_status = 0, 0, "unsolved"
-        for _ in range(self.max_iter):
-            result = qp.solve(qp.linearise(problem, states, controls), y)
-            qp_status, sqp_iterations = result.info.status, sqp_iterations + 1
-            qp_iterations += int(result.info.iter)
+        counts = {"qp_iterations": 0, "sqp_iterations": 0}
+        if not warm:  # first reach the reference: a linearisation deep inside an obstacle can make the QP infeasible
+            point, y, qp_status = self._iterate(problem, qp, point, y, self.cold_iter, counts, constrained=False)
+        point, y, qp_status = self._iterate(problem, qp, point, y, self.max_iter, counts)
+        status = "ok" if qp_status in OK else qp_status
+        self._last = (key, *point, y) if status == "ok" else None
+        states, controls = point
+        return Plan.from_controls(problem, np.clip(controls, problem.u_min, problem.u_max), status=status,
+                                  qp_status=qp_status, shooting_states=states, **counts)
+
+    def _iterate(self, problem: Problem, qp: _QP, point, y, iterations: int, counts: dict, constrained: bool = True):
+        """Up to `iterations` full Gauss-Newton SQP steps from point = (states, controls):
+        -> the last point, its multipliers and the last QP's status."""
+        states, controls = point
+        qp_status = "unsolved"
+        for _ in range(iterations):
+            result = qp.solve(qp.linearise(problem, states, controls, constrained), y)
+            qp_status = result.info.status
+            counts["sqp_iterations"] += 1
+            counts["qp_iterations"] += int(result.info.iter)
             if qp_status not in OK:
                 break
-            dX, dU = sh.unpack(result.x)
+            dX, dU = qp.shooting.unpack(result.x)
             states, controls, y = states + dX, controls + dU, result.y
             if np.abs(result.x).max() < self.tol:
                 break
-        status = "ok" if qp_status in OK else qp_status
-        self._last = (key, states, controls, y) if status == "ok" else None
-        return Plan.from_controls(problem, np.clip(controls, problem.u_min, problem.u_max), status=status,
-                                  qp_iterations=qp_iterations, sqp_iterations=sqp_iterations, qp_status=qp_status,
-                                  shooting_states=states)
+        return (states, controls), y, qp_status

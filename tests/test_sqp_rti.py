@@ -9,7 +9,7 @@ import solvers
 from conftest import qp_optimum, tracking_problem
 from test_ipopt_mppi import Cap, _next_problem, _past_the_road_edge
 
-TIGHT = dict(eps_abs=1e-7, eps_rel=1e-7, qp_max_iter=100_000)
+TIGHT = dict(eps_abs=1e-7, eps_rel=1e-7, qp_max_iter=100_000, cold_iter=0)
 
 
 def _lq(H=20):
@@ -103,17 +103,20 @@ def test_more_sqp_iterations_approach_ipopt_on_overtake(overtake):
     assert ipopt.status == "ok"
     gaps = []
     for iterations in (1, 3, 15):
-        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-7).plan(p)
+        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-7, cold_iter=0).plan(p)
         assert plan.status == "ok" and p.violation(plan.states, plan.controls) < 1e-3
         gaps.append(plan.cost - ipopt.cost)
     assert gaps[0] > gaps[1] > gaps[2] and abs(gaps[2]) < 1e-3 * ipopt.cost, gaps
 
 
-def test_sqp_rti_closed_loop_overtake(overtake):
-    ep = enkmp.closed_loop(overtake, solvers.make("sqp_rti"), steps=30, horizon=40)
+@pytest.mark.parametrize("H", [40, 60])
+def test_sqp_rti_closed_loop_overtake(H, overtake):
+    # at H = 60 the zero-control rollout of the cold start runs through the slow vehicles
+    ep = enkmp.closed_loop(overtake, solvers.make("sqp_rti"), steps=30, horizon=H)
     m = enkmp.metrics.summarize(ep)
     assert m["collisions"] == 0 and m["off_road"] == 0 and m["failures"] == 0, m
-    assert set(ep.status) == {"ok"} and all(i["sqp_iterations"] == 1 for i in ep.plan_info)
+    assert set(ep.status) == {"ok"} and all(i["sqp_iterations"] == 1 for i in ep.plan_info[1:])
+    assert 1 < ep.plan_info[0]["sqp_iterations"] <= 4  # the cold start first reaches for the reference
 
 
 def test_sqp_rti_plans_back_onto_the_road(overtake):
@@ -126,7 +129,7 @@ def test_sqp_rti_plans_back_onto_the_road(overtake):
 
 def test_sqp_rti_options():
     for key, value in (("max_iter", 0), ("qp_max_iter", 1.5), ("eps_abs", 0.0), ("eps_rel", -1.0), ("tol", np.nan),
-                       ("warm_start", "yes")):
+                       ("warm_start", "yes"), ("cold_iter", -1)):
         with pytest.raises(ValueError, match=key):
             solvers.make("sqp_rti", **{key: value})
     assert solvers.make("sqp_rti").name == "sqp_rti"
