@@ -39,6 +39,24 @@ def structure_key(problem: Problem) -> tuple:
     return (id(problem.model), problem.horizon, tuple(parts))
 
 
+class BuildCache:
+    """What `build(problem)` made, kept per `structure_key` (the last CACHE_SIZE used), with
+    the problem's model and constraints, so that the ids in the key stay valid."""
+
+    def __init__(self, build):
+        self._build, self._items = build, OrderedDict()
+
+    def get(self, problem: Problem):
+        """-> (structure key, the build for problem's structure), built on first use."""
+        key = structure_key(problem)
+        if key not in self._items:
+            self._items[key] = (problem.model, problem.constraints, self._build(problem))
+            while len(self._items) > CACHE_SIZE:
+                self._items.popitem(last=False)
+        self._items.move_to_end(key)
+        return key, self._items[key][2]
+
+
 class Shooting:
     """The direct multiple-shooting layout (Bock and Plitt, 1984) of one problem structure
     and its CasADi SX stage functions, built once.
@@ -272,7 +290,7 @@ class Ipopt:
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
                                 dual_warm_start=self.dual_warm_start)
-        self._nlps: OrderedDict = OrderedDict()
+        self._nlps = BuildCache(lambda problem: _NLP(problem, self._options()))
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -296,14 +314,7 @@ class Ipopt:
         return opts
 
     def _nlp(self, problem: Problem):
-        key = structure_key(problem)
-        if key not in self._nlps:
-            # the model and constraints are kept so that the ids in the key stay valid
-            self._nlps[key] = (problem.model, problem.constraints, _NLP(problem, self._options()))
-            while len(self._nlps) > CACHE_SIZE:
-                self._nlps.popitem(last=False)
-        self._nlps.move_to_end(key)
-        return key, self._nlps[key][2]
+        return self._nlps.get(problem)
 
     def prepare(self, problem: Problem) -> None:
         """Build (untimed, once) the NLP for this problem's structure."""

@@ -1,13 +1,11 @@
 """Real-time-iteration NMPC: one Gauss-Newton SQP step per planning step, its QP solved by OSQP."""
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import numpy as np
 
 from . import stable_name
 from .base import Plan, Problem, check_integer, check_number
-from .ipopt import CACHE_SIZE, Shooting, structure_key
+from .ipopt import BuildCache, Shooting
 
 OK = ("solved", "solved inaccurate")
 
@@ -179,7 +177,7 @@ class SQPRTI:
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
                                 eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
                                 cold_iter=self.cold_iter)
-        self._qps: OrderedDict = OrderedDict()
+        self._qps = BuildCache(lambda problem: _QP(problem, self._settings()))
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -190,14 +188,7 @@ class SQPRTI:
                 "warm_starting": True, "polishing": False}
 
     def _qp(self, problem: Problem):
-        key = structure_key(problem)
-        if key not in self._qps:
-            # the model and constraints are kept so that the ids in the key stay valid
-            self._qps[key] = (problem.model, problem.constraints, _QP(problem, self._settings()))
-            while len(self._qps) > CACHE_SIZE:
-                self._qps.popitem(last=False)
-        self._qps.move_to_end(key)
-        return key, self._qps[key][2]
+        return self._qps.get(problem)
 
     def prepare(self, problem: Problem) -> None:
         """Build (untimed, once) the CasADi functions and the QP for this problem's structure."""
