@@ -204,7 +204,7 @@ class _NLP:
     vec(Theta_1); ...].
     """
 
-    def __init__(self, problem: Problem, opts: dict):
+    def __init__(self, problem: Problem, opts: dict, warm_opts: dict | None = None):
         import casadi as ca
 
         self.shooting = sh = Shooting(problem)
@@ -222,6 +222,9 @@ class _NLP:
             params.append(ca.vec(theta))
         nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
+        # Ipopt's warm_start_init_point is fixed per solver object; started from zero
+        # multipliers (a cold start) it took 52 iterations where the plain start took 19
+        self.warm_solver = ca.nlpsol("ipopt_warm", "ipopt", nlp, warm_opts) if warm_opts is not None else None
         self.lbg = np.concatenate([np.zeros(sh.n_eq), np.full(sh.n_ineq, -np.inf)])
 
     def parameters(self, problem: Problem) -> np.ndarray:
@@ -290,13 +293,15 @@ class Ipopt:
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
                                 dual_warm_start=self.dual_warm_start)
-        self._nlps = BuildCache(lambda problem: _NLP(problem, self._options()))
+        self._nlps = BuildCache(lambda problem: _NLP(problem, self._options(False),
+                                                     self._options(True) if self.dual_warm_start else None))
         self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._last = None  # (structure key, states, controls, lam_x, lam_g) of the previous solve
 
-    def _options(self) -> dict:
+    def _options(self, warm: bool) -> dict:
+        """Ipopt's options; `warm`: for a start from shifted multipliers."""
         opts = {
             "ipopt.max_iter": self.max_iter,
             "ipopt.max_cpu_time": self.max_cpu_time,
@@ -308,7 +313,7 @@ class Ipopt:
             "ipopt.sb": "yes",
             "print_time": self.verbose,
         }
-        if self.dual_warm_start:  # start from the shifted multipliers too, barely pushed off the bounds
+        if warm:  # start from the shifted multipliers too, barely pushed off the bounds
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                          "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6})
         return opts
@@ -337,8 +342,10 @@ class Ipopt:
     def plan(self, problem: Problem) -> Plan:
         key, nlp = self._nlp(problem)
         sh = nlp.shooting
-        sol = nlp.solver(p=nlp.parameters(problem), **nlp.bounds(problem), **self.start(problem, key, nlp))
-        stats = nlp.solver.stats()
+        start = self.start(problem, key, nlp)
+        solver = nlp.warm_solver if "lam_g0" in start else nlp.solver
+        sol = solver(p=nlp.parameters(problem), **nlp.bounds(problem), **start)
+        stats = solver.stats()
         return_status = stats.get("return_status", "unknown")
         status = "ok" if stats.get("success", False) and return_status in SUCCESS else return_status
         states, controls = sh.unpack(np.array(sol["x"]).ravel())

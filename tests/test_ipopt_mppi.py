@@ -73,6 +73,14 @@ def test_ipopt_dual_warm_start_starts_from_the_next_problems_multipliers(box):
     np.testing.assert_allclose(start["lam_x0"][n_x:n_x + H // 2], lam_x[n_x:n_x + H // 2], atol=1e-3)
 
 
+def test_ipopt_dual_warm_start_leaves_a_cold_start_alone():
+    # with no multipliers to start from, the dual warm start is the plain start
+    p = tracking_problem(H=20, box=0.5, input_weight=0.01)
+    plain, dual = (solvers.make("ipopt", dual_warm_start=d).plan(p) for d in (False, True))
+    assert dual.info["iterations"] == plain.info["iterations"]
+    np.testing.assert_array_equal(dual.controls, plain.controls)
+
+
 def test_ipopt_primal_start_begins_at_the_measured_state():
     p0 = tracking_problem(H=10, box=1e3, input_weight=0.01)
     planner = solvers.make("ipopt", tol=1e-10)
