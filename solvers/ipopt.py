@@ -256,10 +256,12 @@ class Ipopt:
     Each solve starts from the previous solution shifted by one step (x_0 the measured
     state; `Shooting.initial_guess`) when the problem carries a warm start, otherwise from
     the problem's warm start (or zero controls) rolled out through the model. With
-    ``dual_warm_start`` the multipliers are shifted too (`Shooting.shift_duals`) and Ipopt
-    starts from them (warm_start_init_point), barely pushed off the bounds. By default only
-    the primal point is warm-started and the barrier parameter is adaptive (see the README
-    for the iteration counts of both on `overtake`).
+    ``dual_warm_start`` (the default) the multipliers are shifted too
+    (`Shooting.shift_duals`) and Ipopt starts from them (warm_start_init_point, barely
+    pushed off the bounds); a cold start uses Ipopt's own initialisation. Over 150 steps of
+    `overtake` that took 2.2 iterations per warm step (at most 4) against 7.7 (at most
+    10-12) with the primal start alone, at both H = 40 and 60, for the same closed-loop
+    cost (to 1e-9); the barrier parameter is adaptive.
 
     A solve that Ipopt does not report as successful returns its last iterate (or, if that
     is not finite, the problem's warm start) with Ipopt's return status as the status;
@@ -271,12 +273,12 @@ class Ipopt:
     hessian:       "exact" or "limited-memory" (L-BFGS).
     linear_solver: Ipopt's linear solver ("mumps"; "ma27" etc. only where HSL is installed).
     mu_strategy:   Ipopt's barrier-parameter update, "adaptive" or "monotone".
-    dual_warm_start: warm-start the multipliers too (see above).
+    dual_warm_start: warm-start the multipliers too (see above); False: the primal point only.
     verbose:       print Ipopt's iteration log.
     """
 
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
-                 linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = False,
+                 linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = True,
                  verbose: bool = False):
         check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
