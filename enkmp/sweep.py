@@ -103,24 +103,13 @@ def _set_path(config: dict, path: str, value, where: str) -> None:
 
 def family_variants(base, count: int, seed: int, ranges: dict, where: str) -> list:
     """`count` scenarios drawn from `base` with each field in `ranges` ("a.b.0": [low, high])
-    uniform in its range, from a generator seeded with `seed`; each is validated again."""
+    uniform in its range (`scenarios.variants`, the "eval" split); each is validated again."""
     import scenarios
 
-    rng = np.random.default_rng(seed)
-    variants = []
-    for i in range(count):
-        config = copy.deepcopy(base.config)
-        for path in sorted(ranges):
-            low, high = ranges[path]
-            _set_path(config, path, float(rng.uniform(low, high)), f"{where}.ranges")
-        name = f"{base.name}~{seed}.{i}"
-        config["name"] = name
-        try:
-            parsed = scenarios.parse(config, f"{base.source} ({where} #{i})")
-        except scenarios.ScenarioError as exc:
-            raise SweepError(str(exc)) from None
-        variants.append((name, parsed, base.source))
-    return variants
+    try:
+        return scenarios.variants(base, count, seed, split="eval", ranges=ranges, where=where)
+    except scenarios.ScenarioError as exc:
+        raise SweepError(str(exc)) from None
 
 
 def load_sweep(path: str | Path) -> list[RunSpec]:

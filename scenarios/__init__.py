@@ -6,6 +6,7 @@
 from .bicycle import BicycleModel
 from .nn_model import NNModel
 from .road import Road
-from .scenario import BUILTIN, Scenario, ScenarioError, load, parse
+from .scenario import BUILTIN, SPLITS, Scenario, ScenarioError, load, parse, variants
 
-__all__ = ["BicycleModel", "NNModel", "Road", "Scenario", "ScenarioError", "BUILTIN", "load", "parse"]
+__all__ = ["BicycleModel", "NNModel", "Road", "Scenario", "ScenarioError", "BUILTIN", "SPLITS", "load", "parse",
+           "variants"]

@@ -21,10 +21,18 @@ from solvers.backend import numpy_ops
 
 def offset_from_local(a, b, kappa, xp=numpy_ops):
     """The signed offset e from (a, b), a point's coordinates across (left) and along a
-    segment's start tangent, and the segment's curvature kappa. With n = 2a - kappa (a^2 + b^2),
-    (1 - kappa a)^2 + (kappa b)^2 = 1 - kappa n, so e = n / (1 + sqrt(1 - kappa n))."""
+    segment's start tangent, and the segment's curvature kappa:
+
+        e = n / (1 + sqrt(q)),  n = 2a - kappa (a^2 + b^2),  q = (1 - kappa a)^2 + (kappa b)^2.
+
+    q equals 1 - kappa n, but written as a sum of squares it cannot round below zero, so e
+    is finite for every finite point (the denominator is >= 1); 1 - kappa n, used before,
+    cancels to a negative number far off the road and gave NaN. On an arc e = R - |p - c|
+    (c its centre, R = 1 / kappa), on a straight e = a: e falls monotonically with the
+    distance from the arc's centre, and grows without bound for points far outside the bend."""
     n = 2 * a - kappa * (a * a + b * b)
-    return n / (1 + xp.sqrt(1 - kappa * n))
+    c, kb = 1 - kappa * a, kappa * b
+    return n / (1 + xp.sqrt(c * c + kb * kb))
 
 
 def lateral_offset(px, py, anchor, xp=numpy_ops):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
+import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -22,13 +23,17 @@ from .constraints import CollisionConstraint, RoadBoundaryConstraint, superellip
 from .geometry import rectangle_gap
 from .nn_model import NNModel
 from .road import Road
+from .traffic import BEHAVIOURS, PREDICTIONS, Traffic, Vehicle
 
 
 class ScenarioError(ValueError):
     """A scenario file or value that cannot be used; the message names the field."""
 
 
-BUILTIN = ("overtake",)
+BUILTIN = ("overtake", "s_bend", "oncoming", "cut_in", "parked")
+REQUIRED = object()  # a field without a default: a scenario must say it
+SPLITS = {"eval": 0, "tune": 1000}  # variant i of a split draws from its own generator, seeded [SPLITS[split] + i, seed]
+MAX_VARIANTS = 1000  # so the eval seeds 0.. and the tune seeds 1000.. never overlap
 
 def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
     def check(v):
@@ -81,23 +86,35 @@ def _segments(v):
     return None
 
 
+def _ranges(v):
+    if not isinstance(v, dict):
+        return 'must be a table of "dotted.field.path" = [low, high]'
+    for path, pair in v.items():
+        if (not isinstance(pair, list) or len(pair) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in pair)
+                or pair[0] > pair[1]):
+            return f"entry {path!r} must be [low, high] with low <= high"
+    return None
+
+
 # table -> field -> (default, check); a check returns an error text, or None when the value is fine.
 SCHEMA = {
     "": {
-        "name": ("unnamed", _text),
+        "name": (REQUIRED, _text),
         "description": ("", _text),
         "dt": (0.1, _num(0, 1, lo_open=True)),
         "steps": (500, _num(1, 1_000_000, integer=True)),
         "horizon": (40, _num(1, 1000, integer=True)),
         "plant": ("bicycle", _choice("bicycle")),
         "model": ("nn", _text),
+        "prediction": ("exact", _choice(*PREDICTIONS)),
     },
     "road": {
         "lane_width": (3.7, _num(1.5, 10)),
         "lanes": (2, _num(1, 8, integer=True)),
         "start": ([0.0, 0.0], _vec(2)),
         "heading": (0.0, _num(-2 * math.pi, 2 * math.pi)),
-        "segments": ([[1000.0, 0.0]], _segments),
+        "segments": (REQUIRED, _segments),
     },
     "ego": {
         "length": (4.5, _num(0.5, 30, lo_open=True)),
@@ -115,6 +132,11 @@ SCHEMA = {
         "speed": (8.0, _num(0, 60)),
         "length": (4.5, _num(0.5, 30, lo_open=True)),
         "width": (1.8, _num(0.3, 5, lo_open=True)),
+        "behaviour": ("lane_keep", _choice(*BEHAVIOURS)),
+        "target_lane": (0, _num(0, integer=True)),
+        "start_time": (0.0, _num(0)),
+        "duration": (3.5, _num(0.5, 30)),
+        "offset": (0.0, _num(-5, 5)),
     },
     "weights": {
         "state": ([1.0, 1.0, 5.0, 1.0], _vec(4, 0)),
@@ -132,6 +154,16 @@ SCHEMA = {
         "passing_lane": (1, _num(0, integer=True)),
         "ahead": (40.0, _num(0, 1000)),
         "behind": (12.0, _num(0, 1000)),
+        "follow_headway": (1.5, _num(0, 10)),
+        "oncoming_clearance": (20.0, _num(0, 1000)),
+    },
+    "disturbance": {
+        "process_noise_std": ([0.0, 0.0, 0.0, 0.0], _vec(4, 0, 10)),
+        "wheelbase_factor": (1.0, _num(0.5, 2)),
+        "tyre_limit": (0.0, _num(0, 50)),
+    },
+    "family": {
+        "ranges": ({}, _ranges),
     },
 }
 
@@ -142,6 +174,8 @@ def _fill(table: dict, schema: dict, where: str, source: str) -> dict:
         if key not in schema:
             raise ScenarioError(f"scenario {source}: field {where}{key} is unknown; known fields here: {', '.join(schema)}")
     for key, (default, check) in schema.items():
+        if default is REQUIRED and key not in table:
+            raise ScenarioError(f"scenario {source}: field {where}{key} is required (a scenario must name itself and its road)")
         value = table.get(key, copy.deepcopy(default))
         if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):
             value = float(value)
@@ -168,6 +202,17 @@ def parse(raw: dict, source: str = "<dict>") -> dict:
     if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
         raise ScenarioError(f"scenario {source}: field obstacles must be an array of tables ([[obstacles]])")
     cfg["obstacles"] = [_fill(o, SCHEMA["obstacles"], f"obstacles[{i}].", source) for i, o in enumerate(obstacles)]
+    only = {"target_lane": "lane_change", "start_time": "lane_change", "duration": "lane_change", "offset": "parked"}
+    for i, (o, given) in enumerate(zip(cfg["obstacles"], obstacles)):
+        for key, behaviour in only.items():  # a field the behaviour ignores would mislead: refuse it
+            if key in given and o["behaviour"] != behaviour and given[key] != SCHEMA["obstacles"][key][0]:
+                raise ScenarioError(f"scenario {source}: field obstacles[{i}].{key} = {given[key]!r} is only for "
+                                    f"behaviour = {behaviour!r} (this one is {o['behaviour']!r})")
+        if o["behaviour"] == "parked":
+            if given.get("speed", 0) != 0:
+                raise ScenarioError(f"scenario {source}: field obstacles[{i}].speed = {given['speed']!r} must be 0 "
+                                    "(or absent) for a parked vehicle")
+            o["speed"] = 0.0
     _cross_checks(cfg, source)
     return cfg
 
@@ -179,9 +224,23 @@ def _cross_checks(cfg: dict, source: str) -> None:
     lanes = cfg["road"]["lanes"]
     for field, value in [("ego.lane", cfg["ego"]["lane"]), ("lane_change.home_lane", cfg["lane_change"]["home_lane"]),
                          ("lane_change.passing_lane", cfg["lane_change"]["passing_lane"])] + [
-            (f"obstacles[{i}].lane", o["lane"]) for i, o in enumerate(cfg["obstacles"])]:
+            (f"obstacles[{i}].lane", o["lane"]) for i, o in enumerate(cfg["obstacles"])] + [
+            (f"obstacles[{i}].target_lane", o["target_lane"]) for i, o in enumerate(cfg["obstacles"])]:
         if value >= lanes:
             fail(field, value, f"must be below road.lanes = {lanes}")
+    half_lane = cfg["road"]["lane_width"] / 2
+    for i, o in enumerate(cfg["obstacles"]):
+        if o["behaviour"] == "lane_change" and o["target_lane"] == o["lane"]:
+            fail(f"obstacles[{i}].target_lane", o["target_lane"], f"must differ from obstacles[{i}].lane for a lane change")
+        if abs(o["offset"]) > half_lane:
+            fail(f"obstacles[{i}].offset", o["offset"], f"must keep the vehicle's centre in its lane: |offset| <= {half_lane:g} m")
+    for path in cfg["family"]["ranges"]:
+        try:
+            value = get_path(cfg, path)
+        except KeyError:
+            fail("family.ranges", path, "names no scenario field")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail("family.ranges", path, f"names a field that is not a number ({value!r})")
     if cfg["ego"]["width"] >= cfg["road"]["lane_width"]:
         fail("ego.width", cfg["ego"]["width"], f"must be narrower than road.lane_width = {cfg['road']['lane_width']}")
     u_min, u_max = cfg["bounds"]["u_min"], cfg["bounds"]["u_max"]
@@ -194,6 +253,67 @@ def _cross_checks(cfg: dict, source: str) -> None:
     need = cfg["ego"]["s"] + cfg["ego"]["reference_speed"] * cfg["dt"] * (cfg["steps"] + cfg["horizon"])
     if road_length < need:
         fail("road.segments", f"{road_length:g} m long", f"must be at least {need:g} m: ego.s + reference_speed * dt * (steps + horizon)")
+
+
+def get_path(config: dict, path: str):
+    """The value at a dotted path ("obstacles.0.s", "road.segments.1.1"); KeyError if none."""
+    node = config
+    try:
+        for part in path.split("."):
+            node = node[int(part)] if isinstance(node, list) else node[part]
+    except (KeyError, IndexError, ValueError, TypeError):
+        raise KeyError(path) from None
+    return node
+
+
+def set_path(config: dict, path: str, value) -> None:
+    parts = path.rsplit(".", 1)
+    parent = get_path(config, parts[0]) if len(parts) == 2 else config
+    last = parts[-1]
+    if isinstance(parent, list):
+        parent[int(last)] = value
+    else:
+        parent[last] = value
+
+
+def variants(base, count: int, seed: int = 0, split: str = "eval", ranges: dict | None = None,
+             where: str = "family") -> list[tuple[str, dict, str]]:
+    """`count` scenarios drawn from the randomized family of `base` (a `Scenario` or a
+    built-in name / path): each field named in `ranges` (default: the file's
+    ``[family].ranges``, dotted paths such as "obstacles.0.s" = [low, high]) uniform in its
+    range (integers uniform over low..high), every draw validated again like a file.
+
+    The split between tuning and evaluation is explicit: variant i of `split` draws from
+    its own generator, ``numpy.random.default_rng([SPLITS[split] + i, seed, crc32(name)])``, i.e. eval
+    variants use variant seeds 0..999 and tune variants 1000..1999, so the two never share
+    a stream, whatever `count` and `seed` are. Returns [(name, config, source)], the name
+    "<base>~<split>.<seed>.<i>".
+    """
+    if split not in SPLITS:
+        raise ValueError(f"variants: split must be one of {', '.join(map(repr, SPLITS))}, got {split!r}")
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_VARIANTS:
+        raise ValueError(f"variants: count must be an integer in [1, {MAX_VARIANTS}], got {count!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"variants: seed must be an integer >= 0, got {seed!r}")
+    if not isinstance(base, Scenario):
+        base = load(base)
+    ranges = base.config["family"]["ranges"] if ranges is None else ranges
+    out = []
+    for i in range(count):
+        rng = np.random.default_rng([SPLITS[split] + i, seed, zlib.crc32(base.name.encode())])
+        config = copy.deepcopy(base.config)
+        for path in sorted(ranges):
+            low, high = ranges[path]
+            try:
+                old = get_path(config, path)
+            except KeyError:
+                raise ScenarioError(f"scenario {base.source}: field {where}.ranges: {path!r} names no scenario field") from None
+            integer = isinstance(old, int) and not isinstance(old, bool)
+            set_path(config, path, int(rng.integers(int(low), int(high) + 1)) if integer else float(rng.uniform(low, high)))
+        name = f"{base.name}~{split}.{seed}.{i}"
+        config["name"] = name
+        out.append((name, parse(config, f"{base.source} ({where} {split} #{i})"), base.source))
+    return out
 
 
 def _read(name_or_path) -> tuple[dict, str]:
@@ -240,26 +360,21 @@ def _planning_model(cfg: dict, source: str, plant: BicycleModel):
     return model
 
 
-@dataclass(frozen=True)
-class Vehicle:
-    """An obstacle vehicle that keeps its lane at constant speed from arc length s (m)."""
-
-    s: float
-    lane: int
-    speed: float
-    length: float
-    width: float
-
-
 class Scenario:
     """What to plan: builds the NMPC `Problem` at every step and simulates the plant.
 
-    x0:     (4,) initial ego state [px, py, psi, v].
-    steps:  episode length; dt the sampling period (s); horizon the default H.
-    source: path of the TOML file it was read from.
-    model:  the planner's prediction model (the NN model unless the file says otherwise).
-    plant:  the simulated vehicle (the kinematic bicycle).
-    config: the validated fields, defaults filled in (what makes two scenarios equal).
+    x0:         (4,) initial ego state [px, py, psi, v].
+    steps:      episode length; dt the sampling period (s); horizon the default H.
+    source:     path of the TOML file it was read from.
+    model:      the planner's prediction model (the NN model unless the file says otherwise).
+    plant:      the simulated vehicle (the kinematic bicycle, lf and lr scaled by
+                ``disturbance.wheelbase_factor``).
+    traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion.
+    prediction: what the planner is told about it ("exact" or "constant_velocity").
+    config:     the validated fields, defaults filled in (what makes two scenarios equal).
+
+    ``reset(seed)`` seeds the plant's process noise (``disturbance.process_noise_std``); a
+    closed loop calls it before the first step so that a run is a function of its seed.
     """
 
     def __init__(self, config: dict, source: str = "<dict>"):
@@ -267,13 +382,17 @@ class Scenario:
         self.source = source
         self.name = config["name"]
         self.dt, self.steps, self.horizon = config["dt"], config["steps"], config["horizon"]
-        r, e = config["road"], config["ego"]
+        r, e, d = config["road"], config["ego"], config["disturbance"]
         self.road = Road(tuple(tuple(s) for s in r["segments"]), r["lane_width"], r["lanes"], tuple(r["start"]), r["heading"])
-        self.plant = BicycleModel(lf=e["lf"], lr=e["lr"], dt=self.dt)
-        self.model = _planning_model(config, source, self.plant)
+        self.model = _planning_model(config, source, BicycleModel(lf=e["lf"], lr=e["lr"], dt=self.dt))
+        self.plant = BicycleModel(lf=e["lf"] * d["wheelbase_factor"], lr=e["lr"] * d["wheelbase_factor"], dt=self.dt)
+        self.noise_std = np.array(d["process_noise_std"], dtype=float)
+        self.tyre_limit = d["tyre_limit"]
+        self.prediction = config["prediction"]
         self.ego_length, self.ego_width = e["length"], e["width"]
         self.reference_speed = e["reference_speed"]
         self.vehicles = tuple(Vehicle(**o) for o in config["obstacles"])
+        self.traffic = Traffic(self.vehicles, self.road, self.dt)
         w = config["weights"]
         self.state_weight, self.input_weight = np.diag(w["state"]), np.diag(w["input"])
         self.u_min, self.u_max = np.array(config["bounds"]["u_min"]), np.array(config["bounds"]["u_max"])
@@ -284,55 +403,125 @@ class Scenario:
         self.x0.setflags(write=False)
         self._axes = np.array([superellipse_axes((self.ego_length + v.length) / 2, (self.ego_width + v.width) / 2, self.d_min)
                                for v in self.vehicles]).reshape(-1, 2)
+        self._lengths = np.array([v.length for v in self.vehicles], dtype=float)
+        self._widths = np.array([v.width for v in self.vehicles], dtype=float)
         self.e_max = self.road.half_width - self.ego_width / 2
+        self.reset(0)
 
     def __repr__(self):
         return f"Scenario({self.name!r}, source={self.source!r})"
 
+    def reset(self, seed: int) -> None:
+        """A new episode: the plant's process noise restarts from `seed`."""
+        self._rng = np.random.default_rng(seed)
+
     # --- traffic --------------------------------------------------------------------------
     def obstacle_arc(self, k) -> np.ndarray:
-        """(..., M) arc length of every obstacle vehicle at step k (scalar or array)."""
-        k = np.asarray(k, dtype=float)[..., None]
-        return np.array([v.s for v in self.vehicles]) + np.array([v.speed for v in self.vehicles]) * self.dt * k
+        """(..., M) true arc length of every obstacle vehicle at step k (scalar or array)."""
+        return self.traffic.road_coordinates(k)[0]
 
     def obstacles_at(self, k) -> np.ndarray:
-        """(..., M, 4) obstacle vehicle states [px, py, psi, v] at step k (scalar or array)."""
-        s = self.obstacle_arc(k)
-        lanes = np.array([v.lane for v in self.vehicles])
-        p, th = self.road.point(s, self.road.lane_offset(np.broadcast_to(lanes, s.shape)))
-        v = np.broadcast_to(np.array([v.speed for v in self.vehicles], dtype=float), s.shape)
-        return np.concatenate([p, th[..., None], v[..., None]], axis=-1)
+        """(..., M, 4) true obstacle vehicle states [px, py, psi, v] at step k (scalar or array)."""
+        return self.traffic.states(k)
+
+    def predicted_obstacles(self, k: int, horizon: int) -> np.ndarray:
+        """(H+1, M, 4) what the planner is told about steps k..k+H (`prediction`)."""
+        return self.traffic.predicted_states(k, np.arange(horizon + 1), self.prediction)
+
+    def _predicted_road(self, k: int, H: int):
+        """The prediction in road coordinates: s, n (H+1, M) and the along-road speed now (M,)."""
+        t = np.arange(H + 1)
+        if self.prediction == "exact":
+            s, n, ds, _ = self.traffic.road_coordinates(k + t)
+            return s, n, ds[0]
+        states = self.predicted_obstacles(k, H)
+        s, n = self.road.project(states[..., :2])
+        _, th, _ = self.road.frame(s[0])
+        return s, n, states[0, :, 3] * np.cos(states[0, :, 2] - th)
+
+    def occupies(self, n, lane) -> np.ndarray:
+        """Whether vehicles at lateral offsets n (..., M) reach into `lane` at all."""
+        return np.abs(n - self.road.lane_offset(lane)) < (self.road.lane_width + self._widths) / 2
 
     # --- the NMPC instance ----------------------------------------------------------------
     def reference_at(self, k: int, x: np.ndarray, horizon: int | None = None) -> np.ndarray:
-        """(H+1, 4) reference states: waypoints from the ego's own arc length onwards at the
-        reference speed, in the home lane, or in the passing lane wherever a vehicle in the
-        home lane is predicted within [-behind, +ahead] m of the waypoint (a simple stand-in
-        for the paper's higher decision-making module)."""
+        """(H+1, 4) reference states from a simple stand-in for the paper's "higher
+        decision-making module", working on the predicted traffic (what the planner knows):
+
+        - waypoints from the ego's own arc length onwards at the reference speed, in the home
+          lane, or in the passing lane wherever a vehicle reaching into the home lane is
+          predicted within [-behind, +ahead] m of the waypoint (the paper's overtake);
+        - the pass is accepted only when the passing lane is free for it: no same-direction
+          vehicle in the passing lane within [-behind, +ahead] of a passing waypoint, and every
+          oncoming vehicle still at least ``oncoming_clearance`` m ahead of the ego when the
+          pass completes (the ego's waypoint ``behind`` m past the slow vehicle, at constant
+          speeds). A pass already under way (the ego nearer the passing lane) goes on;
+        - otherwise the ego follows: home lane, waypoints no closer to the slowest-to-pass
+          vehicle ahead than (lengths / 2 + d_min + follow_headway * its speed), at its speed.
+        """
         H = self.horizon if horizon is None else horizon
-        s_ego, _ = self.road.project(np.asarray(x[:2], dtype=float))
+        s_ego, n_ego = self.road.project(np.asarray(x[:2], dtype=float))
         t = np.arange(H + 1)
         s_ref = s_ego + self.reference_speed * self.dt * t
+        v_ref = np.full(H + 1, self.reference_speed)
         lc = self.lane_change
-        lane = np.full(H + 1, lc["home_lane"])
+        home, passing = lc["home_lane"], lc["passing_lane"]
+        lane = np.full(H + 1, home)
         if self.vehicles:
-            home = np.array([v.lane == lc["home_lane"] for v in self.vehicles])
-            rel = self.obstacle_arc(k + t) - s_ref[:, None]  # (H+1, M)
-            near = home & (rel <= lc["ahead"]) & (rel >= -lc["behind"])
-            lane = np.where(near.any(axis=1), lc["passing_lane"], lane)
+            s, n, ds = self._predicted_road(k, H)
+            forward = ds >= 0
+            rel = s - s_ref[:, None]  # (H+1, M)
+            window = (rel <= lc["ahead"]) & (rel >= -lc["behind"])
+            blockers = self.occupies(n, home) & forward & window  # (H+1, M)
+            near = blockers.any(axis=1)
+            if near.any() and not self._pass_is_free(s_ego, n_ego, s, n, ds, near, window, blockers):
+                lead = self._lead(s_ego, s, blockers)
+                if lead is not None:
+                    gap = (self.ego_length + self._lengths[lead]) / 2 + self.d_min + lc["follow_headway"] * max(ds[lead], 0.0)
+                    follow = s[:, lead] - gap
+                    v_ref = np.where(follow < s_ref, max(ds[lead], 0.0), v_ref)
+                    s_ref = np.minimum(s_ref, follow)
+                near = np.zeros_like(near)
+            lane = np.where(near, passing, lane)
         p, th = self.road.point(s_ref, self.road.lane_offset(lane))
         th = x[2] + (th - x[2] + np.pi) % (2 * np.pi) - np.pi  # the heading branch nearest the ego's
-        return np.column_stack([p, th, np.full(H + 1, self.reference_speed)])
+        return np.column_stack([p, th, v_ref])
+
+    def _pass_is_free(self, s_ego, n_ego, s, n, ds, near, window, blockers) -> bool:
+        lc = self.lane_change
+        off = self.road.lane_offset
+        if abs(n_ego - off(lc["passing_lane"])) < abs(n_ego - off(lc["home_lane"])):
+            return True  # committed: the pass is under way
+        in_passing = self.occupies(n, lc["passing_lane"])
+        forward = ds >= 0
+        if np.any(in_passing & forward & window & near[:, None]):
+            return False
+        oncoming = in_passing[0] & ~forward & (s[0] > s_ego - self.ego_length)
+        if not oncoming.any():
+            return True
+        ahead = blockers.any(axis=0) & (s[0] >= s_ego - lc["behind"])
+        closing = self.reference_speed - ds[ahead]
+        if np.any(closing <= 0):
+            return False
+        t_pass = np.max((s[0, ahead] - s_ego + lc["behind"]) / closing) if ahead.any() else 0.0
+        meet = s[0, oncoming] + ds[oncoming] * t_pass - (s_ego + self.reference_speed * t_pass)
+        return bool(np.all(meet >= lc["oncoming_clearance"]))
+
+    @staticmethod
+    def _lead(s_ego, s, blockers):
+        """The nearest blocking vehicle ahead of the ego now, or None."""
+        candidates = np.flatnonzero(blockers.any(axis=0) & (s[0] > s_ego))
+        return None if not len(candidates) else int(candidates[np.argmin(s[0, candidates])])
 
     def constraints_at(self, k: int, reference: np.ndarray) -> tuple:
-        """The collision (eq. 3) and road-boundary (eq. 4) constraints over the horizon."""
+        """The collision (eq. 3) and road-boundary (eq. 4) constraints over the horizon; the
+        collision constraint is placed at the predicted poses (`prediction`)."""
         H = reference.shape[0] - 1
         s_ref, _ = self.road.project(reference[:, :2])
         road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
         if not self.vehicles:
             return (road,)
-        poses = self.obstacles_at(k + np.arange(H + 1))[..., :3]
-        return (CollisionConstraint(poses, self._axes), road)
+        return (CollisionConstraint(self.predicted_obstacles(k, H)[..., :3], self._axes), road)
 
     def problem_at(self, k: int, x, horizon: int | None = None, warm_start=None) -> Problem:
         """The NMPC instance (paper eq. 7) at step k from ego state x (4,)."""
@@ -348,8 +537,22 @@ class Scenario:
 
     # --- simulation and safety figures ----------------------------------------------------
     def plant_step(self, x, u) -> np.ndarray:
-        """The true vehicle: x (4,), u (2,) -> x_next (4,). The planner's model approximates it."""
-        return self.plant.step(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+        """The true vehicle: x (4,), u (2,) -> x_next (4,). The planner's model approximates it.
+
+        With ``disturbance.tyre_limit`` = a_max > 0 the tyres saturate: the steering angle is
+        cut to the one whose steady yaw rate gives |v psi'| = a_max (kinematic bicycle:
+        v psi' = v^2 sin(beta) / lr), so the car runs wide; ``process_noise_std`` adds
+        N(0, diag(std^2)) to the next state, drawn from the generator `reset` seeded."""
+        x, u = np.asarray(x, dtype=float), np.array(u, dtype=float)
+        if self.tyre_limit > 0 and x[3] > 0:
+            lf, lr = self.plant.lf, self.plant.lr
+            sin_beta = min(1.0, self.tyre_limit * lr / (x[3] * x[3]))
+            delta_max = math.atan(math.tan(math.asin(sin_beta)) * (lf + lr) / lr) if sin_beta < 1 else math.pi / 2
+            u[1] = np.clip(u[1], -delta_max, delta_max)
+        x_next = self.plant.step(x, u)
+        if np.any(self.noise_std > 0):
+            x_next = x_next + self._rng.normal(0.0, 1.0, 4) * self.noise_std
+        return x_next
 
     def fallback(self, x) -> np.ndarray:
         """The safe control when a planner fails: brake (no further than to a stop), wheel straight."""
@@ -358,7 +561,7 @@ class Scenario:
 
     def footprint_gaps(self, x, k) -> np.ndarray:
         """(M,) the distance (m) between the ego footprint at state x and each obstacle
-        vehicle's at step k; 0 when they overlap (a collision)."""
+        vehicle's true one at step k; 0 when they overlap (a collision)."""
         obs = self.obstacles_at(k)
         return np.array([rectangle_gap(x[:2], x[2], self.ego_length, self.ego_width,
                                        o[:2], o[2], v.length, v.width) for o, v in zip(obs, self.vehicles)])

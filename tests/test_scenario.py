@@ -109,6 +109,81 @@ def test_not_toml_and_missing(tmp_path):
 
 
 def test_defaults_fill_a_minimal_file(tmp_path):
-    sc = scenarios.load(_write(tmp_path, 'name = "empty road"\nsteps = 20\n'))
+    sc = scenarios.load(_write(tmp_path, 'name = "empty road"\nsteps = 20\n[road]\nsegments = [[1000.0, 0.0]]\n'))
     assert sc.steps == 20 and sc.vehicles == () and sc.problem_at(0, sc.x0).ng == 2
+    assert sc.prediction == "exact" and sc.config["disturbance"]["wheelbase_factor"] == 1.0
     assert tomllib.loads(BUILTIN_FILE.read_text())["name"] == "overtake"
+
+
+@pytest.mark.parametrize("text, field", [
+    ("", "name"),                                              # an empty file
+    ("# nothing but a comment\n", "name"),
+    ('name = "x"\n', "road.segments"),                         # a name but no road
+    ('name = "x"\n[road]\nlanes = 2\n', "road.segments"),
+    ('steps = 20\n[road]\nsegments = [[1000.0, 0.0]]\n', "name"),
+])
+def test_a_scenario_must_name_itself_and_its_road(tmp_path, text, field):
+    with pytest.raises(ScenarioError, match=rf"field {re_escape(field)} is required"):
+        scenarios.load(_write(tmp_path, text))
+
+
+VEHICLE = """name = "v"
+steps = 20
+[road]
+segments = [[1000.0, 0.0]]
+[[obstacles]]
+s = 30.0
+lane = 1
+{extra}
+"""
+
+
+@pytest.mark.parametrize("extra, field", [
+    ('behaviour = "teleport"', "obstacles[0].behaviour"),
+    ('behaviour = "lane_change"\ntarget_lane = 1', "obstacles[0].target_lane"),     # no change at all
+    ('behaviour = "lane_change"\ntarget_lane = 2', "obstacles[0].target_lane"),     # no such lane
+    ('behaviour = "lane_change"\ntarget_lane = 0\nduration = 0.0', "obstacles[0].duration"),
+    ('behaviour = "lane_change"\ntarget_lane = 0\nstart_time = -1.0', "obstacles[0].start_time"),
+    ('target_lane = 1', "obstacles[0].target_lane"),                                   # only for lane changes
+    ('start_time = 2.0', "obstacles[0].start_time"),
+    ('behaviour = "parked"\nspeed = 5.0', "obstacles[0].speed"),                    # a parked car stands
+    ('behaviour = "parked"\noffset = 2.0', "obstacles[0].offset"),                  # centre outside its lane
+    ('offset = -1.0', "obstacles[0].offset"),                                          # only for parked cars
+    ('[disturbance]\nprocess_noise_std = [0.1, 0.1, 0.0]', "disturbance.process_noise_std"),
+    ('[disturbance]\nwheelbase_factor = 0.1', "disturbance.wheelbase_factor"),
+    ('[disturbance]\ntyre_limit = -1.0', "disturbance.tyre_limit"),
+    ('[family]\nranges = { "obstacles.0.s" = [50.0, 40.0] }', "family.ranges"),
+    ('[family]\nranges = { "obstacles.3.s" = [40.0, 50.0] }', "family.ranges"),
+    ('[family]\nranges = { "obstacles.0.behaviour" = [0.0, 1.0] }', "family.ranges"),
+])
+def test_bad_behaviours_and_tables_are_rejected_by_name(tmp_path, extra, field):
+    with pytest.raises(ScenarioError, match=rf"field {re_escape(field)}"):
+        scenarios.load(_write(tmp_path, VEHICLE.format(extra=extra)))
+
+
+def test_bad_prediction_is_rejected(tmp_path):
+    with pytest.raises(ScenarioError, match="field prediction"):
+        scenarios.load(_write(tmp_path, 'prediction = "psychic"\n' + VEHICLE.format(extra="")))
+
+
+def test_parked_speed_may_be_zero_or_absent(tmp_path):
+    for extra in ('behaviour = "parked"', 'behaviour = "parked"\nspeed = 0.0'):
+        sc = scenarios.load(_write(tmp_path, VEHICLE.format(extra=extra)))
+        assert sc.vehicles[0].speed == 0.0
+
+
+def test_an_oncoming_vehicle_keeps_the_collision_constraint_right(overtake):
+    """The superellipse is symmetric under (l, w) -> (-l, -w): a heading turned by pi gives the
+    same constraint, so an oncoming vehicle's heading (road + pi) changes nothing in it."""
+    from scenarios.constraints import CollisionConstraint
+
+    rng = np.random.default_rng(4)
+    poses = rng.normal(size=(5, 2, 3)) * [10, 3, 0.3]
+    turned = poses.copy()
+    turned[..., 2] += np.pi
+    axes = overtake._axes
+    x = np.column_stack([rng.normal(size=(40, 2)) * 8, rng.normal(size=(40, 2))])
+    u = np.zeros((40, 2))
+    for t in range(5):
+        np.testing.assert_allclose(CollisionConstraint(turned, axes)(x, u, t), CollisionConstraint(poses, axes)(x, u, t),
+                                   atol=1e-12)
