@@ -1,12 +1,120 @@
-"""Figures of merit of an `Episode`: what Table I reports, and the safety figures beside it."""
+"""Figures of merit of an `Episode`: what Table I reports, the safety figures beside it, and
+the driving metrics the field reports (progress, time to collision, comfort).
+
+The comfort bounds are nuPlan's (`ego_is_comfortable`, nuplan-devkit
+``nuplan/planning/metrics/evaluation_metrics/common/ego_is_comfortable.py`` with the
+thresholds of its simulation-metric configuration; Caesar et al., "nuPlan: A closed-loop
+ML-based planning benchmark for autonomous vehicles", 2021): longitudinal acceleration in
+[-4.05, 2.40] m/s^2, |lateral acceleration| <= 4.89 m/s^2, |jerk| <= 8.37 m/s^3,
+|longitudinal jerk| <= 4.13 m/s^3, |yaw rate| <= 0.95 rad/s, |yaw acceleration| <= 1.93 rad/s^2.
+nuPlan differentiates with a Savitzky-Golay filter; here the derivatives are plain finite
+differences of the plant's states (dt apart), so plant noise shows in them in full.
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from .closed_loop import Episode
 
+COMFORT = {  # nuPlan ego_is_comfortable thresholds
+    "min_lon_accel": -4.05, "max_lon_accel": 2.40, "max_abs_lat_accel": 4.89, "max_abs_mag_jerk": 8.37,
+    "max_abs_lon_jerk": 4.13, "max_abs_yaw_rate": 0.95, "max_abs_yaw_accel": 1.93,
+}
 
-def summarize(episode: Episode) -> dict:
+
+def kinematics(states: np.ndarray, dt: float) -> dict:
+    """Finite-difference kinematics of a state series states (T+1, 4) [px, py, psi, v].
+
+    Per interval k = 0..T-1 (T values): lon_accel (v_{k+1} - v_k) / dt, yaw_rate
+    (psi_{k+1} - psi_k) / dt (unwrapped), lat_accel = v * yaw rate with v the interval's mean
+    speed. Per interior point k = 1..T-1 (T-1 values): lon_jerk, yaw_accel, and mag_jerk, the
+    magnitude of the derivative of the acceleration vector (lon_accel, lat_accel)."""
+    states = np.asarray(states, dtype=float)
+    v, psi = states[:, 3], np.unwrap(states[:, 2])
+    lon = np.diff(v) / dt
+    yaw_rate = np.diff(psi) / dt
+    lat = (v[1:] + v[:-1]) / 2 * yaw_rate
+    lon_jerk, lat_jerk = np.diff(lon) / dt, np.diff(lat) / dt
+    return {"lon_accel": lon, "lat_accel": lat, "yaw_rate": yaw_rate, "lon_jerk": lon_jerk,
+            "yaw_accel": np.diff(yaw_rate) / dt, "mag_jerk": np.hypot(lon_jerk, lat_jerk)}
+
+
+def uncomfortable(kin: dict) -> np.ndarray:
+    """(T,) bool: the intervals where any nuPlan comfort bound is broken (a jerk or yaw
+    acceleration at interior point k counts against interval k)."""
+    c = COMFORT
+    bad = ((kin["lon_accel"] < c["min_lon_accel"]) | (kin["lon_accel"] > c["max_lon_accel"])
+           | (np.abs(kin["lat_accel"]) > c["max_abs_lat_accel"]) | (np.abs(kin["yaw_rate"]) > c["max_abs_yaw_rate"]))
+    bad[1:] |= ((np.abs(kin["lon_jerk"]) > c["max_abs_lon_jerk"]) | (kin["mag_jerk"] > c["max_abs_mag_jerk"])
+                | (np.abs(kin["yaw_accel"]) > c["max_abs_yaw_accel"]))
+    return bad
+
+
+def _max_abs(a) -> float:
+    return float(np.max(np.abs(a))) if len(a) else 0.0
+
+
+def comfort_metrics(states: np.ndarray, dt: float) -> dict:
+    """max_abs_lon_jerk (m/s^3), max_abs_lat_accel (m/s^2) and uncomfortable_steps (the
+    intervals outside nuPlan's comfort bounds) of a state series (T+1, 4)."""
+    kin = kinematics(states, dt)
+    return {"max_abs_lon_jerk": _max_abs(kin["lon_jerk"]), "max_abs_lat_accel": _max_abs(kin["lat_accel"]),
+            "uncomfortable_steps": int(np.sum(uncomfortable(kin)))}
+
+
+def min_time_to_collision(states: np.ndarray, scenario) -> float | None:
+    """The smallest constant-velocity time to collision (s) with the vehicle ahead in the
+    ego's lane, over the states (T+1, 4) of an episode of `scenario`; None if never closing.
+
+    At each step, in road coordinates (s along, n across): a vehicle is in the ego's lane
+    when its footprint reaches into the lane that holds the ego's centre; the one ahead is
+    the nearest such vehicle with s > s_ego; with the bumper gap d = s_v - s_ego -
+    (length_v + length_ego) / 2 and the closing speed c = v_ego cos(psi_ego - theta) -
+    v_v cos(psi_v - theta) (theta the road heading), TTC = max(d, 0) / c when c > 0."""
+    if not scenario.vehicles:
+        return None
+    states = np.asarray(states, dtype=float)
+    road = scenario.road
+    k = np.arange(len(states))
+    obs = scenario.obstacles_at(k)  # (T+1, M, 4)
+    s_ego, n_ego = road.project(states[:, :2])
+    s_v, n_v = road.project(obs[..., :2])
+    lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
+    in_lane = scenario.occupies(n_v, lane[:, None])
+    gap = s_v - s_ego[:, None] - (scenario._lengths + scenario.ego_length) / 2
+    ahead = in_lane & (s_v > s_ego[:, None])
+    if not ahead.any():
+        return None
+    _, th_e, _ = road.frame(s_ego)
+    _, th_v, _ = road.frame(s_v)
+    closing = states[:, 3:4] * np.cos(states[:, 2:3] - th_e[:, None]) - obs[..., 3] * np.cos(obs[..., 2] - th_v)
+    # only the nearest vehicle ahead counts at each step
+    nearest = np.where(ahead, gap, np.inf).argmin(axis=1)
+    rows = np.flatnonzero(ahead.any(axis=1))
+    d, c = gap[rows, nearest[rows]], closing[rows, nearest[rows]]
+    ttc = np.where(c > 0, np.maximum(d, 0.0) / np.where(c > 0, c, 1.0), np.inf)
+    return float(ttc.min()) if np.isfinite(ttc).any() else None
+
+
+def progress_metrics(states: np.ndarray, scenario) -> dict:
+    """progress_m: arc length along the road from the first state to the last; progress_ratio:
+    that over reference_speed * T * dt, the distance the reference asked for."""
+    s, _ = scenario.road.project(np.asarray(states, dtype=float)[[0, -1], :2])
+    progress = float(s[1] - s[0])
+    planned = scenario.reference_speed * (len(states) - 1) * scenario.dt
+    return {"progress_m": progress, "progress_ratio": progress / planned if planned > 0 else None}
+
+
+def driving_metrics(states: np.ndarray, scenario) -> dict:
+    """The driving metrics of a state series (T+1, 4) of `scenario` (plain floats and ints):
+    progress, time to collision and comfort (see the module docstring)."""
+    out = progress_metrics(states, scenario)
+    out["min_ttc_s"] = min_time_to_collision(states, scenario)
+    out.update(comfort_metrics(states, scenario.dt))
+    return out
+
+
+def summarize(episode: Episode, scenario=None) -> dict:
     """One flat dict of plain floats and ints (JSON-ready).
 
     total_cost:              sum of the applied stage costs (the paper's Table I figure).
@@ -20,12 +128,17 @@ def summarize(episode: Episode) -> dict:
     max_plan_violation:      the largest violation the planner's own predictions showed.
     failures:                steps where the fallback replaced the plan.
     not_ok:                  steps whose status was anything but "ok" (failures included).
+    success:                 1 when no collision, margin violation, off-road state or failure.
+
+    With the `scenario` the episode ran on, also the driving metrics (`driving_metrics`):
+    progress_m, progress_ratio, min_ttc_s (None: never closing on a vehicle ahead),
+    max_abs_lon_jerk, max_abs_lat_accel, uncomfortable_steps.
     """
     t = episode.solve_time
     gap = episode.obstacle_gap
     closest = gap.min(axis=1) if gap.shape[1] else np.full(len(gap), np.inf)
     shortfall = np.maximum(episode.d_min - closest, 0.0)
-    return {
+    out = {
         "planner": episode.planner,
         "scenario": episode.scenario,
         "horizon": episode.horizon,
@@ -45,3 +158,8 @@ def summarize(episode: Episode) -> dict:
         "failures": int(np.sum(episode.failed)),
         "not_ok": int(sum(s != "ok" for s in episode.status)),
     }
+    out["success"] = int(out["collisions"] == 0 and out["margin_violations"] == 0 and out["off_road"] == 0
+                         and out["failures"] == 0)
+    if scenario is not None:
+        out.update(driving_metrics(episode.states, scenario))
+    return out
