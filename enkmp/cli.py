@@ -205,6 +205,9 @@ def _figures(args, names, **grid) -> list:
 def cmd_compare(args) -> int:
     import solvers
 
+    if args.suite:  # enkmp compare --suite: the scenario suite (enkmp/cli_suite.py)
+        from .cli_suite import cmd_compare_suite
+        return cmd_compare_suite(args)
 
     for name in args.planners:
         if name not in solvers.available():
@@ -269,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="local processes for missing runs (default 1: parallel runs share cores and skew the times)")
     cmp.add_argument("--quiet", action="store_true", help="no progress bar")
     cmp.set_defaults(func=cmd_compare)
+    from .cli_suite import add_suite_options
+    add_suite_options(cmp)  # --suite, --variants, --seeds, --families (enkmp/cli_suite.py)
 
     fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
     fig.add_argument("names", nargs="*", help="which (default: all): table1, fig1_trajectories, fig2_controls, "

@@ -1,0 +1,95 @@
+"""`enkmp compare --suite`: every planner on evaluation variants of every scenario family.
+
+Wired into `enkmp compare` by `add_suite_options` (its options) and `cmd_compare_suite`
+(the command). The options `compare` shares with Table I keep their Table I defaults for
+Table I; with --suite, an option left at its default takes the suite's default instead
+(H = 40, N = 200, every registered planner, 150 steps), so the defaults are marked.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .suite import DEFAULT_SEEDS, DEFAULT_STEPS, DEFAULT_VARIANTS
+
+
+class _DefaultInt(int):
+    """An int that is the parser's default, not the user's choice."""
+
+
+class _DefaultList(list):
+    """A list that is the parser's default, not the user's choice."""
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def add_suite_options(parser: argparse.ArgumentParser) -> None:
+    """Add --suite, --variants, --seeds and --families to the `compare` parser."""
+    parser.add_argument("--suite", action="store_true",
+                        help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
+                             "every family; prints success, paired cost ratio, time and driving metrics")
+    parser.add_argument("--variants", type=_positive, default=DEFAULT_VARIANTS,
+                        help=f"with --suite: evaluation variants per family (default {DEFAULT_VARIANTS})")
+    parser.add_argument("--seeds", type=_positive, default=DEFAULT_SEEDS,
+                        help=f"with --suite: seeds per variant (default {DEFAULT_SEEDS})")
+    parser.add_argument("--families", default=None,
+                        help="with --suite: comma-separated suite entries (default: all; see enkmp.suite.SUITE)")
+    for action in parser._actions:  # mark the shared defaults, see the module docstring
+        if action.dest == "steps" and isinstance(action.default, int):
+            action.default = _DefaultInt(action.default)
+        elif action.dest in ("planners", "horizons", "ensembles") and isinstance(action.default, list):
+            action.default = _DefaultList(action.default)
+
+
+def cmd_compare_suite(args) -> int:
+    import solvers
+
+    from . import suite
+    from .cli import UsageError
+    from .store import ResultsStore, StoreError
+
+    planners = solvers.available() if isinstance(args.planners, _DefaultList) else list(args.planners)
+    for name in planners:
+        if name not in solvers.available():
+            raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")
+    horizons = [40] if isinstance(args.horizons, _DefaultList) else list(args.horizons)
+    ensembles = [200] if isinstance(args.ensembles, _DefaultList) else list(args.ensembles)
+    steps = DEFAULT_STEPS if isinstance(args.steps, _DefaultInt) else int(args.steps)
+    entries = suite.SUITE
+    if args.families:
+        known = {e.name: e for e in suite.SUITE}
+        wanted = [t for t in args.families.replace(" ", "").split(",") if t]
+        for name in wanted:
+            if name not in known:
+                raise UsageError(f"--families: {name!r} is not one of {', '.join(known)}")
+        entries = tuple(known[n] for n in wanted)
+    try:
+        store = ResultsStore(args.db)
+    except StoreError as exc:
+        raise UsageError(str(exc)) from None
+    with store:
+        runs = suite.run_suite(planners, entries, args.variants, args.seeds, horizons, ensembles, store,
+                               workers=args.workers, steps=steps, progress=not args.quiet)
+        records, times = suite.suite_records(runs, store)
+    rows = suite.suite_rows(records, times)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "suite.md").write_text(suite.markdown(rows))
+    (out / "suite.tex").write_text(suite.latex(rows))
+    from paper_figures.suite import make_figures
+
+    written = [out / "suite.md", out / "suite.tex"] + make_figures(rows, out)
+    print(suite.markdown(rows))
+    print(f"{len(runs)} runs: {len(entries)} families x {args.variants} variants x {args.seeds} seeds x "
+          f"{len(planners)} planners (H = {','.join(map(str, horizons))}, N = {','.join(map(str, ensembles))}), "
+          f"{steps} steps each")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0

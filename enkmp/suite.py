@@ -1,0 +1,270 @@
+"""The scenario suite: every planner on evaluation variants of every family, and the statistics.
+
+`run_suite` draws K evaluation variants of each suite entry (`SUITE`: the five families,
+`cut_in` and `oncoming` once more with constant-velocity prediction, and `overtake` with
+plant disturbances), builds one `enkmp.sweep.RunSpec` per planner x H x N x variant x seed
+and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs again).
+`suite_rows` turns the stored runs into the statistics, per entry and over all:
+
+- success rate (no collision, margin violation, off-road state or failure) with its 95 %
+  Wilson score interval (Wilson, JASA 1927; Brown, Cai and DasGupta, Stat. Sci. 2001);
+- the paired cost ratio to the reference planner (Ipopt) at the same H on the same variant
+  and seed: the median ratio and a seeded 95 % percentile-bootstrap interval of that median
+  (Efron and Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13);
+- time per planning step, median and 95th percentile over all steps of all runs;
+- the medians of the driving metrics (`enkmp.metrics.driving_metrics`), computed here from
+  the stored states so that they need no column in the store.
+
+Tuning never sees these variants: they are the "eval" split of `scenarios.variants`
+(variant seeds 0..999), the tuner draws the "tune" split (1000..1999).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+REFERENCE = "ipopt"
+DEFAULT_VARIANTS, DEFAULT_SEEDS, DEFAULT_STEPS = 2, 1, 150
+DRIVING = ("progress_ratio", "min_ttc_s", "max_abs_lon_jerk", "max_abs_lat_accel", "uncomfortable_steps")
+
+
+@dataclass(frozen=True)
+class SuiteEntry:
+    """One row group of the suite: a family (a built-in scenario with a [family] table),
+    drawn K times, with `overrides` (dotted path -> value) applied to every variant."""
+
+    name: str
+    family: str
+    overrides: dict = field(default_factory=dict)
+
+
+DISTURBED = {"disturbance.process_noise_std": [0.02, 0.02, 0.002, 0.02], "disturbance.wheelbase_factor": 1.15,
+             "disturbance.tyre_limit": 3.0}
+CV = {"prediction": "constant_velocity"}
+SUITE = (
+    SuiteEntry("overtake", "overtake"),
+    SuiteEntry("s_bend", "s_bend"),
+    SuiteEntry("oncoming", "oncoming"),
+    SuiteEntry("oncoming/cv", "oncoming", CV),
+    SuiteEntry("cut_in", "cut_in"),
+    SuiteEntry("cut_in/cv", "cut_in", CV),
+    SuiteEntry("parked", "parked"),
+    SuiteEntry("overtake/disturbed", "overtake", DISTURBED),
+)
+
+
+# --- statistics --------------------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion, successes out of n:
+    (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), p = successes / n."""
+    if n <= 0 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: need 0 <= successes <= n and n >= 1, got {successes} of {n}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_median_interval(values, seed: int = 0, resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the median of `values` (n,): `resamples` resamples of
+    size n drawn with replacement by ``numpy.random.default_rng(seed).integers(0, n, (resamples, n))``,
+    the (1 - level)/2 and (1 + level)/2 quantiles of their medians."""
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 1 or len(values) == 0:
+        raise ValueError(f"bootstrap_median_interval: values must be a non-empty 1-D array, got shape {values.shape}")
+    rng = np.random.default_rng(seed)
+    medians = np.median(values[rng.integers(0, len(values), (resamples, len(values)))], axis=1)
+    lo, hi = np.quantile(medians, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | None]:
+    """For each run (a dict with planner, horizon, variant, seed, total_cost), its cost over the
+    cost of the `reference` planner's run at the same horizon, variant and seed (None if that
+    run is missing)."""
+    ref = {(r["horizon"], r["variant"], r["seed"]): r["total_cost"] for r in runs if r["planner"] == reference}
+    out = []
+    for r in runs:
+        c = ref.get((r["horizon"], r["variant"], r["seed"]))
+        out.append(None if c is None or c <= 0 else r["total_cost"] / c)
+    return out
+
+
+def group_statistics(runs: list[dict], solve_times: list[np.ndarray], seed: int = 0) -> dict:
+    """The suite's statistics over one group of runs (dicts with success, ratio and the
+    driving metrics) and their per-step solve times."""
+    n = len(runs)
+    ok = int(sum(r["success"] for r in runs))
+    lo, hi = wilson_interval(ok, n)
+    ratios = np.array([r["ratio"] for r in runs if r.get("ratio") is not None], dtype=float)
+    times = np.concatenate(solve_times) if solve_times else np.zeros(0)
+    out = {"runs": n, "successes": ok, "success_rate": ok / n, "success_lo": lo, "success_hi": hi,
+           "ratio_median": float(np.median(ratios)) if len(ratios) else None,
+           "ratio_lo": None, "ratio_hi": None,
+           "time_median_s": float(np.median(times)) if len(times) else None,
+           "time_p95_s": float(np.percentile(times, 95)) if len(times) else None}
+    if len(ratios):
+        out["ratio_lo"], out["ratio_hi"] = bootstrap_median_interval(ratios, seed)
+    for name in DRIVING:
+        vals = [math.inf if r.get(name) is None else r[name] for r in runs]
+        out[name] = float(np.median(vals)) if vals else None
+    return out
+
+
+# --- running -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SuiteRun:
+    """One run of the suite: which entry and variant it belongs to, and its spec."""
+
+    entry: str
+    variant: str
+    spec: object  # enkmp.sweep.RunSpec
+
+
+def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tuple[str, str, dict, str]]:
+    """[(entry, variant name, config, source)]: K eval variants of each entry, overrides applied."""
+    import scenarios
+    from scenarios.scenario import set_path
+
+    out = []
+    for entry in entries:
+        for name, config, source in scenarios.variants(entry.family, variants, seed=0, split="eval"):
+            if entry.overrides:
+                for path, value in entry.overrides.items():
+                    set_path(config, path, value)
+                name = f"{name}/{entry.name.split('/', 1)[1]}" if "/" in entry.name else f"{name}/{entry.name}"
+                config["name"] = name
+                config = scenarios.parse(config, f"{source} ({entry.name})")
+            out.append((entry.name, name, config, source))
+    return out
+
+
+def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
+                horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS) -> list[SuiteRun]:
+    """One `SuiteRun` per planner x H x N (for planners that take an ensemble) x variant x seed."""
+    import solvers
+
+    from .sweep import RunSpec
+
+    runs = []
+    for entry, name, config, source in suite_variants(entries, variants):
+        for planner in planners:
+            for H in horizons:
+                for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
+                    for seed in range(seeds):
+                        runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner, {}, int(H),
+                                                                  None if N is None else int(N), seed, steps)))
+    return runs
+
+
+def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
+              horizons=(40,), ensembles=(200,), store=None, workers: int = 1, steps: int | None = DEFAULT_STEPS,
+              progress: bool = True) -> list[SuiteRun]:
+    """Run (through `store`, skipping what is there) every planner on K eval variants of every
+    entry with `seeds` seeds; returns the `SuiteRun`s. H and N are given by `horizons` and
+    `ensembles`; `steps` per run (None: each family file's own)."""
+    from .sweep import run_sweep
+
+    runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps)
+    run_sweep([r.spec for r in runs], store, workers=workers, progress=progress)
+    return runs
+
+
+def _label(planner: str, ensemble) -> str:
+    return planner if ensemble is None else f"{planner}[N={ensemble}]"
+
+
+def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
+    """Each run's record (entry, variant, planner label, horizon, seed, total_cost, success,
+    driving metrics, ratio) and its per-step solve times {index: (T,)}."""
+    import scenarios
+
+    from .metrics import driving_metrics
+
+    by_key = {r["key"]: r for r in store.runs()}
+    scenes: dict[str, object] = {}
+    records, times = [], {}
+    for i, run in enumerate(runs):
+        row = by_key.get(run.spec.key)
+        if row is None:
+            raise KeyError(f"suite: run {run.variant} / {run.spec.planner} is not in the store")
+        series = store.series(row["key"])
+        if run.variant not in scenes:
+            scenes[run.variant] = scenarios.Scenario(scenarios.parse(run.spec.scenario, run.spec.source), run.spec.source)
+        success = int(row["collisions"] == 0 and row["margin_violations"] == 0 and row["off_road"] == 0
+                      and row["failures"] == 0)
+        rec = {"entry": run.entry, "variant": run.variant, "planner": run.spec.planner,
+               "label": _label(run.spec.planner, run.spec.ensemble), "horizon": run.spec.horizon,
+               "seed": run.spec.seed, "total_cost": row["total_cost"], "success": success}
+        rec.update(driving_metrics(series["states"], scenes[run.variant]))
+        records.append(rec)
+        times[i] = np.asarray(series["solve_time"], dtype=float)
+    for rec, ratio in zip(records, paired_ratios(records)):
+        rec["ratio"] = ratio
+    return records, times
+
+
+def suite_rows(records: list[dict], times: dict, seed: int = 0) -> list[dict]:
+    """The table: one row per (entry, planner label, H), entries in suite order, then "all"."""
+    entries = list(dict.fromkeys(r["entry"] for r in records)) + ["all"]
+    configs = list(dict.fromkeys((r["label"], r["horizon"]) for r in records))
+    rows = []
+    for entry in entries:
+        for label, H in configs:
+            idx = [i for i, r in enumerate(records) if r["label"] == label and r["horizon"] == H
+                   and (entry == "all" or r["entry"] == entry)]
+            if not idx:
+                continue
+            stats = group_statistics([records[i] for i in idx], [times[i] for i in idx], seed)
+            rows.append({"entry": entry, "planner": label, "horizon": H, **stats})
+    return rows
+
+
+# --- tables ------------------------------------------------------------------------------------
+def _fmt(value, spec: str, none: str = "---") -> str:
+    if value is None:
+        return none
+    if isinstance(value, float) and math.isinf(value):
+        return "inf"
+    return format(value, spec)
+
+
+def _cells(r: dict) -> list[str]:
+    ratio = "1 (ref.)" if r["planner"] == REFERENCE else (
+        "---" if r["ratio_median"] is None else f"{r['ratio_median']:.3f} [{r['ratio_lo']:.3f}, {r['ratio_hi']:.3f}]")
+    return [r["entry"], r["planner"], str(r["horizon"]), str(r["runs"]),
+            f"{r['success_rate']:.2f} [{r['success_lo']:.2f}, {r['success_hi']:.2f}]", ratio,
+            f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / {_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}",
+            _fmt(r["progress_ratio"], ".3f"), _fmt(r["min_ttc_s"], ".2f"), _fmt(r["max_abs_lon_jerk"], ".2f"),
+            _fmt(r["max_abs_lat_accel"], ".2f"), _fmt(r["uncomfortable_steps"], ".0f")]
+
+
+HEADER = ["family", "planner", "H", "runs", "success [95 % Wilson]", "cost ratio to Ipopt, median [95 % bootstrap]",
+          "time/step median / p95 (ms)", "progress ratio", "min TTC (s)", "max |lon. jerk| (m/s^3)",
+          "max |lat. acc.| (m/s^2)", "uncomfortable steps"]
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| " + " | ".join(_cells(r)) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def latex(rows: list[dict]) -> str:
+    def tex(text: str) -> str:
+        return text.replace("_", r"\_").replace("%", r"\%").replace("|", "$|$").replace("^2", "$^2$").replace("^3", "$^3$")
+
+    lines = [r"\begin{tabular}{" + "l" * 3 + "r" * (len(HEADER) - 3) + "}", r"\toprule",
+             " & ".join(tex(h) for h in HEADER) + r" \\", r"\midrule"]
+    previous = None
+    for r in rows:
+        if previous is not None and r["entry"] != previous:
+            lines.append(r"\midrule")
+        previous = r["entry"]
+        lines.append(" & ".join(tex(c) for c in _cells(r)) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"

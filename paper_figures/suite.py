@@ -1,0 +1,117 @@
+"""Beyond the paper: the scenario suite's figures, drawn from `enkmp.suite.suite_rows`.
+
+Not in the paper (it has one scenario). `suite_success`: success rate per family with its
+95 % Wilson interval; `suite_cost_ratio`: the median paired cost ratio to Ipopt per family
+with its 95 % bootstrap interval; `suite_pareto`: over all families, median cost ratio
+(bootstrap interval) against time per planning step (the bar runs from the median to the
+95th percentile). One marker per planner and H, the same in every panel.
+
+``python -m paper_figures.suite [--db results.db] [--out DIR] [--variants K] [--seeds S]``
+runs (or reads from the store) the default suite and draws these.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from paper_figures.common import pyplot, save
+
+MARKERS = ("s", "o", "^", "D", "x", "v", "P", "*", "h")
+
+
+def _configs(rows):
+    return list(dict.fromkeys((r["planner"], r["horizon"]) for r in rows))
+
+
+def _name(planner, H, many_h):
+    return f"{planner} H={H}" if many_h else planner
+
+
+def make_figures(rows: list[dict], out) -> list[Path]:
+    """Write suite_success, suite_cost_ratio and suite_pareto (PNG and PDF) into `out`."""
+    plt = pyplot()
+    configs = _configs(rows)
+    many_h = len({H for _, H in configs}) > 1
+    entries = [e for e in dict.fromkeys(r["entry"] for r in rows)]
+    x = np.arange(len(entries))
+    width = 0.8 / max(len(configs), 1)
+    written = []
+
+    for what, ylabel, fname in (("success", "success rate (95 % Wilson interval)", "suite_success"),
+                                ("ratio", "cost / Ipopt's, same variant and seed\n(median, 95 % bootstrap interval)",
+                                 "suite_cost_ratio")):
+        fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(entries) + 2), 4.2))
+        for j, (planner, H) in enumerate(configs):
+            xs, ys, lo, hi = [], [], [], []
+            for i, entry in enumerate(entries):
+                r = next((r for r in rows if r["entry"] == entry and r["planner"] == planner and r["horizon"] == H), None)
+                key = "success_rate" if what == "success" else "ratio_median"
+                if r is None or r[key] is None:
+                    continue
+                lo_key, hi_key = ("success_lo", "success_hi") if what == "success" else ("ratio_lo", "ratio_hi")
+                xs.append(i - 0.4 + width * (j + 0.5))
+                ys.append(r[key])
+                lo.append(r[key] - r[lo_key])
+                hi.append(r[hi_key] - r[key])
+            if xs:
+                ax.errorbar(xs, ys, yerr=[lo, hi], fmt=MARKERS[j % len(MARKERS)], capsize=3, markersize=5,
+                            label=_name(planner, H, many_h))
+        ax.set_xticks(x)
+        ax.set_xticklabels(entries, rotation=20, ha="right")
+        for i in x[1::2]:
+            ax.axvspan(i - 0.5, i + 0.5, color="0.94", zorder=0)
+        ax.set_xlim(-0.5, len(entries) - 0.5)
+        ax.set_ylabel(ylabel)
+        if what == "success":
+            ax.set_ylim(-0.03, 1.03)
+        else:
+            ax.set_yscale("log")
+            ax.axhline(1.0, color="0.5", linewidth=0.8, linestyle="--")
+        ax.legend(fontsize=8, ncol=2, loc="best")
+        ax.set_title("Success per family" if what == "success" else "Paired cost ratio to Ipopt per family")
+        written += save(fig, out, fname)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for j, (planner, H) in enumerate(configs):
+        r = next((r for r in rows if r["entry"] == "all" and r["planner"] == planner and r["horizon"] == H), None)
+        if r is None or r["ratio_median"] is None or r["time_median_s"] is None:
+            continue
+        t, p95 = r["time_median_s"] * 1e3, r["time_p95_s"] * 1e3
+        ax.errorbar([t], [r["ratio_median"]], xerr=[[0.0], [p95 - t]],
+                    yerr=[[r["ratio_median"] - r["ratio_lo"]], [r["ratio_hi"] - r["ratio_median"]]],
+                    fmt=MARKERS[j % len(MARKERS)], capsize=3, label=_name(planner, H, many_h))
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time per planning step (ms): median, bar to p95")
+    ax.set_ylabel("cost / Ipopt's over all families\n(median, 95 % bootstrap interval)")
+    ax.set_title("Cost against compute over the suite: lower left is better")
+    ax.legend(fontsize=8)
+    written += save(fig, out, "suite_pareto")
+    return written
+
+
+def main(argv=None):
+    import argparse
+
+    from enkmp import suite
+    from enkmp.store import ResultsStore
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--db", default="results.db")
+    p.add_argument("--out", default="out/figures")
+    p.add_argument("--variants", type=int, default=suite.DEFAULT_VARIANTS)
+    p.add_argument("--seeds", type=int, default=suite.DEFAULT_SEEDS)
+    p.add_argument("--workers", type=int, default=1)
+    args = p.parse_args(argv)
+    import solvers
+
+    with ResultsStore(args.db) as store:
+        runs = suite.run_suite(solvers.available(), suite.SUITE, args.variants, args.seeds, store=store,
+                               workers=args.workers)
+        records, times = suite.suite_records(runs, store)
+    print("\n".join(map(str, make_figures(suite.suite_rows(records, times), args.out))))
+
+
+if __name__ == "__main__":
+    main()
