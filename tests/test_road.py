@@ -106,3 +106,42 @@ def test_rectangle_gap():
     assert rectangle_gap((0, 0), 0, 2, 2, (3, 3), 0, 2, 2) == pytest.approx(np.sqrt(2))
     rot = rectangle_gap((0, 0), 0, 2, 2, (4, 0), np.pi / 4, 2, 2)
     assert rot == pytest.approx(4 - 1 - np.sqrt(2))
+
+
+def test_offset_is_finite_and_monotone_far_off_the_road():
+    """Samples far off the road (an ensemble spreads) get a finite offset that keeps falling
+    with the distance from the arc's centre: e = R - |p - c| exactly, in all three forms."""
+    import torch
+
+    from scenarios.road import offset_from_local
+    from solvers.backend import casadi_ops, torch_ops
+
+    R = 120.0
+    kappa = 1 / R
+    # a ray from the centre of curvature (a = R, b = 0) through the road and far out, and a
+    # ring of points around the centre at distances from 1e-9 m to 1e6 m
+    a = np.concatenate([R - np.linspace(0.0, 5e3, 20001), R + 1e-9 * np.arange(5)])
+    b = np.zeros_like(a)
+    ang = np.linspace(0, 2 * np.pi, 37)
+    rad = np.geomspace(1e-9, 1e6, 40)
+    aa = (R - np.outer(rad, np.cos(ang))).ravel()
+    bb = np.outer(rad, np.sin(ang)).ravel()
+    for A, B in ((a, b), (aa, bb)):
+        e = offset_from_local(A, B, kappa)
+        assert np.all(np.isfinite(e))
+        np.testing.assert_allclose(e, R - np.hypot(R - A, B), atol=1e-9 * R, rtol=1e-12)
+        e32 = offset_from_local(A.astype(np.float32), B.astype(np.float32), np.float32(kappa))
+        assert np.all(np.isfinite(e32))
+    e = offset_from_local(a[:20001], b[:20001], kappa)
+    assert np.all(np.diff(e) < 0)  # moving away from the centre, the offset keeps falling
+    # numpy, CasADi and torch agree far off the road too
+    import casadi as ca
+
+    sa, sb = ca.SX.sym("a"), ca.SX.sym("b")
+    f = ca.Function("e", [sa, sb], [offset_from_local(sa, sb, kappa, casadi_ops())])
+    pick = np.linspace(0, len(aa) - 1, 60).astype(int)
+    cas = np.array([float(f(x, y)) for x, y in zip(aa[pick], bb[pick])])
+    tor = offset_from_local(torch.as_tensor(aa[pick]), torch.as_tensor(bb[pick]), kappa, torch_ops()).numpy()
+    ref = offset_from_local(aa[pick], bb[pick], kappa)
+    np.testing.assert_allclose(cas, ref, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(tor, ref, rtol=1e-12, atol=1e-9)

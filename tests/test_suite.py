@@ -1,0 +1,132 @@
+"""Suite statistics against hand-computed values, and the runner on a tiny suite."""
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from enkmp import suite
+from enkmp.suite import bootstrap_median_interval, group_statistics, paired_ratios, wilson_interval
+
+
+def test_wilson_interval_of_7_of_10_by_hand():
+    # p = 0.7, z = 1.96: centre (0.7 + z^2/20) / (1 + z^2/10) = 0.57511, half-width
+    # z sqrt(0.021 + z^2/400) / (1 + z^2/10) = 0.24773 -> [0.3968, 0.8922] (Brown, Cai, DasGupta 2001)
+    z = 1.959963984540054
+    centre = (0.7 + z * z / 20) / (1 + z * z / 10)
+    half = z * math.sqrt(0.7 * 0.3 / 10 + z * z / 400) / (1 + z * z / 10)
+    lo, hi = wilson_interval(7, 10)
+    assert (lo, hi) == pytest.approx((centre - half, centre + half), abs=1e-12)
+    assert (lo, hi) == pytest.approx((0.3968, 0.8922), abs=5e-5)
+
+
+def test_wilson_interval_edges():
+    lo, hi = wilson_interval(0, 5)
+    assert lo == 0.0 and hi == pytest.approx(1.959963984540054 ** 2 / (5 + 1.959963984540054 ** 2))
+    lo, hi = wilson_interval(5, 5)
+    assert hi == 1.0 and lo == pytest.approx(5 / (5 + 1.959963984540054 ** 2))
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_bootstrap_interval_is_the_direct_computation():
+    values = np.array([0.9, 1.3, 1.1, 2.0, 1.05])
+    lo, hi = bootstrap_median_interval(values, seed=7, resamples=500)
+    # direct: the same seeded generator, one resample at a time
+    rng = np.random.default_rng(7)
+    draws = rng.integers(0, 5, (500, 5))
+    medians = sorted(float(np.median(values[row])) for row in draws)
+    assert (lo, hi) == (float(np.quantile(medians, 0.025)), float(np.quantile(medians, 0.975)))
+    assert bootstrap_median_interval(values, seed=7, resamples=500) == (lo, hi)  # seeded
+
+
+def test_bootstrap_interval_matches_the_exact_bootstrap_distribution():
+    # n = 3 values 1, 2, 10: the resample median is 1 with probability 7/27, 2 with 13/27, 10 with 7/27;
+    # the exact 2.5 % and 97.5 % quantiles are 1 and 10, and the 30 % quantile is 2
+    values = np.array([1.0, 2.0, 10.0])
+    exact = {1.0: 0, 2.0: 0, 10.0: 0}
+    for resample in itertools.product(values, repeat=3):
+        exact[float(np.median(resample))] += 1
+    assert exact == {1.0: 7, 2.0: 13, 10.0: 7}
+    assert bootstrap_median_interval(values, seed=0, resamples=20000) == (1.0, 10.0)
+    assert bootstrap_median_interval(values, seed=0, resamples=20000, level=0.4) == (2.0, 2.0)
+
+
+def test_paired_ratios_pair_the_same_variant_seed_and_horizon():
+    runs = [dict(planner="ipopt", horizon=40, variant="a", seed=0, total_cost=100.0),
+            dict(planner="ipopt", horizon=40, variant="b", seed=0, total_cost=200.0),
+            dict(planner="enks", horizon=40, variant="a", seed=0, total_cost=110.0),
+            dict(planner="enks", horizon=40, variant="b", seed=0, total_cost=210.0),
+            dict(planner="enks", horizon=40, variant="b", seed=1, total_cost=210.0),   # no ipopt run for seed 1
+            dict(planner="enks", horizon=60, variant="a", seed=0, total_cost=110.0)]   # nor at H = 60
+    assert paired_ratios(runs) == [1.0, 1.0, 1.1, 1.05, None, None]
+
+
+def test_group_statistics():
+    runs = [dict(success=s, ratio=r, progress_ratio=p, min_ttc_s=t, max_abs_lon_jerk=1.0, max_abs_lat_accel=2.0,
+                 uncomfortable_steps=u)
+            for s, r, p, t, u in [(1, 1.1, 0.9, None, 0), (1, 1.3, 0.8, 4.0, 2), (0, 1.2, 0.7, 2.0, 5)]]
+    times = [np.array([0.01, 0.02]), np.array([0.03]), np.array([0.04, 0.05, 0.06, 0.07])]
+    st = group_statistics(runs, times, seed=3)
+    assert st["runs"] == 3 and st["successes"] == 2 and st["success_rate"] == pytest.approx(2 / 3)
+    assert (st["success_lo"], st["success_hi"]) == wilson_interval(2, 3)
+    assert st["ratio_median"] == pytest.approx(1.2)
+    assert (st["ratio_lo"], st["ratio_hi"]) == bootstrap_median_interval([1.1, 1.3, 1.2], seed=3)
+    assert st["time_median_s"] == pytest.approx(0.04)  # over all 7 steps, not per run
+    assert st["time_p95_s"] == pytest.approx(np.percentile([0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07], 95))
+    assert st["min_ttc_s"] == 4.0  # None (never closing) counts as infinite
+    assert st["progress_ratio"] == pytest.approx(0.8) and st["uncomfortable_steps"] == 2
+
+
+def test_suite_entries_override_their_variants():
+    rows = suite.suite_variants([e for e in suite.SUITE if e.name in ("cut_in", "cut_in/cv", "overtake/disturbed")], 2)
+    names = [(entry, name) for entry, name, _, _ in rows]
+    assert names == [("cut_in", "cut_in~eval.0.0"), ("cut_in", "cut_in~eval.0.1"),
+                     ("cut_in/cv", "cut_in~eval.0.0/cv"), ("cut_in/cv", "cut_in~eval.0.1/cv"),
+                     ("overtake/disturbed", "overtake~eval.0.0/disturbed"),
+                     ("overtake/disturbed", "overtake~eval.0.1/disturbed")]
+    configs = [c for _, _, c, _ in rows]
+    assert configs[0]["prediction"] == "exact" and configs[2]["prediction"] == "constant_velocity"
+    # the same variant with and without the override: only the override differs
+    assert {k: v for k, v in configs[0].items() if k not in ("prediction", "name")} == \
+        {k: v for k, v in configs[2].items() if k not in ("prediction", "name")}
+    assert configs[4]["disturbance"]["wheelbase_factor"] == 1.15
+
+
+def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
+    from enkmp.store import ResultsStore
+
+    entries = [e for e in suite.SUITE if e.name == "cut_in"]
+    with ResultsStore(tmp_path / "r.db") as store:
+        runs = suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
+                               store=store, steps=10, progress=False)
+        assert len(runs) == 2 and {r.spec.steps for r in runs} == {10}
+        assert suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
+                               store=store, steps=10, progress=False) == runs  # nothing runs again
+        assert len(store.runs()) == 2
+        records, times = suite.suite_records(runs, store)
+        costs = {r["config"]["planner"]: r["total_cost"] for r in store.runs()}
+    by = {r["planner"]: r for r in records}
+    assert by["ipopt"]["ratio"] == 1.0 and by["enks"]["ratio"] == pytest.approx(costs["enks"] / costs["ipopt"])
+    assert all(len(t) == 10 for t in times.values())
+    rows = suite.suite_rows(records, times)
+    assert [(r["entry"], r["planner"]) for r in rows] == [("cut_in", "ipopt"), ("cut_in", "enks[N=20]"),
+                                                          ("all", "ipopt"), ("all", "enks[N=20]")]
+    assert rows[1]["ratio_median"] == pytest.approx(costs["enks"] / costs["ipopt"])
+    md, tex = suite.markdown(rows), suite.latex(rows)
+    assert md.count("\n") == 2 + len(rows) and "1 (ref.)" in md and "cut\\_in" in tex and r"\toprule" in tex
+
+    from paper_figures.suite import make_figures
+
+    written = make_figures(rows, tmp_path / "fig")
+    assert sorted(p.name for p in written) == sorted(f"suite_{n}.{ext}" for n in ("success", "cost_ratio", "pareto")
+                                                     for ext in ("png", "pdf"))
+    assert all(p.stat().st_size > 1000 for p in written)
+
+
+def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
+    from enkmp.cli import main
+
+    assert main(["compare", "--suite", "--families", "nope", "--db", str(tmp_path / "r.db")]) == 2
+    err = capsys.readouterr().err
+    assert "--families" in err and "nope" in err and len(err.strip().splitlines()) == 1
