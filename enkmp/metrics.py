@@ -81,7 +81,7 @@ def min_time_to_collision(states: np.ndarray, scenario) -> float | None:
     s_v, n_v = road.project(obs[..., :2])
     lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
     in_lane = scenario.occupies(n_v, lane[:, None])
-    gap = s_v - s_ego[:, None] - (scenario._lengths + scenario.ego_length) / 2
+    gap = s_v - s_ego[:, None] - (scenario.vehicle_lengths + scenario.ego_length) / 2
     ahead = in_lane & (s_v > s_ego[:, None])
     if not ahead.any():
         return None

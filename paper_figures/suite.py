@@ -68,7 +68,8 @@ def make_figures(rows: list[dict], out) -> list[Path]:
         else:
             ax.set_yscale("log")
             ax.axhline(1.0, color="0.5", linewidth=0.8, linestyle="--")
-        ax.legend(fontsize=8, ncol=2, loc="best")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, ncol=min(len(configs), 4), loc="upper center", bbox_to_anchor=(0.5, -0.22))
         ax.set_title("Success per family" if what == "success" else "Paired cost ratio to Ipopt per family")
         written += save(fig, out, fname)
 
@@ -86,7 +87,8 @@ def make_figures(rows: list[dict], out) -> list[Path]:
     ax.set_xlabel("time per planning step (ms): median, bar to p95")
     ax.set_ylabel("cost / Ipopt's over all families\n(median, 95 % bootstrap interval)")
     ax.set_title("Cost against compute over the suite: lower left is better")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     written += save(fig, out, "suite_pareto")
     return written
 

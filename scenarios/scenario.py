@@ -372,6 +372,7 @@ class Scenario:
     traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion.
     prediction: what the planner is told about it ("exact" or "constant_velocity").
     config:     the validated fields, defaults filled in (what makes two scenarios equal).
+    vehicle_lengths, vehicle_widths: (M,) the obstacle vehicles' footprints (m).
 
     ``reset(seed)`` seeds the plant's process noise (``disturbance.process_noise_std``); a
     closed loop calls it before the first step so that a run is a function of its seed.
@@ -403,8 +404,8 @@ class Scenario:
         self.x0.setflags(write=False)
         self._axes = np.array([superellipse_axes((self.ego_length + v.length) / 2, (self.ego_width + v.width) / 2, self.d_min)
                                for v in self.vehicles]).reshape(-1, 2)
-        self._lengths = np.array([v.length for v in self.vehicles], dtype=float)
-        self._widths = np.array([v.width for v in self.vehicles], dtype=float)
+        self.vehicle_lengths = np.array([v.length for v in self.vehicles], dtype=float)
+        self.vehicle_widths = np.array([v.width for v in self.vehicles], dtype=float)
         self.e_max = self.road.half_width - self.ego_width / 2
         self.reset(0)
 
@@ -441,7 +442,7 @@ class Scenario:
 
     def occupies(self, n, lane) -> np.ndarray:
         """Whether vehicles at lateral offsets n (..., M) reach into `lane` at all."""
-        return np.abs(n - self.road.lane_offset(lane)) < (self.road.lane_width + self._widths) / 2
+        return np.abs(n - self.road.lane_offset(lane)) < (self.road.lane_width + self.vehicle_widths) / 2
 
     # --- the NMPC instance ----------------------------------------------------------------
     def reference_at(self, k: int, x: np.ndarray, horizon: int | None = None) -> np.ndarray:
@@ -477,7 +478,7 @@ class Scenario:
             if near.any() and not self._pass_is_free(s_ego, n_ego, s, n, ds, near, window, blockers):
                 lead = self._lead(s_ego, s, blockers)
                 if lead is not None:
-                    gap = (self.ego_length + self._lengths[lead]) / 2 + self.d_min + lc["follow_headway"] * max(ds[lead], 0.0)
+                    gap = (self.ego_length + self.vehicle_lengths[lead]) / 2 + self.d_min + lc["follow_headway"] * max(ds[lead], 0.0)
                     follow = s[:, lead] - gap
                     v_ref = np.where(follow < s_ref, max(ds[lead], 0.0), v_ref)
                     s_ref = np.minimum(s_ref, follow)

@@ -73,14 +73,13 @@ class Traffic:
     def __init__(self, vehicles: tuple, road, dt: float):
         self.vehicles, self.road, self.dt = tuple(vehicles), road, float(dt)
         col = lambda name: np.array([getattr(v, name) for v in self.vehicles], dtype=float)  # noqa: E731
-        self._s0, self._v, self._dir = col("s"), col("speed"), col("direction")
-        self._n0 = road.lane_offset(col("lane")) if self.vehicles else np.zeros(0)
-        change = np.array([v.behaviour == "lane_change" for v in self.vehicles], dtype=bool)
-        parked = np.array([v.behaviour == "parked" for v in self.vehicles], dtype=bool)
-        self._dn = np.where(change, road.lane_offset(col("target_lane")) - self._n0, 0.0) if self.vehicles else self._n0
+        kind = lambda name: np.array([v.behaviour == name for v in self.vehicles], dtype=bool)  # noqa: E731
+        lane = road.lane_offset(col("lane"))
+        self._s0, self._dir = col("s"), col("direction")
+        self._v = np.where(kind("parked"), 0.0, col("speed"))
+        self._n0 = lane + np.where(kind("parked"), col("offset"), 0.0)
+        self._dn = np.where(kind("lane_change"), road.lane_offset(col("target_lane")) - lane, 0.0)
         self._t0, self._T = col("start_time"), np.maximum(col("duration"), 1e-9)
-        self._v = np.where(parked, 0.0, self._v) if self.vehicles else self._v
-        self._n0 = self._n0 + np.where(parked, col("offset"), 0.0) if self.vehicles else self._n0
 
     def __len__(self):
         return len(self.vehicles)
