@@ -106,6 +106,25 @@ def test_constant_velocity_prediction_differs_from_the_truth_in_cut_in():
     assert not np.allclose(g_exact(X, np.zeros((41, 2)), np.arange(41)), g_cv(X, np.zeros((41, 2)), np.arange(41)))
 
 
+def test_cut_in_reference_follows_while_the_vehicle_straddles_the_lanes():
+    sc = scenarios.load("cut_in")
+    v = sc.vehicles[0]
+    k = round((v.start_time + 0.5) / sc.dt)  # the lane change has begun; it straddles the lanes soon
+    s_cut = sc.obstacle_arc(k)[0]
+    home = sc.road.lane_offset(0)
+    p, th = sc.road.point(s_cut - 25.0, home)
+    x = np.array([p[0], p[1], th, 12.0])
+    ref = sc.reference_at(k, x)
+    _, n = sc.road.project(ref[:, :2])
+    np.testing.assert_allclose(n, home, atol=1e-9)  # no pass into the lane it is leaving
+    assert ref[:, 3].min() == pytest.approx(v.speed)  # and the reference slows to follow it
+    # once it is in the ego's lane, the pass is on
+    k_after = round((v.start_time + v.duration) / sc.dt) + 1
+    p, th = sc.road.point(sc.obstacle_arc(k_after)[0] - 25.0, home)
+    _, n_after = sc.road.project(sc.reference_at(k_after, np.array([p[0], p[1], th, 12.0]))[:, :2])
+    assert np.any(np.abs(n_after - sc.road.lane_offset(1)) < 1e-6)
+
+
 def test_oncoming_vehicles_drive_the_other_way_in_their_lane():
     sc = scenarios.load("oncoming")
     on = [i for i, v in enumerate(sc.vehicles) if v.behaviour == "oncoming"]

@@ -37,6 +37,9 @@ def test_longitudinal_acceleration_and_jerk_by_hand():
     assert m["max_abs_lon_jerk"] == pytest.approx(20.0)
     # intervals 1 (jerk 10 > 4.13) and 2 (jerk -20) break the bounds; interval 0 (a = 1) does not
     assert m["uncomfortable_steps"] == 2
+    # a = 1 then 1.5 m/s^2: a longitudinal jerk of 5 m/s^3 breaks 4.13 although the jerk magnitude is inside 8.37
+    m = comfort_metrics(_states([10.0, 10.1, 10.25]), DT)
+    assert m["max_abs_lon_jerk"] == pytest.approx(5.0) and m["uncomfortable_steps"] == 1
 
 
 def test_lateral_acceleration_is_speed_times_yaw_rate():
