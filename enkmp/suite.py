@@ -15,6 +15,12 @@ and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs
 - the medians of the driving metrics (`enkmp.metrics.driving_metrics`), computed here from
   the stored states so that they need no column in the store.
 
+The default size (`DEFAULT_VARIANTS` = 2 variants x `DEFAULT_SEEDS` = 1 seed x 8 entries x
+`DEFAULT_STEPS` = 150 steps = 2,400 planning steps per planner) is sized from the measured
+one-process speeds (Ipopt ~0.55 s per step at H = 40, particle N = 200 ~80 ms, EnKS ~20 ms,
+MPPI ~15 ms, random shooting ~10 ms, ~4 ms of problem building per step): about 28 minutes
+with one worker on a 2-core machine, nearly all of it Ipopt's.
+
 Tuning never sees these variants: they are the "eval" split of `scenarios.variants`
 (variant seeds 0..999), the tuner draws the "tune" split (1000..1999).
 """
@@ -136,7 +142,7 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tupl
             if entry.overrides:
                 for path, value in entry.overrides.items():
                     set_path(config, path, value)
-                name = f"{name}/{entry.name.split('/', 1)[1]}" if "/" in entry.name else f"{name}/{entry.name}"
+                name = f"{name}/{entry.name.rsplit('/', 1)[-1]}"  # "cut_in~eval.0.1/cv"
                 config["name"] = name
                 config = scenarios.parse(config, f"{source} ({entry.name})")
             out.append((entry.name, name, config, source))
