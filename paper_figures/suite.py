@@ -84,6 +84,12 @@ def make_figures(rows: list[dict], out) -> list[Path]:
                     fmt=MARKERS[j % len(MARKERS)], capsize=3, label=_name(planner, H, many_h))
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    for axis in (ax.xaxis, ax.yaxis):  # 1-2-5 labels: log minor labels collide on short ranges
+        axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("time per planning step (ms): median, bar to p95")
     ax.set_ylabel("cost / Ipopt's over all families\n(median, 95 % bootstrap interval)")
     ax.set_title("Cost against compute over the suite: lower left is better")
