@@ -175,7 +175,8 @@ def _fill(table: dict, schema: dict, where: str, source: str) -> dict:
             raise ScenarioError(f"scenario {source}: field {where}{key} is unknown; known fields here: {', '.join(schema)}")
     for key, (default, check) in schema.items():
         if default is REQUIRED and key not in table:
-            raise ScenarioError(f"scenario {source}: field {where}{key} is required (a scenario must name itself and its road)")
+            out[key] = REQUIRED  # reported by `parse` once every given value has been checked
+            continue
         value = table.get(key, copy.deepcopy(default))
         if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):
             value = float(value)
@@ -202,6 +203,11 @@ def parse(raw: dict, source: str = "<dict>") -> dict:
     if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
         raise ScenarioError(f"scenario {source}: field obstacles must be an array of tables ([[obstacles]])")
     cfg["obstacles"] = [_fill(o, SCHEMA["obstacles"], f"obstacles[{i}].", source) for i, o in enumerate(obstacles)]
+    for table, fields in [("", cfg)] + [(f"{name}.", cfg[name]) for name in tables if name != "obstacles"]:
+        for key, value in fields.items():
+            if value is REQUIRED:
+                raise ScenarioError(f"scenario {source}: field {table}{key} is required (a scenario must name itself "
+                                    "and its road)")
     only = {"target_lane": "lane_change", "start_time": "lane_change", "duration": "lane_change", "offset": "parked"}
     for i, (o, given) in enumerate(zip(cfg["obstacles"], obstacles)):
         for key, behaviour in only.items():  # a field the behaviour ignores would mislead: refuse it

@@ -48,7 +48,7 @@ def test_ipopt_reports_an_infeasible_problem():
 def test_closed_loop_goes_on_when_ipopt_fails(tmp_path):
     # one lane, a stopped car 20 m ahead of an ego doing 14 m/s: no plan keeps d_min
     (tmp_path / "wall.toml").write_text(
-        "steps = 4\nhorizon = 20\n[road]\nlanes = 1\nsegments = [[400.0, 0.0]]\n"
+        "name = \"wall\"\nsteps = 4\nhorizon = 20\n[road]\nlanes = 1\nsegments = [[400.0, 0.0]]\n"
         "[ego]\nspeed = 14.0\n[lane_change]\npassing_lane = 0\n[[obstacles]]\ns = 20.0\nspeed = 0.0\n")
     sc = scenarios.load(tmp_path / "wall.toml")
     ep = enkmp.closed_loop(sc, solvers.make("ipopt", max_iter=25), seed=0)
