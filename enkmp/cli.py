@@ -215,6 +215,9 @@ def _figures(args, names, **grid) -> list:
 def cmd_compare(args) -> int:
     import solvers
 
+    if args.suite:  # enkmp compare --suite: the scenario suite (enkmp/cli_suite.py)
+        from .cli_suite import cmd_compare_suite
+        return cmd_compare_suite(args)
 
     if args.planners is None:  # the paper's two first, the reference (ipopt) on top
         paper = [p for p in ("ipopt", "enks") if p in solvers.available()]
@@ -290,6 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_threads(cmp)
     cmp.set_defaults(func=cmd_compare)
+    from .cli_suite import add_suite_options
+    add_suite_options(cmp)  # --suite, --variants, --seeds, --families (enkmp/cli_suite.py)
 
     fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
     fig.add_argument("names", nargs="*", help="which (default: all): table1, fig1_trajectories, fig2_controls, "
