@@ -90,7 +90,7 @@ def cmd_run(args) -> int:
         raise UsageError(str(exc)) from None
     episode = closed_loop(scenario, planner, steps=args.steps, seed=args.seed, horizon=args.horizon,
                           time_limit=args.time_limit, progress=not args.quiet)
-    summary = metrics.summarize(episode)
+    summary = metrics.summarize(episode, scenario)
     summary["ensemble"] = args.ensemble if args.ensemble is not None else options.get("ensemble")
     summary["options"] = {k: v for k, v in options.items() if k != "ensemble"}
     summary["scenario_source"] = scenario.source

@@ -132,6 +132,8 @@ def summarize(episode: Episode, scenario=None) -> dict:
     fallback_brake:          the scenario's safe control (braking) was.
     not_ok:                  steps whose status was anything but "ok" (failures included).
     success:                 1 when no collision, margin violation, off-road state or failure.
+    mean_abs_du_0, mean_abs_du_1: control smoothness, the mean |u_k - u_{k-1}| of the applied
+                             controls per input (for the car: acceleration in m/s^2, steering in rad).
 
     With the `scenario` the episode ran on, also the driving metrics (`driving_metrics`):
     progress_m, progress_ratio, min_ttc_s (None: never closing on a vehicle ahead),
@@ -163,6 +165,9 @@ def summarize(episode: Episode, scenario=None) -> dict:
         "fallback_brake": int(sum(f == "brake" for f in episode.fallback)),
         "not_ok": int(sum(s != "ok" for s in episode.status)),
     }
+    du = np.abs(np.diff(np.asarray(episode.controls, dtype=float), axis=0))
+    for i in range(episode.controls.shape[1]):
+        out[f"mean_abs_du_{i}"] = float(du[:, i].mean()) if len(du) else 0.0
     out["success"] = int(out["collisions"] == 0 and out["margin_violations"] == 0 and out["off_road"] == 0
                          and out["failures"] == 0)
     if scenario is not None:

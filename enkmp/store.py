@@ -25,6 +25,10 @@ METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     "max_solve_time_s": "REAL", "min_obstacle_distance_m": "REAL", "collisions": "INTEGER",
     "margin_violations": "INTEGER", "off_road": "INTEGER", "max_violation": "REAL", "max_plan_violation": "REAL",
     "failures": "INTEGER", "not_ok": "INTEGER", "fallback_previous": "INTEGER", "fallback_brake": "INTEGER",
+    "mean_abs_du_0": "REAL", "mean_abs_du_1": "REAL", "success": "INTEGER",
+    # the driving metrics (enkmp.metrics.driving_metrics): present when the run's scenario was given
+    "progress_m": "REAL", "progress_ratio": "REAL", "min_ttc_s": "REAL", "max_abs_lon_jerk": "REAL",
+    "max_abs_lat_accel": "REAL", "uncomfortable_steps": "INTEGER",
 }
 SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
           "obstacle_gap", "road_excess", "failed", "status", "fallback")

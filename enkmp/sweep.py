@@ -102,10 +102,15 @@ def execute(spec: RunSpec):
         from .closed_loop import closed_loop
         from .metrics import summarize
 
-        scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
+        if "commonroad" in spec.scenario:  # an imported CommonRoad file: its config names the file and its digest
+            scenario = scenarios.load(spec.source)
+            if scenario.config != spec.scenario:
+                raise ValueError(f"scenario {spec.source}: the file changed since the sweep was planned")
+        else:
+            scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
         planner = solvers.make(spec.planner, **spec.make_options)
         episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
-        summary = summarize(episode)
+        summary = summarize(episode, scenario)
         summary["machine"] = machine()
     except Exception as exc:  # noqa: BLE001 - one failing run is a recorded error row, never a dead sweep
         return spec.config(), None, f"{type(exc).__name__}: {exc}"
@@ -123,22 +128,6 @@ def _int_list(name, value, low):
                                                           for v in value):
         raise SweepError(f"sweep field {name} = {value!r} must be a non-empty list of integers >= {low}")
     return value
-
-
-def _set_path(config: dict, path: str, value, where: str) -> None:
-    node, parts = config, path.split(".")
-    try:
-        for part in parts[:-1]:
-            node = node[int(part)] if isinstance(node, list) else node[part]
-        last = parts[-1]
-        if isinstance(node, list):
-            node[int(last)] = value
-        elif last in node:
-            node[last] = value
-        else:
-            raise KeyError(last)
-    except (KeyError, IndexError, ValueError, TypeError):
-        raise SweepError(f"sweep field {where}: {path!r} names no scenario field") from None
 
 
 def family_variants(base, count: int, seed: int, ranges: dict, where: str) -> list:

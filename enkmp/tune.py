@@ -117,7 +117,7 @@ def _episodes(planner: str, options: dict, training: list, steps: int, horizon: 
     for name, config, source in training:
         scenario = scenarios.Scenario(scenarios.parse(config, source), source)
         episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=0, horizon=horizon)
-        summary = summarize(episode)
+        summary = summarize(episode, scenario)
         iterations = [info["iterations"] for info in episode.plan_info if "iterations" in info]
         summary["mean_iterations"] = float(np.mean(iterations)) if iterations else None
         out.append(summary)

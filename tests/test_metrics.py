@@ -101,13 +101,14 @@ def test_time_to_collision_with_the_vehicle_ahead_in_the_lane():
     assert min_time_to_collision(states, two) == pytest.approx((25.5 - 0.1 * 10) / 1.0)
 
 
-def _episode(states, gaps, failed=None):
+def _episode(states, gaps, failed=None, controls=None):
     T = len(states) - 1
-    return Episode(scenario="s", planner="p", horizon=5, seed=0, d_min=1.0, states=states, controls=np.zeros((T, 2)),
+    controls = np.zeros((T, 2)) if controls is None else controls
+    return Episode(scenario="s", planner="p", horizon=5, seed=0, d_min=1.0, states=states, controls=controls,
                    references=np.zeros((T, 4)), stage_cost=np.ones(T), planned_cost=np.ones(T),
                    plan_violation=np.zeros(T), solve_time=np.full(T, 0.01), status=("ok",) * T,
                    obstacle_gap=gaps, road_excess=np.zeros(T + 1),
-                   failed=np.zeros(T, bool) if failed is None else failed, plan_info=({},) * T)
+                   failed=np.zeros(T, bool) if failed is None else failed, fallback=("",) * T, plan_info=({},) * T)
 
 
 def test_summarize_adds_the_driving_metrics_with_the_scenario():
@@ -127,3 +128,11 @@ def test_summarize_adds_the_driving_metrics_with_the_scenario():
     failed = np.zeros(10, bool)
     failed[3] = True
     assert summarize(_episode(states, np.full((11, 1), 5.0), failed))["success"] == 0
+
+
+def test_control_smoothness_by_hand():
+    states = _states(np.full(5, 10.0))
+    controls = np.array([[0.0, 0.1], [1.0, -0.1], [1.0, 0.2], [0.5, 0.2]])
+    m = summarize(_episode(states, np.full((5, 1), 5.0), controls=controls))
+    # |du| for a: 1, 0, 0.5; for delta: 0.2, 0.3, 0
+    assert m["mean_abs_du_0"] == pytest.approx(0.5) and m["mean_abs_du_1"] == pytest.approx(0.5 / 3)
