@@ -10,7 +10,7 @@ Each namespace offers the elementwise functions the built-in models need,
 (numpy, torch) or into a column (CasADi), ``part(q, a, b)``, which takes entries a..b
 of a feature block in that same layout, ``join(blocks)``, which joins such blocks, and
 ``const(values, like)``, a constant vector
-that combines elementwise with such a block.
+that combines elementwise with such a block, in the block's float type.
 """
 from __future__ import annotations
 
@@ -39,7 +39,12 @@ class _Numpy:
 
     @staticmethod
     def const(values, like):
-        return np.asarray(values)
+        # in the block's own float type: under NEP 50 (NumPy 2) a float64 constant would
+        # promote every float32 product it meets
+        dtype = getattr(like, "dtype", None)
+        if dtype is None or dtype.kind != "f":
+            return np.asarray(values)
+        return np.asarray(values, dtype=dtype)
 
 
 class _Casadi:

@@ -1,4 +1,12 @@
-"""The Ensemble Kalman Motion Planner: NMPC solved by a sequential ensemble Kalman smoother."""
+"""The Ensemble Kalman Motion Planner: NMPC solved by a sequential ensemble Kalman smoother.
+
+Equation numbers are those of the paper (Askari, Wang, Deshpande and Fang), counted in
+/work/shared/paper/enks_motion_planning.tex: the NMPC problem (7), the virtual system (8),
+the barrier measurement (10) with the softplus (11), the augmented system (12), the
+propagation (17), the prediction sample statistics (18a-b) and trajectory covariance (19),
+the perturbed measurement (20) and its statistics (21), the cross-covariance (22), the
+update (23), the smoothed mean and covariance (24a-b).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -7,34 +15,65 @@ from . import stable_name
 from .base import Plan, Problem, check_integer, check_number
 from .virtual_system import VirtualSystem
 
+UPDATES = ("perturbed", "sqrt")
+WARM_STARTS = ("paper", "shifted")
+DRAWS = ("independent", "antithetic")
+
 
 def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarray) -> None:
-    """The ensemble Kalman update (paper eq. 16-21) of Z (N, d), in place.
+    """The perturbed-measurement ensemble Kalman update (paper eq. 20-23) of Z (N, d), in place.
 
-    predicted: (N, m) perturbed predicted measurements, h(z^i) + v^i (eq. 18).
+    predicted: (N, m) perturbed predicted measurements, h(z^i) + v^i (eq. 20).
     observation: (m,) the measurement.
 
-    z^i += P_zy P_y^{-1} (y - y^i), with the sample covariances of eq. 19-20. The 1/(N-1)
-    factors cancel, and A_y' A_z = A_y' Z because the anomalies A_y sum to zero, so Z
-    need not be centred. With N - 1 < m the sample P_y is singular and a least-squares
-    solve (the pseudo-inverse) is used. The planner's default path applies the same
-    update in ensemble space (`EnKS._smooth_fast`).
+    z^i += P_zy P_y^{-1} (y - y^i) (eq. 23), with the sample covariances of eq. (21b) and
+    (22). The 1/(N-1) factors cancel, and A_y' A_z = A_y' Z because the anomalies A_y sum
+    to zero, so Z need not be centred. With N - 1 < m the sample P_y is singular and a
+    least-squares solve (the pseudo-inverse) is used. The planner's default path applies
+    the same update in ensemble space (`EnKS._smooth_fast`).
     """
     A = predicted - predicted.mean(axis=0)
     Z += (observation - predicted) @ _solve(A.T @ A, A.T @ Z, A.shape[0])
 
 
+def sqrt_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarray, noise_std: np.ndarray) -> None:
+    """The deterministic square-root update (ETKF: Bishop, Etherton and Majumdar 2001; Hunt,
+    Kostelich and Szunyogh 2007; symmetric root as in Sakov and Oke 2008) of Z (N, d), in
+    place, written literally in state space: the reference for `EnKS`'s ensemble-space form.
+
+    predicted: (N, m) predicted measurements h(z^i), NOT perturbed.
+    observation: (m,); noise_std: (m,) the measurement noise std (R = diag(noise_std^2)).
+
+    Mean: z_bar += K (y - h_bar) with K = P_zy (P_y + R)^{-1}, the Kalman gain of eq. (16a)
+    from sample covariances. Anomalies: A_z <- T A_z with T = (I + S S')^{-1/2} (N x N,
+    symmetric), S = R^{-1/2}-whitened measurement anomalies / sqrt(N - 1) (rows = members),
+    so that the new sample covariance is exactly P_z - K P_zy' (eq. 16b); T 1 = 1 keeps the
+    mean where the gain put it.
+    """
+    N = Z.shape[0]
+    z_bar, h_bar = Z.mean(axis=0), predicted.mean(axis=0)
+    Az, Ah = Z - z_bar, predicted - h_bar
+    P_zy, P_y = Az.T @ Ah / (N - 1), Ah.T @ Ah / (N - 1) + np.diag(noise_std ** 2)
+    z_bar = z_bar + P_zy @ np.linalg.solve(P_y, observation - h_bar)
+    S = Ah / noise_std / np.sqrt(N - 1)
+    lam, vec = np.linalg.eigh(np.eye(N) + S @ S.T)
+    T = (vec / np.sqrt(lam)) @ vec.T
+    Z[:] = z_bar + T @ Az
+
+
 class EnKS:
     """Ensemble Kalman Motion Planner (Askari, Wang, Deshpande and Fang, "Motion Planning for
     Autonomous Vehicles: When Model Predictive Control Meets Ensemble Kalman Smoothing",
-    Algorithm 1), with the sequential smoother of Evensen and van Leeuwen (MWR, 2000).
+    Algorithm 1), with the sequential smoother of Evensen and van Leeuwen (MWR, 2000), and
+    options from the later ensemble-smoothing literature (defaults: Algorithm 1).
 
-    The NMPC problem becomes the virtual system of `solvers.virtual_system`; one forward
-    pass over t = 0..H propagates the ensemble of augmented states [x_t; u_t] (eq. 14),
-    forms perturbed predicted measurements (eq. 18) and updates every member of the
-    stacked trajectory with the cross-covariance gain (eq. 21). The plan is the smoothed
-    mean of the controls, clipped to the bounds (the barrier is soft), and the states it
-    gives under ``problem.model``.
+    The NMPC problem (7) becomes the virtual system (12) of `solvers.virtual_system`; one
+    forward pass over t = 0..H propagates the ensemble of augmented states [x_t; u_t]
+    (eq. 17), forms perturbed predicted measurements (eq. 20) and updates every member of
+    the stacked trajectory with the cross-covariance gain (eq. 22-23). The plan is the
+    smoothed mean (24a) of the controls, clipped to the bounds (the barrier is soft), and
+    the states it gives under ``problem.model``. At t = 0 the barriers of state-only
+    constraints are not measured (x_0 is given; see `solvers.virtual_system`).
 
     Two exact shortcuts keep the default path at a few small matrix products per step:
     past blocks never feed the future, so only the newest [x_t; u_t] is updated in full
@@ -43,32 +82,54 @@ class EnKS:
     asked (``return_covariance``, which runs the literal update of every block).
 
     ensemble:          N, ensemble members (>= 2; more than the measurement count m is best).
-    alpha, beta:       the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 10);
+    alpha, beta:       the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 11);
                        beta = 20 was the best of beta in {2, 5, 10, 20}, r_eta in {0.001, ..., 0.1}
                        on 250 steps of `overtake` (N = 50, 100, 200; H = 40, 60).
-    r_eta:             variance of the barrier measurement noise eta (R_eta = r_eta I).
+    r_eta:             variance of the barrier measurement noise eta (R_eta = r_eta I, eq. 10).
     init_spread:       scale of the first control ensemble's spread, in units of the prior
                        std Q^{-1/2}, when there is no previous ensemble to warm start from.
-    bound_barrier:     include the control bounds as barrier measurements (eq. 5).
+    bound_barrier:     include the control bounds (eq. 5) as barrier measurements.
+    passes:            K >= 1 passes over the horizon (ES-MDA, Emerick and Reynolds, Computers
+                       & Geosciences 2013): each pass starts from the previous pass's smoothed
+                       control ensemble, its measurement noise covariance multiplied by
+                       alpha_i = K (sum 1/alpha_i = 1: the passes together assimilate the
+                       data once, so for a linear-Gaussian problem K passes equal one as
+                       N -> inf), perturbations redrawn each pass. K = 1: Algorithm 1.
+    update:            "perturbed" (eq. 20-23, the paper's) or "sqrt", the deterministic
+                       ensemble transform (`sqrt_update`; Hunt et al. 2007, Sakov and Oke 2008):
+                       no perturbed measurements, so no perturbation noise in small ensembles.
+    warm_start:        "paper": u_0's members are the previous solve's smoothed u_1 members
+                       re-centred on ``problem.warm_start[0]`` (Algorithm 1 line 9); "shifted":
+                       every block's members are the previous smoothed ensemble shifted by one
+                       step (u_t from u_{t+1}, re-centred on ``problem.warm_start[t]``; the new
+                       tail u_H from u_H plus fresh prior noise).
+    draws:             "independent" or "antithetic" (members in +/- pairs for the control prior
+                       and the perturbations, so their sample means are exactly zero).
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
-    return_covariance: put the smoothed trajectory covariance (eq. 22) and each step's
-                       prediction covariance (eq. 15) into ``Plan.info``.
+    return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
+                       prediction covariance (eq. 18b) into ``Plan.info``.
     seed:              seeds the generator until `reset` reseeds it.
     """
 
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
-                 init_spread: float = 1.0, bound_barrier: bool = True, dtype: str = "float64",
+                 init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, update: str = "perturbed",
+                 warm_start: str = "paper", draws: str = "independent", dtype: str = "float64",
                  return_covariance: bool = False, seed: int = 0):
         check_integer("enks", "ensemble", ensemble, 2)
+        check_integer("enks", "passes", passes, 1)
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
             check_number("enks", key, value)
-        if dtype not in ("float64", "float32"):
-            raise ValueError(f"enks: dtype must be 'float64' or 'float32', got {dtype!r}")
+        for key, value, allowed in (("update", update, UPDATES), ("warm_start", warm_start, WARM_STARTS),
+                                    ("draws", draws, DRAWS), ("dtype", dtype, ("float64", "float32"))):
+            if value not in allowed:
+                raise ValueError(f"enks: {key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), bool(bound_barrier)
+        self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
         self.dtype, self.return_covariance = dtype, bool(return_covariance)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
+                                passes=self.passes, update=self.update, warm_start=self.warm_start, draws=self.draws,
                                 dtype=self.dtype)
         self._models = {}
         self.reset(seed)
@@ -76,6 +137,7 @@ class EnKS:
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
         self._previous = None  # the last solve's smoothed u_1 ensemble (N, nu), for the warm start
+        self._previous_all = None  # ... and every block's, (H+1, N, nu), for warm_start="shifted"
 
     def _model(self, model):
         """The model in this planner's dtype (cached: the cast copies the weights)."""
@@ -86,6 +148,15 @@ class EnKS:
             self._models[key] = (model, model.astype(np.float32))
         return self._models[key][1]
 
+    def _normal(self, shape) -> np.ndarray:
+        """Standard normal draws (H+1, N, d); with draws="antithetic" the members come in
+        +/- pairs (the second half negates the first; an odd N drops the last)."""
+        if self.draws == "independent":
+            return self._rng.standard_normal(shape)
+        H1, N, d = shape
+        z = self._rng.standard_normal((H1, (N + 1) // 2, d))
+        return np.concatenate([z, -z], axis=1)[:, :N]
+
     def _first_controls(self, problem: Problem, noise: np.ndarray) -> np.ndarray:
         """u_0^i (N, nu): Algorithm 1 lines 6-10."""
         prev = self._previous
@@ -95,103 +166,179 @@ class EnKS:
         centre = problem.warm_start[0] if problem.warm_start is not None else 0.0
         return centre + self.init_spread * noise
 
+    def _prior_controls(self, problem: Problem, W: np.ndarray) -> np.ndarray:
+        """The first pass's control ensemble (H+1, N, nu) from the prior draws W (eq. 17's
+        w_t), with the warm start of `warm_start` applied (in place)."""
+        prev, ws, H = self._previous_all, problem.warm_start, problem.horizon
+        if self.warm_start == "shifted" and ws is not None and prev is not None and prev.shape == W.shape:
+            anomalies = prev - prev.mean(axis=1, keepdims=True)
+            W[H] += anomalies[H]  # the new tail: the last block's spread plus fresh prior noise
+            W[H] += ws[H]
+            W[:H] = anomalies[1:] + ws[:H, None]
+            return W
+        W[0] = self._first_controls(problem, W[0])
+        return W
+
     def plan(self, problem: Problem) -> Plan:
         dtype = np.dtype(self.dtype).type
         vs = VirtualSystem(problem, self.alpha, self.beta, self.r_eta, self.bound_barrier, dtype)
         N, H, nu, m = self.ensemble, problem.horizon, problem.nu, vs.size
-        rng = self._rng
-        W = (rng.standard_normal((H + 1, N, nu)) @ vs.control_chol.T).astype(dtype)  # control prior (eq. 14)
-        V = (rng.standard_normal((H + 1, N, m)) * vs.noise_std).astype(dtype)  # measurement perturbations (eq. 18)
-        W[0] = self._first_controls(problem, W[0])
+        U = (self._normal((H + 1, N, nu)) @ vs.control_chol.T).astype(dtype)  # control prior w_t (eq. 17)
+        model = self._model(problem.model)
+        keep = self.warm_start == "shifted"
         smooth = self._smooth_full if self.return_covariance else self._smooth_fast
         with np.errstate(all="ignore"):
-            raw, u1, info = smooth(problem, vs, self._model(problem.model), W, V)
-        if not (np.all(np.isfinite(raw)) and np.all(np.isfinite(u1))):
-            self._previous = None
+            U = self._prior_controls(problem, U)
+            inflation = float(self.passes)  # ES-MDA's alpha_i = K for every pass
+            for k in range(self.passes):
+                scale = np.sqrt(inflation) if self.passes > 1 else 1.0
+                V = None
+                if self.update == "perturbed":  # measurement perturbations v_t (eq. 20), redrawn each pass
+                    V = self._normal((H + 1, N, m)) * (vs.noise_std * dtype(scale))
+                    V = V.astype(dtype, copy=False)
+                last = k == self.passes - 1
+                raw, ensemble, u1, info = smooth(problem, vs, model, U, V, scale, keep or not last)
+                if not last:
+                    U = ensemble
+        finite = np.all(np.isfinite(raw)) and np.all(np.isfinite(u1)) and (ensemble is None or np.all(np.isfinite(ensemble)))
+        if not finite:
+            self._previous = self._previous_all = None
             raise FloatingPointError("enks: the ensemble became non-finite (the model or a constraint returned NaN or inf)")
         self._previous = u1
+        self._previous_all = ensemble.astype(np.float64) if keep else None
         controls = np.clip(raw, problem.u_min, problem.u_max)
-        info.update(raw_controls=raw, measurements=m,
+        info.update(raw_controls=raw, measurements=m, passes=self.passes,
                     raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
         return Plan.from_controls(problem, controls, **info)
 
-    def _smooth_fast(self, problem, vs, model, W, V):
-        """The forward pass with the updates kept in ensemble space.
+    def _gain(self, vs, t: int, h: np.ndarray, V, scale: float, N: int):
+        """(D_t, G_t), (N, m_t) and (m_t, N), with this step's update Z <- Z + D_t (G_t Z).
 
-        Each update is Z <- T_t Z with T_t = I + D_t G_t (N x N), G_t = P_t^{-1} A_t': D_t
-        the innovations, A_t the predicted-measurement anomalies, P_t = A_t' A_t. Only the
-        newest [x_t; u_t] (and u_0, u_1, whose ensembles the info and the warm start need)
-        are updated in full; every other control block is stored as it stood after its
-        own update, and its final mean is v_s u_s with v_s = 1'/N T_H ... T_{s+1},
-        accumulated backwards in O(N m) per step.
+        h: (N, m_t) the predicted measurements h(z^i), overwritten. Perturbed (eq. 20-23):
+        D_t the innovations y - h(z^i) - v^i, G_t = P_t^{-1} A_t' with A_t the anomalies of
+        h + v and P_t = A_t' A_t. Square root (ETKF, see `sqrt_update`): with S (N, m_t) the
+        whitened anomalies of h over sqrt(N - 1), d the whitened innovation of the mean over
+        sqrt(N - 1), and S'S = V diag(lam) V', the update is Z <- (T + 1 w') Z with
+        T = (I + S S')^{-1/2} = I + S K S', K = V diag(f(lam)) V', f(lam) = ((1+lam)^{-1/2} - 1) / lam,
+        and w = S c, c = (I + S'S)^{-1} d (the gain's mean shift in ensemble space; 1'S = 0
+        makes both T - I and 1 w' act on Z as on its anomalies). So T + 1 w' - I = (S K + 1 c') S':
+        D_t = S K + 1 c', G_t = S'. Either way the update left-multiplies the (N, d) ensemble
+        by the N x N matrix I + D_t G_t (right-multiplies it, in the d x N layout of the ETKF
+        papers), so the backward accumulation of `_smooth_fast` holds unchanged; and T 1 = 1,
+        1'(T - I) = 0 make the square-root update move the mean by c' S' Z only.
+        D_t is written into `h` for the perturbed update.
         """
-        N, H, nx, nu, m = self.ensemble, problem.horizon, problem.nx, problem.nu, vs.size
-        dtype = W.dtype
-        # active columns: x_t, u_t, then copies of u_0 and u_1 once they exist
-        Z = np.empty((N, nx + 3 * nu), dtype=dtype)
+        y = vs.observation(t)
+        average = np.full(N, 1.0 / N, dtype=h.dtype)
+        if V is not None:
+            v = V[t] if t > 0 or vs.size_at(0) == vs.size else V[0][:, vs.rows(0)]
+            h += v
+            A = h - average @ h
+            G = _solve(A.T @ A, A.T, N)
+            np.subtract(y, h, out=h)
+            return h, G
+        mean = average @ h
+        whiten = (1.0 / (vs.noise_at(t) * scale * np.sqrt(N - 1))).astype(h.dtype)
+        S = (h - mean) * whiten
+        d = (y - mean) * whiten
+        lam, vec = np.linalg.eigh(S.T @ S)
+        root = np.sqrt(1.0 + np.maximum(lam, 0.0))
+        K = (vec * (-1.0 / (root * (1.0 + root)))) @ vec.T  # f(lam), stable as lam -> 0
+        c = vec @ ((vec.T @ d) / (root * root))
+        D = S @ K
+        D += c
+        return D, S.T
+
+    def _smooth_fast(self, problem, vs, model, U, V, scale=1.0, keep=False):
+        """One forward pass with the updates kept in ensemble space.
+
+        U: (H+1, N, nu) the pass's control ensemble before any update; V: (H+1, N, m) the
+        perturbations (None for the square-root update); keep: also return every control
+        block's smoothed ensemble (H+1, N, nu) (else None).
+
+        Each update is Z <- T_t Z with T_t = I + D_t G_t (N x N; `_gain`). Only the newest
+        [x_t; u_t] (and u_0, u_1, whose ensembles the info and the warm start need; every
+        block with `keep`) are updated in full; every other control block is stored as it
+        stood after its own update, and its final mean is v_s u_s with
+        v_s = 1'/N T_H ... T_{s+1} = v_{s+1} + (v_{s+1} D_{s+1}) G_{s+1}, accumulated
+        backwards in O(N m) per step.
+        """
+        N, H, nx, nu = self.ensemble, problem.horizon, problem.nx, problem.nu
+        m = vs.size
+        dtype = U.dtype
+        slots = H + 1 if keep else min(2, H + 1)
+        # active columns: x_t, u_t, then copies of u_0, u_1, ... once they exist
+        Z = np.empty((N, nx + nu + slots * nu), dtype=dtype)
         x, u = Z[:, :nx], Z[:, nx:nx + nu]
         stored = np.empty((H + 1, N, nu), dtype=dtype)
         D = np.empty((H + 1, N, m), dtype=dtype)
-        A = np.empty((N, m), dtype=dtype)  # this step's anomalies
         G = np.empty((H + 1, m, N), dtype=dtype)
-        predicted = np.empty((N, m), dtype=dtype)
-        average = np.full(N, 1.0 / N, dtype=dtype)
         x[:] = problem.x0
-        u[:] = W[0]
+        u[:] = U[0]
         active = nx + nu
         for t in range(H + 1):
             if t > 0:
-                x[:] = model.step(x, u)
-                u[:] = W[t]
-            vs.predict(Z[:, :nx + nu], t, out=predicted)
-            predicted += V[t]
-            np.subtract(predicted, average @ predicted, out=A)
-            G[t] = _solve(A.T @ A, A.T, N)  # P_t^{-1} A_t', reused by the backward pass
-            np.subtract(vs.observations[t], predicted, out=D[t])
+                x[:] = model.step(x, u)  # eq. (17)
+                u[:] = U[t]
+            # the backward pass needs D_t, G_t for t >= 1 only (and m_0 may be smaller than m)
+            ht = D[t] if t > 0 else np.empty((N, vs.size_at(0)), dtype=dtype)
+            vs.predict(Z[:, :nx + nu], t, out=ht)
+            Dt, Gt = self._gain(vs, t, ht, V, scale, N)
+            if t > 0:
+                if Dt is not ht:
+                    D[t] = Dt
+                G[t] = Gt
             Za = Z[:, :active]
-            Za += D[t] @ (G[t] @ Za)
+            Za += Dt @ (Gt @ Za)
             stored[t] = u
-            if t <= 1:  # keep u_0 and u_1 in the active set from now on
+            if t < slots:  # keep u_t in the active set from now on
                 Z[:, nx + (t + 1) * nu:nx + (t + 2) * nu] = u
                 active = nx + (t + 2) * nu
+        u0 = Z[:, nx + nu:nx + 2 * nu].astype(np.float64)
+        u1 = Z[:, nx + 2 * nu:nx + 3 * nu].astype(np.float64) if H >= 1 else u0
+        info = {"u0_spread": u0.std(axis=0, ddof=1)}
+        if keep:
+            ensemble = Z[:, nx + nu:].reshape(N, H + 1, nu).transpose(1, 0, 2).copy()
+            return ensemble.mean(axis=1).astype(np.float64), ensemble, u1, info
         means = np.empty((H + 1, nu))
-        v = average
+        v = np.full(N, 1.0 / N, dtype=dtype)
         means[H] = v @ stored[H]
         for s in range(H - 1, -1, -1):
             v = v + (v @ D[s + 1]) @ G[s + 1]
             means[s] = v @ stored[s]
-        u0 = Z[:, nx + nu:nx + 2 * nu].astype(np.float64)
-        u1 = Z[:, nx + 2 * nu:nx + 3 * nu].astype(np.float64) if H >= 1 else u0
-        return means, u1, {"u0_spread": u0.std(axis=0, ddof=1)}
+        return means, None, u1, info
 
-    def _smooth_full(self, problem, vs, model, W, V):
-        """The literal forward pass (eq. 14-22): every block [x_t; u_t] kept and updated,
-        covariances formed."""
-        N, H, nx, nu, m = self.ensemble, problem.horizon, problem.nx, problem.nu, vs.size
+    def _smooth_full(self, problem, vs, model, U, V, scale=1.0, keep=False):
+        """The literal forward pass (eq. 17-24): every block [x_t; u_t] kept and updated,
+        covariances formed. Same arguments and results as `_smooth_fast`."""
+        N, H, nx, nu = self.ensemble, problem.horizon, problem.nx, problem.nu
         block = nx + nu
-        B = np.empty((N, (H + 1) * block), dtype=W.dtype)
+        B = np.empty((N, (H + 1) * block), dtype=U.dtype)
         blocks = B.reshape(N, H + 1, block)
         prior_cov = np.empty((H + 1, block, block))
-        predicted = np.empty((N, m), dtype=W.dtype)
         blocks[:, 0, :nx] = problem.x0
-        blocks[:, 0, nx:] = W[0]
+        blocks[:, 0, nx:] = U[0]
         for t in range(H + 1):
-            if t > 0:  # eq. 14: x_t = f(x_{t-1}, u_{t-1}); u_t = w_{t-1}
+            if t > 0:  # eq. (17): x_t = f(x_{t-1}, u_{t-1}); u_t = w_{t-1}
                 blocks[:, t, :nx] = model.step(blocks[:, t - 1, :nx], blocks[:, t - 1, nx:])
-                blocks[:, t, nx:] = W[t]
-            prior_cov[t] = np.cov(blocks[:, t], rowvar=False)  # eq. 15
-            vs.predict(blocks[:, t], t, out=predicted)
-            predicted += V[t]
-            ensemble_update(B[:, :(t + 1) * block], predicted, vs.observations[t])
+                blocks[:, t, nx:] = U[t]
+            prior_cov[t] = np.cov(blocks[:, t], rowvar=False)  # eq. (18b)
+            predicted = vs.predict(blocks[:, t], t)
+            if V is None:
+                sqrt_update(B[:, :(t + 1) * block], predicted, vs.observation(t), vs.noise_at(t) * scale)
+            else:
+                predicted += V[t][:, vs.rows(t)]  # eq. (20)
+                ensemble_update(B[:, :(t + 1) * block], predicted, vs.observation(t))
         controls = blocks[..., nx:].astype(np.float64)
         info = {
             "u0_spread": controls[:, 0].std(axis=0, ddof=1),
             "control_spread": controls.std(axis=0, ddof=1),
-            "covariance": np.cov(B.astype(np.float64), rowvar=False),  # eq. 22, blocks [x_t; u_t]
+            "covariance": np.cov(B.astype(np.float64), rowvar=False),  # eq. (24b), blocks [x_t; u_t]
             "prediction_covariance": prior_cov,
             "smoothed_states": blocks[..., :nx].mean(axis=0).astype(np.float64),
         }
-        return controls.mean(axis=0), controls[:, 1] if H >= 1 else controls[:, 0], info
+        ensemble = blocks[..., nx:].transpose(1, 0, 2).copy() if keep else None
+        return controls.mean(axis=0), ensemble, controls[:, 1] if H >= 1 else controls[:, 0], info
 
 
 def _solve(P: np.ndarray, rhs: np.ndarray, members: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""NMPC recast as Bayesian estimation (Askari et al., sec. III-A, eq. 8-11).
+"""NMPC recast as Bayesian estimation (Askari et al., sec. III-A, eq. 8-12).
 
 The estimation planners (`enks`, and the particle planner) share this one definition of
 the virtual system, so that they differ only in how they estimate it:
@@ -8,10 +8,17 @@ the virtual system, so that they differ only in how they estimate it:
     r_t     = x_t + v_t,     v_t ~ N(0, R^{-1})  the reference as a measurement
     0       = phi(g(x_t, u_t)) + eta_t,  eta_t ~ N(0, R_eta)   constraints as virtual measurements
 
-with phi(s) = ln(1 + exp(beta s)) / alpha the softplus barrier (eq. 10). R may be only
+(eq. 8 and 10) with phi(s) = ln(1 + exp(beta s)) / alpha the softplus barrier (eq. 11),
+stacked into the augmented system of eq. (12). R may be only
 positive semi-definite: the reference measurement is whitened, ``C x_t`` observed as
 ``C r_t`` with unit noise, where ``C' C = R`` and C has rank(R) rows, so a state with
 zero weight is simply not measured.
+
+At t = 0 the barriers of the constraints that depend on the state alone are not
+measured (`Problem.binding`): x_0 is given, so such a measurement has the same value in
+every member and no anomaly that the plan could answer; with the ego already past a
+bound, its innovation (some 60 noise standard deviations) would be met only by the
+perturbation noise and drive the controls far out of their bounds.
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ def softplus(z, out=None):
 
 
 def softplus_barrier(s, alpha: float, beta: float):
-    """phi(s) = ln(1 + exp(beta s)) / alpha (eq. 10)."""
+    """phi(s) = ln(1 + exp(beta s)) / alpha (eq. 11)."""
     return softplus(beta * np.asarray(s)) / alpha
 
 
@@ -55,12 +62,15 @@ class VirtualSystem:
 
         h(x_t, u_t, t) = [C x_t;  phi(u_t - u_max); phi(u_min - u_t);  phi(g_1(x_t, u_t, t)); ...]
 
+    (the h-bar of eq. 12b). At t = 0 only the rows ``rows(0)`` are measured (m_0 = size_at(0)
+    <= m): the barriers of state-only constraints are left out (`Problem.binding`).
+
     Everything affine in [x; u] (the reference map, the bounds, and the features of every
     `AffineFeatureConstraint`) comes from one matrix product per step; only the
     constraints' nonlinear rest and the barrier are evaluated after it.
 
     noise_std: (m,) standard deviation of each measurement's noise (1 for the whitened
-               reference, sqrt(r_eta) for the barriers).
+               reference, sqrt(r_eta) for the barriers); ``noise_at(t)`` gives step t's rows.
     control_chol: (nu, nu) L with L L' = Q^{-1}, so ``z @ L.T`` samples the control prior.
     """
 
@@ -95,13 +105,43 @@ class VirtualSystem:
         y = np.zeros((H + 1, self.size))
         y[:, :r] = problem.reference @ C.T
         self.observations = y.astype(dtype)
+        # t = 0: drop the barriers of constraints that do not depend on u (x_0 is given)
+        used = np.ones(self.size, dtype=bool)
+        used[r + nb:] = problem.binding[0] if problem.ng else used[r + nb:]
+        self._rows0 = None if used.all() else np.flatnonzero(used)
         try:
             self.control_chol = np.linalg.cholesky(np.linalg.inv(problem.input_weight)).astype(dtype)
         except np.linalg.LinAlgError:
             raise ValueError("input_weight must be positive definite here: the control prior is N(0, Q^-1)") from None
 
+    def rows(self, t: int):
+        """The measurement rows used at step t: an index array at t = 0 when some are left
+        out, else ``slice(None)``."""
+        return self._rows0 if t == 0 and self._rows0 is not None else slice(None)
+
+    def size_at(self, t: int) -> int:
+        """m_t, the number of measurements at step t (m, or fewer at t = 0)."""
+        return self._rows0.size if t == 0 and self._rows0 is not None else self.size
+
+    def observation(self, t: int) -> np.ndarray:
+        """The measurement at step t, (m_t,)."""
+        return self.observations[t, self.rows(t)]
+
+    def noise_at(self, t: int) -> np.ndarray:
+        """The noise standard deviations at step t, (m_t,)."""
+        return self.noise_std[self.rows(t)]
+
     def predict(self, xu, t: int, out=None):
-        """h for a batch of augmented states xu = [x, u] (N, nx+nu) -> (N, m), into `out` when given."""
+        """h for a batch of augmented states xu = [x, u] (N, nx+nu) -> (N, m_t), into `out` when given."""
+        if t == 0 and self._rows0 is not None:
+            full = self._predict(xu, 0, None)
+            if out is None:
+                return full[:, self._rows0]
+            np.take(full, self._rows0, axis=1, out=out)
+            return out
+        return self._predict(xu, t, out)
+
+    def _predict(self, xu, t: int, out=None):
         if out is None:
             out = np.empty((xu.shape[0], self.size), dtype=self.dtype)
         lin = xu @ self._F[t]
@@ -119,11 +159,11 @@ class VirtualSystem:
                 col += c.ng
         barrier = out[:, self.reference_size:]
         barrier *= self.dtype(self.beta)
-        softplus(barrier, out=barrier)  # phi, eq. (10)
+        softplus(barrier, out=barrier)  # phi, eq. (11)
         barrier *= self.dtype(1.0 / self.alpha)
         return out
 
     def log_likelihood(self, xu, t: int):
-        """log p(observations[t] | x, u) up to a constant: -1/2 sum_j ((y_j - h_j) / std_j)^2. (N,)"""
-        r = (self.observations[t] - self.predict(xu, t)) / self.noise_std
+        """log p(observation(t) | x, u) up to a constant: -1/2 sum_j ((y_j - h_j) / std_j)^2. (N,)"""
+        r = (self.observation(t) - self.predict(xu, t)) / self.noise_at(t)
         return -0.5 * np.einsum("ij,ij->i", r, r)
