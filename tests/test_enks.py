@@ -199,3 +199,136 @@ def test_softplus_barrier_is_stable():
     assert np.all(np.isfinite(phi))
     np.testing.assert_allclose(phi, [0.0, np.log1p(np.exp(-50.0)) / 2, np.log(2) / 2, (50 + np.log1p(np.exp(-50.0))) / 2,
                                      50 * 1e4 / 2], rtol=1e-12, atol=1e-300)
+
+
+def _off_road_start(sc, excess=0.3):
+    """The scenario's x0 moved right (toward the road edge) until its side sticks out `excess` m."""
+    x = np.array(sc.x0, dtype=float)
+    lo, hi = 0.0, 5.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if sc.road_excess(x - [0, mid, 0, 0]) < excess else (lo, mid)
+    return x - [0, hi, 0, 0]
+
+
+def test_no_update_from_what_the_plan_cannot_change(overtake):
+    """Ego 0.3 m past the road edge at t = 0: the road barrier there is not measured (x_0 is
+    given). Measured on the code before this rule: raw controls up to 4.8 past the bounds and
+    plans up to 17 m off the road (seeds 0 and 3)."""
+    x = _off_road_start(overtake)
+    assert abs(overtake.road_excess(x) - 0.3) < 1e-9
+    p = overtake.problem_at(0, x, horizon=20)
+    vs = solvers.virtual_system.VirtualSystem(p, 1.0, 20.0, 0.01)
+    assert vs.size_at(0) == vs.size - p.ng and vs.size_at(1) == vs.size  # every constraint here is state-only
+    for options, reach in (({}, 1.5), ({"passes": 3}, 0.5)):
+        for seed in range(4):
+            planner = solvers.make("enks", ensemble=200, **options)
+            planner.reset(seed)
+            plan = planner.plan(p)
+            raw = plan.info["raw_controls"]
+            assert np.maximum(raw - p.u_max, p.u_min - raw).max() < reach, (options, seed, raw[:3])
+            g = p.constraint_values(plan.states, plan.controls)
+            assert g[3:].max() < 0.0, (options, seed, g[3:].max())  # back on the road after 3 steps
+            assert float(p.violation(plan.states, plan.controls)) < 0.05
+
+
+VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3}]
+
+
+@pytest.mark.parametrize("options", VARIANTS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
+def test_every_variant_tends_to_the_exact_optimum(options):
+    p = _linear_problem()
+    u_qp = qp_optimum(p)
+    scale = np.sqrt(np.mean(u_qp ** 2))
+    err = []
+    for N in (300, 3000):
+        e = []
+        for seed in range(3):
+            planner = solvers.make("enks", ensemble=N, bound_barrier=False, **options)
+            planner.reset(seed)
+            e.append(np.sqrt(np.mean((planner.plan(p).controls - u_qp) ** 2)))
+        err.append(np.mean(e))
+    # measured: 0.24-0.40 scale at N = 300, 0.07-0.12 at N = 3000 (Algorithm 1: 0.37, 0.08)
+    assert err[1] < 0.15 * scale and err[1] < err[0] / 2, (err, scale)
+
+
+def test_antithetic_draws_come_in_pairs():
+    planner = solvers.make("enks", ensemble=7, draws="antithetic")
+    z = planner._normal((3, 7, 2))
+    np.testing.assert_array_equal(z[:, :3], -z[:, 4:7])
+    even = solvers.make("enks", ensemble=8, draws="antithetic")._normal((3, 8, 2))
+    np.testing.assert_allclose(even.sum(axis=1), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("options", [{"update": "sqrt"}, {"passes": 2}, {"update": "sqrt", "passes": 2}],
+                         ids=["sqrt", "passes=2", "sqrt,passes=2"])
+def test_the_ensemble_space_form_equals_the_literal_update(overtake, options):
+    """`_smooth_fast` (N x N transforms, backward accumulation) against `_smooth_full` (every block
+    updated literally; `sqrt_update` forms T = (I + S S')^(-1/2) by an N x N eigendecomposition)."""
+    problem = overtake.problem_at(0, overtake.x0, horizon=10)
+    fast = solvers.make("enks", ensemble=60, **options).plan(problem)
+    full = solvers.make("enks", ensemble=60, return_covariance=True, **options).plan(problem)
+    np.testing.assert_allclose(full.info["raw_controls"], fast.info["raw_controls"], atol=1e-9)
+    np.testing.assert_allclose(full.info["u0_spread"], fast.info["u0_spread"], rtol=1e-8)
+
+
+def test_sqrt_update_matches_the_kalman_update():
+    """With a linear measurement the square-root update gives the Kalman mean and covariance
+    of the prior ensemble's own sample statistics exactly (no perturbation noise)."""
+    from solvers.enks import sqrt_update
+
+    rng = np.random.default_rng(0)
+    N, Hm, std, y = 30, np.array([[1.0, 0.0, 1.0], [0.0, 2.0, 0.0]]), np.array([0.5, 0.7]), np.array([2.0, -3.0])
+    Z = rng.standard_normal((N, 3)) @ np.array([[1.0, 0, 0], [0.5, 0.8, 0], [-0.3, 0.2, 0.6]]).T
+    P, mean = np.cov(Z, rowvar=False), Z.mean(axis=0)
+    K = P @ Hm.T @ np.linalg.inv(Hm @ P @ Hm.T + np.diag(std ** 2))
+    sqrt_update(Z, Z @ Hm.T, y, std)
+    np.testing.assert_allclose(Z.mean(axis=0), mean + K @ (y - Hm @ mean), atol=1e-12)
+    np.testing.assert_allclose(np.cov(Z, rowvar=False), P - K @ Hm @ P, atol=1e-12)
+
+
+def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake):
+    """A nonlinear problem (the NN car, the barriers) whose optimum Ipopt finds: three ES-MDA
+    passes end nearer it in cost than one pass at the same N, averaged over seeds."""
+    p = overtake.problem_at(0, overtake.x0, horizon=15)
+    best = solvers.make("ipopt").plan(p)
+    assert best.status == "ok"
+
+    def mean_cost(passes):
+        costs = []
+        for seed in range(10):
+            planner = solvers.make("enks", ensemble=100, update="sqrt", passes=passes)
+            planner.reset(seed)
+            costs.append(planner.plan(p).cost)
+        return float(np.mean(costs))
+
+    one, three = mean_cost(1), mean_cost(3)
+    assert best.cost <= three < one, (best.cost, one, three)
+
+
+def test_shifted_warm_start_uses_every_block(overtake):
+    planner = solvers.make("enks", ensemble=50, warm_start="shifted")
+    p0 = overtake.problem_at(0, overtake.x0, horizon=10)
+    plan = planner.plan(p0)
+    E = planner._previous_all
+    assert E.shape == (11, 50, 2)
+    np.testing.assert_allclose(E.mean(axis=1), plan.info["raw_controls"], atol=1e-9)
+    p1 = overtake.problem_at(1, overtake.plant_step(overtake.x0, plan.u), horizon=10, warm_start=solvers.shift(plan.controls))
+    W = np.zeros((11, 50, 2))
+    U = planner._prior_controls(p1, W.copy())
+    np.testing.assert_allclose(U[:10] - U[:10].mean(axis=1, keepdims=True), E[1:] - E[1:].mean(axis=1, keepdims=True),
+                               atol=1e-12)
+    np.testing.assert_allclose(U.mean(axis=1), p1.warm_start, atol=1e-12)
+    # without a previous ensemble (or with the paper's warm start) only u_0 is warm-started
+    paper = solvers.make("enks", ensemble=50)
+    paper.plan(p0)
+    np.testing.assert_array_equal(paper._prior_controls(p1, W.copy())[1:], 0.0)
+
+
+def test_variants_are_named_and_checked():
+    assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"
+    name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic").name
+    assert name == "enks[ensemble=50,draws=antithetic,passes=3,update=sqrt,warm_start=shifted]"
+    for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
+        with pytest.raises(ValueError, match=key):
+            solvers.make("enks", **{key: value})
