@@ -1,5 +1,6 @@
 """The EnKS planner against exact answers: Theorem 1, a Kalman update, and constraints."""
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -332,3 +333,47 @@ def test_variants_are_named_and_checked():
     for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
         with pytest.raises(ValueError, match=key):
             solvers.make("enks", **{key: value})
+
+
+class DtypeWatch:
+    """Wraps a model (or one constraint's `from_features`) and records the dtype of every
+    input and output it sees."""
+
+    def __init__(self, fn):
+        self.fn, self.seen = fn, set()
+
+    def __call__(self, *args):
+        out = self.fn(*args)
+        self.seen.update(a.dtype for a in args if isinstance(a, np.ndarray))
+        self.seen.add(out.dtype)
+        return out
+
+
+def test_float32_is_float32_all_the_way(overtake, monkeypatch):
+    """No product promotes to float64 under NumPy 2's rules: not the model's, not any
+    constraint's nonlinear rest (a float64 constant there used to promote every product),
+    not the virtual system's measurement."""
+    problem = overtake.problem_at(40, overtake.x0, horizon=20)
+    model = solvers.make("enks", dtype="float32")._model(problem.model)
+    step = DtypeWatch(model.step)
+    watches = []
+    for c in problem.constraints:
+        watches.append(DtypeWatch(c.from_features))
+        monkeypatch.setattr(c, "from_features", watches[-1])
+    seen = set()
+    original = solvers.virtual_system.VirtualSystem.predict
+
+    def watched_predict(self, xu, t, out=None):
+        out = original(self, xu, t, out)
+        seen.update((xu.dtype, out.dtype))
+        return out
+    monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict", watched_predict)
+    for update in ("perturbed", "sqrt"):
+        planner = solvers.make("enks", ensemble=50, dtype="float32", update=update)
+        planner._models[id(problem.model)] = (problem.model, types.SimpleNamespace(step=step))
+        plan = planner.plan(problem)
+        assert np.all(np.isfinite(plan.controls))
+    f32 = {np.dtype(np.float32)}
+    assert seen == f32 and step.seen == f32, (seen, step.seen)
+    for c, w in zip(problem.constraints, watches):
+        assert w.seen == f32, (type(c).__name__, w.seen)
