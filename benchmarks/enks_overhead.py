@@ -4,7 +4,7 @@ The floor is H sequential forward passes of the NN model on N samples: any sampl
 planner over this model must do them. The ratio step / floor is what the EnKS adds on
 top (measurements, gains, updates, the final rollout). Run:
 
-    python -m benchmarks.enks_overhead [--repeat 30] [--dtype float64]
+    python -m benchmarks.enks_overhead [--repeat 30] [--dtype float64] [--options update=sqrt,passes=2]
 
 Target (issue 3): ratio <= 1.5 at N = 200, H = 60 in float64. Times are medians.
 """
@@ -45,17 +45,30 @@ def floor(model, x0, N: int, H: int, rng):
     return run
 
 
+def parse_options(text: str) -> dict:
+    """"update=sqrt,passes=2" -> {"update": "sqrt", "passes": 2} (integers where they parse)."""
+    options = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"enks_overhead: --options items must be key=value, got {item!r}")
+        options[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else value.strip()
+    return options
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=30)
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    parser.add_argument("--options", default="", help="further enks options, e.g. update=sqrt,passes=2")
     args = parser.parse_args(argv)
+    options = parse_options(args.options)
     rng = np.random.default_rng(0)
-    print(f"{'N':>4} {'H':>3} {'EnKS step (ms)':>15} {'floor (ms)':>11} {'ratio':>6} {'paper (ms)':>11}  [{args.dtype}]")
+    print(f"{'N':>4} {'H':>3} {'EnKS step (ms)':>15} {'floor (ms)':>11} {'ratio':>6} {'paper (ms)':>11}  [{args.dtype}{',' + args.options if args.options else ''}]")
     for H in (40, 60):
         _, problem = mid_episode_problem(H)
         for N in (50, 100, 200):
-            planner = solvers.make("enks", ensemble=N, dtype=args.dtype)
+            planner = solvers.make("enks", ensemble=N, dtype=args.dtype, **options)
             planner.reset(0)
             for _ in range(3):
                 planner.plan(problem)  # warm-up: caches, the float32 model copy

@@ -211,36 +211,38 @@ class EnKS:
                     raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
         return Plan.from_controls(problem, controls, **info)
 
-    def _gain(self, vs, t: int, h: np.ndarray, V, scale: float, N: int):
+    def _gain(self, vs, t: int, h: np.ndarray, YV, scale: float, average: np.ndarray):
         """(D_t, G_t), (N, m_t) and (m_t, N), with this step's update Z <- Z + D_t (G_t Z).
 
-        h: (N, m_t) the predicted measurements h(z^i), overwritten. Perturbed (eq. 20-23):
-        D_t the innovations y - h(z^i) - v^i, G_t = P_t^{-1} A_t' with A_t the anomalies of
-        h + v and P_t = A_t' A_t. Square root (ETKF, see `sqrt_update`): with S (N, m_t) the
-        whitened anomalies of h over sqrt(N - 1), d the whitened innovation of the mean over
-        sqrt(N - 1), and S'S = V diag(lam) V', the update is Z <- (T + 1 w') Z with
-        T = (I + S S')^{-1/2} = I + S K S', K = V diag(f(lam)) V', f(lam) = ((1+lam)^{-1/2} - 1) / lam,
-        and w = S c, c = (I + S'S)^{-1} d (the gain's mean shift in ensemble space; 1'S = 0
-        makes both T - I and 1 w' act on Z as on its anomalies). So T + 1 w' - I = (S K + 1 c') S':
-        D_t = S K + 1 c', G_t = S'. Either way the update left-multiplies the (N, d) ensemble
-        by the N x N matrix I + D_t G_t (right-multiplies it, in the d x N layout of the ETKF
-        papers), so the backward accumulation of `_smooth_fast` holds unchanged; and T 1 = 1,
-        1'(T - I) = 0 make the square-root update move the mean by c' S' Z only.
-        D_t is written into `h` for the perturbed update.
+        h: (N, m_t) the predicted measurements h(z^i), overwritten. YV: (H+1, N, m) the
+        perturbed observations y - v^i, or None for the square-root update. average: (N,) 1/N.
+
+        Perturbed (eq. 20-23): D_t = y - (h(z^i) + v^i) the innovations, written into h;
+        G_t = P_t^{-1} A_t' with A_t the anomalies of h + v (= mean(D_t) - D_t) and
+        P_t = A_t' A_t (the 1/(N-1) of eq. 21b and 22 cancel).
+
+        Square root (ETKF, see `sqrt_update`): with S (N, m_t) the whitened anomalies of h
+        over sqrt(N - 1), d the whitened innovation of the mean over sqrt(N - 1), and
+        S'S = V diag(lam) V', the update is Z <- (T + 1 w') Z with
+        T = (I + S S')^{-1/2} = I + S K S', K = V diag(f(lam)) V', f(lam) = ((1+lam)^{-1/2} - 1) / lam
+        (the symmetric root, from the eigenvectors S V of S S'), and w = S c, c = (I + S'S)^{-1} d,
+        the Kalman gain's mean shift written in ensemble space. Since 1'S = 0, T 1 = 1 and
+        1'(T - I) = 0: T changes only the anomalies and the mean moves by c' S' Z. So
+        T + 1 w' - I = (S K + 1 c') S': D_t = S K + 1 c', G_t = S'.
+
+        Either way the update left-multiplies the (N, d) ensemble by the N x N matrix
+        I + D_t G_t (right-multiplies it, in the d x N layout of the ETKF papers), so the
+        backward accumulation of `_smooth_fast` holds for both.
         """
-        y = vs.observation(t)
-        average = np.full(N, 1.0 / N, dtype=h.dtype)
-        if V is not None:
-            v = V[t] if t > 0 or vs.size_at(0) == vs.size else V[0][:, vs.rows(0)]
-            h += v
-            A = h - average @ h
-            G = _solve(A.T @ A, A.T, N)
-            np.subtract(y, h, out=h)
-            return h, G
+        N = h.shape[0]
+        if YV is not None:
+            np.subtract(YV[t] if t > 0 or vs.size_at(0) == vs.size else YV[0][:, vs.rows(0)], h, out=h)
+            A = average @ h - h
+            return h, _solve(A.T @ A, A.T, N)
         mean = average @ h
         whiten = (1.0 / (vs.noise_at(t) * scale * np.sqrt(N - 1))).astype(h.dtype)
         S = (h - mean) * whiten
-        d = (y - mean) * whiten
+        d = (vs.observation(t) - mean) * whiten
         lam, vec = np.linalg.eigh(S.T @ S)
         root = np.sqrt(1.0 + np.maximum(lam, 0.0))
         K = (vec * (-1.0 / (root * (1.0 + root)))) @ vec.T  # f(lam), stable as lam -> 0
@@ -269,6 +271,8 @@ class EnKS:
         slots = H + 1 if keep else min(2, H + 1)
         # active columns: x_t, u_t, then copies of u_0, u_1, ... once they exist
         Z = np.empty((N, nx + nu + slots * nu), dtype=dtype)
+        average = np.full(N, 1.0 / N, dtype=dtype)
+        YV = None if V is None else vs.observations[:, None, :] - V  # y - v^i for every t at once
         x, u = Z[:, :nx], Z[:, nx:nx + nu]
         stored = np.empty((H + 1, N, nu), dtype=dtype)
         D = np.empty((H + 1, N, m), dtype=dtype)
@@ -283,7 +287,7 @@ class EnKS:
             # the backward pass needs D_t, G_t for t >= 1 only (and m_0 may be smaller than m)
             ht = D[t] if t > 0 else np.empty((N, vs.size_at(0)), dtype=dtype)
             vs.predict(Z[:, :nx + nu], t, out=ht)
-            Dt, Gt = self._gain(vs, t, ht, V, scale, N)
+            Dt, Gt = self._gain(vs, t, ht, YV, scale, average)
             if t > 0:
                 if Dt is not ht:
                     D[t] = Dt
@@ -301,7 +305,7 @@ class EnKS:
             ensemble = Z[:, nx + nu:].reshape(N, H + 1, nu).transpose(1, 0, 2).copy()
             return ensemble.mean(axis=1).astype(np.float64), ensemble, u1, info
         means = np.empty((H + 1, nu))
-        v = np.full(N, 1.0 / N, dtype=dtype)
+        v = average
         means[H] = v @ stored[H]
         for s in range(H - 1, -1, -1):
             v = v + (v @ D[s + 1]) @ G[s + 1]
