@@ -68,7 +68,8 @@ class EnKS:
     options from the later ensemble-smoothing literature (defaults: Algorithm 1, which was
     the best of them in closed loop on `overtake`: 250 steps, seed 0, N = 200, H = 40, total
     cost 166.4 against 174.8 for passes=2, 188.8 for update="sqrt", 210.2 for
-    warm_start="shifted"; see the README's "EnKS variants").
+    warm_start="shifted", 166.3 for draws="antithetic" (which lost at N = 100 and 50:
+    its pairs give only N/2 independent directions); see the README's "EnKS variants").
 
     The NMPC problem (7) becomes the virtual system (12) of `solvers.virtual_system`; one
     forward pass over t = 0..H propagates the ensemble of augmented states [x_t; u_t]
