@@ -36,6 +36,7 @@ def rows(records: list[dict]) -> list[dict]:
             "horizon": r["horizon"], "method": label(r), "total_cost": r["total_cost"],
             "time_s": r["mean_solve_time_s"], "failures": r["failures"], "collisions": r["collisions"],
             "margin_violations": r["margin_violations"], "conditions": made,
+            "du_a": r["mean_abs_du_0"], "du_delta": r["mean_abs_du_1"],
             "cost_change": None if ref is None or is_ref else 100 * (r["total_cost"] / ref["total_cost"] - 1),
             "time_change": None if ref is None or is_ref else 100 * (r["mean_solve_time_s"] / ref["mean_solve_time_s"] - 1),
         })
@@ -48,12 +49,12 @@ def _pct(value):
 
 def markdown(table: list[dict]) -> str:
     lines = ["| H | Method | Total cost | Average computation time (s) | Relative cost change (%) | "
-             "Relative computation time change (%) | Collisions | Margin violations | Failures |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "Relative computation time change (%) | Collisions | Margin violations | Failures | Mean abs. change a / delta |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| {r['horizon']} | {r['method']} | {r['total_cost']:,.1f} | {r['time_s']:.4f} | "
                      f"{_pct(r['cost_change'])} | {_pct(r['time_change'])} | {r['collisions']} | "
-                     f"{r['margin_violations']} | {r['failures']} |")
+                     f"{r['margin_violations']} | {r['failures']} | {r['du_a']:.3f} / {r['du_delta']:.4f} |")
     if table:
         lines += ["", f"_{table[0]['conditions']}_"]
     return "\n".join(lines) + "\n"
