@@ -3,8 +3,8 @@
 `tune(planner, trials=K)` searches the planner's documented space (`SPACES`) with Optuna's
 seeded TPE sampler (sequential trials, so the same seed gives the same search). A trial is
 `variants` closed-loop episodes of `steps` steps at ensemble size N on the *training*
-variants of `overtake` (`training_scenarios`: drawn from a seed stream that the evaluated
-scenarios never use), scored by `objective`. Every sampling planner gets the same K, the
+variants of `overtake` (`training_scenarios`: its family's "tune" split, a seed stream
+that the evaluated variants never use), scored by `objective`. Every sampling planner gets the same K, the
 same episodes and the same N; a planner without an ensemble (ipopt) has a handful of
 discrete options, evaluated exhaustively on the same training episodes instead.
 
@@ -26,20 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-# Training variants: `overtake` with these fields drawn uniformly (dotted paths, as sweep
-# families use), from seeds TRAINING_SEED, TRAINING_SEED + 1, ...: a stream that the
-# evaluated variants (seeds below TRAINING_SEED) never draw from.
-TRAINING_SEED = 1000
-TRAINING_RANGES = {
-    "ego.speed": [10.0, 14.0],
-    "ego.reference_speed": [12.5, 15.0],
-    "obstacles.0.s": [30.0, 55.0],
-    "obstacles.0.speed": [5.0, 8.0],
-    "obstacles.1.s": [95.0, 130.0],
-    "obstacles.1.speed": [7.0, 9.5],
-    "road.segments.1.1": [150.0, 300.0],
-    "road.segments.3.1": [-300.0, -180.0],
-}
+# Training variants: the "tune" split of `overtake`'s randomized family (its file's
+# [family].ranges), which `scenarios.variants` draws from a seed stream that evaluated
+# variants never use; the suite evaluates the "eval" split only.
+TRAINING_FAMILY = "overtake"
 SAFETY_PENALTY = 100.0  # cost units per unsafe or failed step (a whole step's stage cost is ~0.1-1 here)
 
 
@@ -82,16 +72,11 @@ class TuneError(ValueError):
 
 
 def training_scenarios(count: int) -> list:
-    """The `count` training variants of `overtake` (`TRAINING_RANGES`, seeds from
-    `TRAINING_SEED`): (name, validated config, source) triples, as sweeps use."""
+    """The first `count` training variants (`TRAINING_FAMILY`, split "tune", seed 0):
+    (name, validated config, source) triples, as sweeps use."""
     import scenarios
-    from enkmp.sweep import family_variants
 
-    base = scenarios.load("overtake")
-    out = []
-    for i in range(count):
-        out += family_variants(base, 1, TRAINING_SEED + i, TRAINING_RANGES, "tune")
-    return out
+    return scenarios.variants(TRAINING_FAMILY, count, seed=0, split="tune")
 
 
 def objective(summaries: list[dict]) -> float:
@@ -201,8 +186,8 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         "budget": {"trials": trials, "episodes_per_trial": variants, "steps": steps, "horizon": horizon,
                    "ensemble": N},
         "space": {name: p.describe() for name, p in space.items()},
-        "training": {"base": "overtake", "seeds": [TRAINING_SEED + i for i in range(variants)],
-                     "ranges": TRAINING_RANGES, "safety_penalty": SAFETY_PENALTY},
+        "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
+                     "safety_penalty": SAFETY_PENALTY},
         "history": history, "code": code, "libraries": library_versions(), "threads": requested(),
         "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }

@@ -26,15 +26,13 @@ def test_the_same_seed_gives_the_same_search():
 
 def test_training_variants_are_not_the_evaluated_scenarios():
     import scenarios
-    from enkmp.sweep import family_variants
 
     training = tuning.training_scenarios(3)
-    assert len({name for name, _, _ in training}) == 3
-    base = scenarios.load("overtake")
+    assert len({name for name, _, _ in training}) == 3 and all("~tune." in name for name, _, _ in training)
+    base = scenarios.load(tuning.TRAINING_FAMILY)
     assert all(config != base.config for _, config, _ in training)
-    # the seeds below TRAINING_SEED are the evaluation stream: none draws a training variant
-    evaluated = [c for s in range(5) for _, c, _ in family_variants(base, 1, s, tuning.TRAINING_RANGES, "eval")]
-    assert not any(config == e for _, config, _ in training for e in evaluated)
+    evaluated = [c for _, c, _ in scenarios.variants(base, 20, seed=0, split="eval")]
+    assert not any({**config, "name": ""} == {**e, "name": ""} for _, config, _ in training for e in evaluated)
 
 
 def test_the_objective_charges_every_unsafe_step():
