@@ -17,6 +17,7 @@ import numpy as np
 
 import solvers
 from benchmarks.common import mid_episode_problem
+from enkmp.threads import pin
 
 PAPER_S = {(50, 40): 0.158, (100, 40): 0.242, (200, 40): 0.366, (50, 60): 0.250, (100, 60): 0.385, (200, 60): 0.561}
 
@@ -62,6 +63,7 @@ def main(argv=None):
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     parser.add_argument("--options", default="", help="further enks options, e.g. update=sqrt,passes=2")
     args = parser.parse_args(argv)
+    pin(1)  # one BLAS/torch thread, as every enkmp run
     options = parse_options(args.options)
     rng = np.random.default_rng(0)
     print(f"{'N':>4} {'H':>3} {'EnKS step (ms)':>15} {'floor (ms)':>11} {'ratio':>6} {'paper (ms)':>11}  [{args.dtype}{',' + args.options if args.options else ''}]")

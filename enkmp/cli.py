@@ -16,6 +16,10 @@ class UsageError(Exception):
     """Bad input from the user: reported in one line, exit code 2."""
 
 
+class RunFailed(Exception):
+    """A run that a table or figure needs failed (an error row): reported in one line, exit code 1."""
+
+
 def _int_at_least(low: int):
     def parse(text: str) -> int:
         try:
@@ -148,6 +152,13 @@ def cmd_sweep(args) -> int:
                 tm = f"{r['time_median_s'] * 1e3:.1f} / {r['time_p90_s'] * 1e3:.1f} ms"
                 print(f"{r['planner']:<32} {r['runs']:>4} {r['collision_rate']:>8.0%} {r['violation_rate']:>8.0%} "
                       f"{r['failures']:>5} {cost:>28} {tm:>20}")
+        errors = [r for r in store.runs(errors=True) if r["key"] in keys and r["error"] is not None]
+        if errors:  # a planner that crashes on hard runs must not look better for it
+            counts = {}
+            for r in errors:
+                counts[r["config"]["planner"]] = counts.get(r["config"]["planner"], 0) + 1
+            print(f"{len(errors)} run(s) ended in an error and are not in the rows above: "
+                  + ", ".join(f"{p} {n}" for p, n in sorted(counts.items())))
     return 0
 
 
@@ -193,6 +204,7 @@ def _figures(args, names, **grid) -> list:
     import paper_figures
 
     from .store import ResultsStore, StoreError
+    from .sweep import SweepError
 
     unknown = [n for n in names if n not in paper_figures.FIGURES]
     if unknown:
@@ -208,7 +220,11 @@ def _figures(args, names, **grid) -> list:
             params = inspect.signature(module.make).parameters
             takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
             kw = {k: v for k, v in grid.items() if takes_any or k in params}
-            written += module.make(store, args.out, steps=args.steps, workers=args.workers, progress=not args.quiet, **kw)
+            try:
+                written += module.make(store, args.out, steps=args.steps, workers=args.workers,
+                                       progress=not args.quiet, **kw)
+            except SweepError as exc:  # a run the figure needs failed: say which, in one line
+                raise RunFailed(str(exc)) from None
     return written
 
 
@@ -350,6 +366,9 @@ def main(argv=None) -> int:
         message = " ".join(str(exc).split())
         print(f"enkmp: error: {message}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        print(f"enkmp: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except BrokenPipeError:  # the output was piped into something that stopped reading (| head)
         sys.stderr.close()
         return 0

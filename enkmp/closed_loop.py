@@ -15,8 +15,10 @@ from solvers import Plan, Planner, Problem, shift
 ACCEPT_VIOLATION = 0.05
 """The largest predicted constraint violation a plan may have and still be applied. The
 collision and road constraints change by about 1 per metre (`scenarios.constraints`), so
-this is ~5 cm: far inside the 1 m safety margin, and loose enough for the soft barriers
-of the estimation planners, whose plans otherwise never reach it on `overtake`."""
+this is ~5 cm: far inside the 1 m safety margin, a tolerance for the rounding of soft
+constraints, not a licence (on `overtake`, the predicted violations of every planner's
+plans were 0 over t = 1..H before this rule existed). Control bounds need none: plans are
+clipped."""
 
 
 @dataclass(frozen=True)
@@ -86,23 +88,29 @@ def judge(problem: Problem, controls: np.ndarray, tolerance: float = ACCEPT_VIOL
     under the planner's own model (``problem.model``, whatever the planner says it
     predicted) and the prediction's violation is `Problem.violation`: every constraint at
     t = 1..H, only input-dependent ones at t = 0 (x_0 is given). The plan is acceptable
-    when that is finite and at most `tolerance`, or at most what the state x_0 already
-    violates (its state-only constraints at t = 0): no plan is asked to be better than the
-    state it starts from allows, and one that makes matters worse is never applied. A
-    planner's own status is recorded, not used: a planner that says "ok" about a plan
-    that leaves the road is not believed, and one that stopped early with a feasible
-    plan is not punished.
+    when it is finite and every constraint output stays within `tolerance`, or, for an
+    output that x_0 already violates (a state-only constraint at t = 0), within that
+    violation: no plan is asked to be better than the state it starts from allows, and no
+    plan may make any constraint worse than that, nor lean on one constraint's excess to
+    break another. A planner's own status is recorded, not used: a planner that says "ok"
+    about a plan that leaves the road is not believed, and one that stopped early with a
+    feasible plan is not punished.
     """
     controls = np.clip(np.asarray(controls, dtype=float), problem.u_min, problem.u_max)
     with np.errstate(all="ignore"):
         states = problem.rollout(controls)
         violation = float(problem.violation(states, controls))
-        start = problem.constraint_values(states, controls)[0][~problem.binding[0]]
-    allowed = max(tolerance, float(start.max(initial=0.0)))
-    if not (np.all(np.isfinite(states)) and np.isfinite(violation)):
+        g = problem.constraint_values(states, controls)  # (H+1, ng)
+    if not (np.all(np.isfinite(states)) and np.isfinite(violation) and np.all(np.isfinite(g))):
         return controls, states, violation, "non-finite prediction"
-    if violation > allowed:
-        return controls, states, violation, f"predicted violation {violation:.3g} > {allowed:.3g}"
+    if g.shape[-1]:
+        forced = np.where(problem.binding[0], 0.0, np.maximum(g[0], 0.0))  # what x_0 already violates, per output
+        allowed = np.maximum(tolerance, forced)
+        excess = np.where(problem.binding, g - allowed, -np.inf).max(axis=0)  # per output, over t
+        worst = int(np.argmax(excess))
+        if excess[worst] > 0:
+            return controls, states, violation, (f"predicted violation {g[:, worst][problem.binding[:, worst]].max():.3g}"
+                                                 f" > {allowed[worst]:.3g} (constraint output {worst})")
     return controls, states, violation, None
 
 

@@ -71,8 +71,9 @@ def machine() -> str:
 
 def canonical_options(values: dict, defaults: dict) -> dict:
     """Option values in one spelling: an int given for a float option becomes a float
-    (``beta=20`` and ``beta=20.0`` are one run), numpy scalars become Python ones, tuples
-    become lists; booleans stay booleans."""
+    (``beta=20`` and ``beta=20.0`` are one run), 0 / 1 given for a flag becomes False / True,
+    numpy scalars become Python ones, tuples become lists. (A planner's own equivalences,
+    such as MPPI's scalar noise against the same value per input, are not known here.)"""
     import numpy as np
 
     def plain(value, default):
@@ -82,6 +83,8 @@ def canonical_options(values: dict, defaults: dict) -> dict:
             return [plain(v, None) for v in list(value)]
         if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):
             return float(value)
+        if isinstance(default, bool) and not isinstance(value, bool) and value in (0, 1):
+            return bool(value)  # a flag given as 0 / 1 runs as the flag
         return value
 
     return {k: plain(v, defaults.get(k)) for k, v in sorted(values.items())}

@@ -177,6 +177,8 @@ def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: 
 
     runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps)
     run_sweep([r.spec for r in runs], store, workers=workers, progress=progress)
+    # the suite reports times: any run timed beside others is rerun alone before it counts
+    run_sweep([r.spec for r in runs], store, workers=1, progress=progress, alone=True)
     return runs
 
 

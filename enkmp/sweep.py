@@ -78,7 +78,8 @@ class RunSpec:
         options = solvers.options_of(self.planner, **self.make_options)
         return {"scenario_name": self.scenario_name, "scenario": self.scenario, "model_weights": model,
                 "planner": self.planner, "planner_options": canonical_options(options, solvers.defaults(self.planner)),
-                "horizon": int(self.horizon), "ensemble": None if self.ensemble is None else int(self.ensemble),
+                "horizon": int(self.horizon),
+                "ensemble": None if "ensemble" not in self.make_options else int(self.make_options["ensemble"]),
                 "seed": int(self.seed), "steps": int(self.steps if self.steps is not None else self.scenario["steps"]),
                 "threads": int(self.threads), "code": code_digest(), "libraries": library_versions(),
                 "version": __version__}
@@ -113,7 +114,11 @@ def execute(spec: RunSpec):
         summary = summarize(episode, scenario)
         summary["machine"] = machine()
     except Exception as exc:  # noqa: BLE001 - one failing run is a recorded error row, never a dead sweep
-        return spec.config(), None, f"{type(exc).__name__}: {exc}"
+        try:
+            config = spec.config()
+        except Exception:  # noqa: BLE001 - even the configuration could not be read: the parent's key stands
+            config = None
+        return config, None, f"{type(exc).__name__}: {exc}"
     summary["scenario"] = spec.scenario_name
     return spec.config(), summary, episode
 
@@ -257,11 +262,21 @@ def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, sched
     say = bar.write if bar is not None else print
     concurrent = 1 if workers <= 1 else min(workers, len(todo))
 
-    def record(result):
+    def record(spec, result):
         config, summary, episode = result
+        if config is None:
+            config = spec.config()
+        if summary is not None and run_key(config) != spec.key:
+            # the worker ran other code, libraries or weights than this process planned for:
+            # its numbers belong to no key this sweep asked for
+            summary, episode = None, ("the worker's configuration differs from the one planned (other code, "
+                                      "libraries or weights installed there)")
+            config = spec.config()
         if summary is None:
             say(f"run failed ({config['planner']} on {config['scenario_name']}, H = {config['horizon']}, "
                 f"seed {config['seed']}): {' '.join(str(episode).split())}")
+            if alone and spec.key in store.keys():
+                return  # a rerun that fails keeps the result it was meant to re-time
         store.put(config, summary, episode, concurrent=concurrent, machine=(summary or {}).get("machine"),
                   replace=alone)
         if bar is not None:
@@ -275,20 +290,31 @@ def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, sched
                 raise SweepError("--scheduler needs dask.distributed: pip install 'enkmp[dask]'") from None
             with Client(scheduler) as client:
                 concurrent = max(1, sum(client.nthreads().values()))
-                futures = [client.submit(execute, spec, pure=False) for spec in todo]
+                futures = {client.submit(execute, spec, pure=False): spec for spec in todo}
                 for future in as_completed(futures):
-                    record(future.result())
+                    try:
+                        result = future.result()
+                    except Exception as exc:  # noqa: BLE001 - a lost worker: what finished is kept, a rerun resumes
+                        raise SweepError(f"a Dask worker was lost ({type(exc).__name__}: {exc}); the finished runs "
+                                         "are stored, run the sweep again to resume") from None
+                    record(futures[future], result)
         elif workers <= 1:
             for spec in todo:
-                record(execute(spec))
+                record(spec, execute(spec))
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed as done
+            from concurrent.futures.process import BrokenProcessPool
 
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(execute, spec) for spec in todo]
+                futures = {pool.submit(execute, spec): spec for spec in todo}
                 for future in done(futures):
-                    record(future.result())
+                    try:
+                        result = future.result()
+                    except BrokenProcessPool:
+                        raise SweepError("a worker process died (killed, or out of memory); the finished runs are "
+                                         "stored, run the sweep again to resume") from None
+                    record(futures[future], result)
     finally:
         if bar is not None:
             bar.close()

@@ -35,9 +35,15 @@ def ensure(store, specs, workers: int = 1, progress: bool = True) -> list[dict]:
     here or in a sweep) is rerun alone and replaced before it is drawn."""
     from enkmp.sweep import run_sweep
 
+    from enkmp.sweep import SweepError
+
     run_sweep(specs, store, workers=workers, progress=progress)
     run_sweep(specs, store, workers=1, progress=progress, alone=True)
-    by_key = {r["key"]: r for r in store.runs()}
+    by_key = {r["key"]: r for r in store.runs(errors=True)}
+    failed = [by_key[s.key] for s in specs if by_key[s.key]["error"] is not None]
+    if failed:
+        raise SweepError(f"{len(failed)} run(s) of this figure failed, e.g. {failed[0]['config']['planner']} at "
+                         f"H = {failed[0]['horizon']}: {failed[0]['error']}")
     return [by_key[s.key] for s in specs]
 
 
@@ -57,10 +63,18 @@ def conditions(records: list[dict]) -> str:
         values = sorted({str(v) for v in values})
         return values[0] if len(values) == 1 else f"mixed {what}: " + ", ".join(values)
 
+    import solvers
+
     alone = all(r["concurrent"] == 1 for r in records)
+    untuned = sorted({r["config"]["planner"] for r in records
+                      if not solvers.tuned(r["config"]["planner"])
+                      or any(r["config"]["planner_options"].get(k) != v
+                             for k, v in solvers.tuned(r["config"]["planner"]).items())})
+    settings = "tuned settings (solvers/tuned)" + (f", except {', '.join(untuned)}" if untuned else "")
+    dtypes = (r["config"]["planner_options"].get("dtype", "float64") for r in records)
     return (f"{one((r['steps'] for r in records), 'steps')} steps of {one((r['scenario'] for r in records), 'scenarios')}, "
-            f"seed {one((r['seed'] for r in records), 'seeds')}; tuned settings (solvers/tuned); "
-            f"{one((r['threads'] for r in records), 'threads')} thread(s) per run; float64; "
+            f"seed {one((r['seed'] for r in records), 'seeds')}; {settings}; "
+            f"{one((r['threads'] for r in records), 'threads')} thread(s) per run; {one(dtypes, 'dtypes')}; "
             f"{'every run timed alone' if alone else 'SOME RUNS TIMED BESIDE OTHERS'}; "
             f"machine: {one((r['machine'] for r in records), 'machines')}; "
             f"code sha256 {one((r['config']['code'][:12] for r in records), 'code')}")

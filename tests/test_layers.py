@@ -13,7 +13,8 @@ ALLOWED = {
     "paper_figures": {"solvers", "scenarios", "enkmp"},
     "benchmarks": {"solvers", "scenarios", "enkmp"},
 }
-TOP = {ROOT / "enkmp" / "cli.py"}  # the command line: its own room above the figures and the harness
+# the command line: its own room above the figures and the harness
+TOP = {ROOT / "enkmp" / name for name in ("cli.py", "cli_suite.py", "cli_commonroad.py")}
 
 
 def _imports(path: Path) -> set[str]:
