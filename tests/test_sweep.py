@@ -276,3 +276,28 @@ def test_the_key_covers_every_effective_option():
     assert base.config()["planner_options"]["beta"] == default_beta
     assert same.config()["planner_options"] == base.config()["planner_options"]
     assert other.key != base.key
+
+
+def test_a_failed_rerun_keeps_the_result_and_a_foreign_worker_is_refused(tmp_path, monkeypatch):
+    from enkmp import sweep
+
+    original = sweep.execute
+    a = _overtake_spec(planner="random_shooting", ensemble=10, steps=3)
+    b = _overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=1)
+    with ResultsStore(tmp_path / "r.db") as store:
+        run_sweep([a, b], store, workers=2, progress=False)
+        monkeypatch.setattr(sweep, "execute", lambda spec: (spec.config(), None, "RuntimeError: flaky"))
+        assert run_sweep([a], store, workers=1, progress=False, alone=True) == 1
+        (row,) = store.runs(key=a.key)
+        assert row["error"] is None and row["total_cost"] is not None and row["concurrent"] == 2
+        # a worker whose code differs from this process's: its numbers are not stored under the key
+
+        def foreign(spec):
+            config, summary, episode = original(spec)
+            return dict(config, code="another"), summary, episode
+
+        monkeypatch.setattr(sweep, "execute", foreign)
+        c = _overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=2)
+        run_sweep([c], store, workers=1, progress=False)
+        (error,) = store.runs(errors=True, key=c.key)
+        assert error["error"] is not None and "differs" in error["error"]
