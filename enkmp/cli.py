@@ -169,14 +169,14 @@ def cmd_tune(args) -> int:
     _writable_target(str(out), "--out")
     try:
         record = tune(args.planner, trials=args.trials, variants=args.variants, steps=args.steps,
-                      horizon=args.horizon, ensemble=args.ensemble, seed=args.seed, progress=not args.quiet)
+                      horizons=args.horizons, ensemble=args.ensemble, seed=args.seed, progress=not args.quiet)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     write_record(record, out)
     budget = record["budget"]
     print(f"{args.planner}: best objective {record['objective']:,.1f} over {budget['trials']} trials "
           f"x {budget['episodes_per_trial']} episodes x {budget['steps']} steps "
-          f"(H = {budget['horizon']}, N = {budget['ensemble']})")
+          f"(H = {', '.join(map(str, budget['horizons']))}; N = {budget['ensemble']})")
     print("options: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                   for k, v in record["options"].items()))
     print(f"wrote {out}")
@@ -326,9 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser("tune", help="tune a planner's options with Optuna on the training scenarios (needs [tune])")
     tu.add_argument("planner", help="registry name")
     tu.add_argument("--trials", type=_positive_int, default=20, help="trials (default 20; a grid for ipopt)")
-    tu.add_argument("--variants", type=_positive_int, default=2, help="training episodes per trial (default 2)")
-    tu.add_argument("--steps", type=_positive_int, default=150, help="steps per episode (default 150)")
-    tu.add_argument("--horizon", type=_positive_int, default=40, help="H (default 40)")
+    tu.add_argument("--variants", type=_positive_int, default=2, help="training variants per trial (default 2)")
+    tu.add_argument("--steps", type=_positive_int, default=100, help="steps per episode (default 100)")
+    tu.add_argument("--horizons", type=_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
     tu.add_argument("--ensemble", type=_positive_int, default=100, help="N for every sampling planner (default 100)")
     tu.add_argument("--seed", type=_nonneg_int, default=0, help="the sampler's seed")
     tu.add_argument("--out", default=None, help="record to write (default: solvers/tuned/<planner>.json, "

@@ -2,7 +2,8 @@
 
 `tune(planner, trials=K)` searches the planner's documented space (`SPACES`) with Optuna's
 seeded TPE sampler (sequential trials, so the same seed gives the same search). A trial is
-`variants` closed-loop episodes of `steps` steps at ensemble size N on the *training*
+`variants` x `horizons` closed-loop episodes of `steps` steps at ensemble size N (each
+training variant at each horizon the tables report, H = 40 and 60) on the *training*
 variants of `overtake` (`training_scenarios`: its family's "tune" split, a seed stream
 that the evaluated variants never use), scored by `objective`. Every sampling planner gets the same K, the
 same episodes and the same N; a planner without an ensemble (ipopt) has a handful of
@@ -90,7 +91,7 @@ def objective(summaries: list[dict]) -> float:
     return float(total) if math.isfinite(total) else float("inf")
 
 
-def _episodes(planner: str, options: dict, training: list, steps: int, horizon: int, ensemble: int | None) -> list:
+def _episodes(planner: str, options: dict, training: list, steps: int, horizons: tuple, ensemble: int | None) -> list:
     import scenarios
     import solvers
 
@@ -99,7 +100,7 @@ def _episodes(planner: str, options: dict, training: list, steps: int, horizon: 
 
     made = dict(options, **({"ensemble": ensemble} if ensemble is not None else {}))
     out = []
-    for name, config, source in training:
+    for (name, config, source), horizon in ((t, H) for t in training for H in horizons):
         scenario = scenarios.Scenario(scenarios.parse(config, source), source)
         episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=0, horizon=horizon)
         summary = summarize(episode, scenario)
@@ -113,7 +114,7 @@ def _plain(value):
     return value.item() if isinstance(value, np.generic) else value
 
 
-def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, horizon: int = 40, ensemble: int = 100,
+def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 100, horizons=(40, 60), ensemble: int = 100,
          seed: int = 0, progress: bool = True) -> dict:
     """Search `planner`'s space; returns the record `write_record` stores (see the module doc)."""
     import solvers
@@ -125,8 +126,9 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         raise TuneError(f"tune: planner {planner!r} has no search space; spaces: {', '.join(sorted(SPACES))}")
     if planner not in solvers.available():
         raise TuneError(f"tune: planner {planner!r} is not registered")
-    for field, value in (("trials", trials), ("variants", variants), ("steps", steps), ("horizon", horizon),
-                         ("ensemble", ensemble)):
+    horizons = tuple(horizons) if isinstance(horizons, (list, tuple)) else (horizons,)
+    for field, value in (("trials", trials), ("variants", variants), ("steps", steps), ("ensemble", ensemble),
+                         *((f"horizons[{i}]", H) for i, H in enumerate(horizons))):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise TuneError(f"tune: {field} must be an integer >= 1, got {value!r}")
     try:
@@ -155,7 +157,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
 
     def run(trial):
         options = {name: _plain(p.suggest(trial, name)) for name, p in space.items()}
-        summaries = _episodes(planner, options, training, steps, horizon, N)
+        summaries = _episodes(planner, options, training, steps, horizons, N)
         value = objective(summaries)
         iterations = [s.get("mean_iterations") for s in summaries]
         history.append({"trial": trial.number, "options": options, "objective": value,
@@ -183,8 +185,8 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     return {
         "planner": planner, "options": best["options"], "objective": best["objective"],
         "method": "grid (every combination)" if exhaustive else f"Optuna {optuna.__version__} TPESampler(seed={seed})",
-        "budget": {"trials": trials, "episodes_per_trial": variants, "steps": steps, "horizon": horizon,
-                   "ensemble": N},
+        "budget": {"trials": trials, "episodes_per_trial": variants * len(horizons), "steps": steps,
+                   "horizons": list(horizons), "ensemble": N},
         "space": {name: p.describe() for name, p in space.items()},
         "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
                      "safety_penalty": SAFETY_PENALTY},

@@ -101,7 +101,9 @@ def test_obstacle_on_the_reference_path_bites(overtake):
     in closed loop the constraints alone make the ego keep its distance."""
     cfg = dict(overtake.config, lane_change=dict(overtake.config["lane_change"], ahead=0.0, behind=0.0))
     sc = scenarios.Scenario(cfg, overtake.source)
-    blind = enkmp.metrics.summarize(enkmp.closed_loop(sc, WithoutConstraints(solvers.make("enks", ensemble=200)), steps=100))
+    # the harness would reject the blind planner's colliding plans: let them through to see them collide
+    blind = enkmp.metrics.summarize(enkmp.closed_loop(sc, WithoutConstraints(solvers.make("enks", ensemble=200)),
+                                                      steps=100, accept_violation=np.inf))
     assert blind["collisions"] > 0
     m = enkmp.metrics.summarize(enkmp.closed_loop(sc, solvers.make("enks", ensemble=200), steps=100))
     assert m["collisions"] == 0 and m["margin_violations"] == 0 and m["off_road"] == 0, m

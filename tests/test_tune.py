@@ -14,14 +14,16 @@ from enkmp import tune as tuning  # noqa: E402
 
 
 def test_the_same_seed_gives_the_same_search():
-    a = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=5, progress=False)
-    b = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=5, progress=False)
-    c = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizon=10, ensemble=8, seed=6, progress=False)
+    a = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
+    b = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
+    c = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=6, progress=False)
     assert [h["options"] for h in a["history"]] == [h["options"] for h in b["history"]]
     assert a["options"] == b["options"] and a["objective"] == b["objective"]
     assert [h["options"] for h in a["history"]] != [h["options"] for h in c["history"]]
     assert a["objective"] == min(h["objective"] for h in a["history"])
-    assert a["budget"] == {"trials": 3, "episodes_per_trial": 1, "steps": 4, "horizon": 10, "ensemble": 8}
+    assert a["budget"] == {"trials": 3, "episodes_per_trial": 1, "steps": 4, "horizons": [10], "ensemble": 8}
+    both = tuning.tune("random_shooting", trials=1, variants=1, steps=3, horizons=(8, 10), ensemble=8, progress=False)
+    assert both["budget"]["episodes_per_trial"] == 2 and len(both["history"][0]["total_cost"]) == 2
 
 
 def test_training_variants_are_not_the_evaluated_scenarios():
@@ -43,7 +45,7 @@ def test_the_objective_charges_every_unsafe_step():
 
 
 def test_ipopt_options_are_searched_exhaustively():
-    record = tuning.tune("ipopt", trials=1, variants=1, steps=2, horizon=8, progress=False)
+    record = tuning.tune("ipopt", trials=1, variants=1, steps=2, horizons=(8,), progress=False)
     assert len(record["history"]) == 4 and record["budget"]["ensemble"] is None
     assert {(h["options"]["dual_warm_start"], h["options"]["mu_strategy"]) for h in record["history"]} == {
         (False, "adaptive"), (True, "adaptive"), (False, "monotone"), (True, "monotone")}
@@ -76,7 +78,7 @@ def test_cli_tune_writes_the_record_and_rejects_bad_input(tmp_path):
     out = tmp_path / "rs.json"
     run = lambda *a: subprocess.run([sys.executable, "-m", "enkmp", "tune", *a], capture_output=True, text=True,  # noqa: E731
                                     timeout=300)
-    r = run("random_shooting", "--trials", "2", "--variants", "1", "--steps", "3", "--horizon", "8",
+    r = run("random_shooting", "--trials", "2", "--variants", "1", "--steps", "3", "--horizons", "8",
             "--ensemble", "5", "--quiet", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["planner"] == "random_shooting" and "penalty =" in r.stdout
