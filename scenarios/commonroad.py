@@ -50,6 +50,7 @@ import numpy as np
 from .road import Road
 from .scenario import SCHEMA, Scenario, ScenarioError, parse
 from .constraints import superellipse_axes
+from .traffic import Traffic
 
 FIT_TOL = 0.05        # m: the largest deviation of a lanelet bound from the fitted road
 CHORD_TOL = 1e-4      # m: the largest sagitta of an exported arc's polyline
@@ -204,20 +205,31 @@ def write_commonroad(scenario, path, steps: int | None = None):
     return cr, problems
 
 
-SETTINGS = {"": ("name", "description", "dt", "steps", "horizon", "plant", "model", "vehicle"),
+SETTINGS = {"": ("name", "description", "dt", "steps", "horizon", "plant", "model", "vehicle", "prediction"),
             "ego": ("length", "width", "lf", "lr", "reference_speed"), "weights": None, "bounds": None,
-            "safety": None, "lane_change": None}
+            "safety": None, "lane_change": None, "disturbance": None}  # no [family]: its ranges name TOML fields
+
+
+def _toml_value(value) -> str:
+    """A value in TOML's syntax (JSON's, but for tables: { "key" = value, ... })."""
+    import json
+
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(value)
 
 
 def sidecar_text(scenario, steps: int | None = None) -> str:
     """The scenario's NMPC settings as sidecar TOML (see the module docstring): what a
     CommonRoad file cannot carry, so that an export loads back as the same scenario
     (with `steps`, the episode length the export's trajectories were written for)."""
-    import json
-
     cfg = scenario.config
     lines = ["# enkmp settings for the CommonRoad file beside this one (written by enkmp export-commonroad)"]
     for table, fields in SETTINGS.items():
+        if table and table not in cfg:
+            continue
         values = cfg if not table else cfg[table]
         names = fields if fields is not None else tuple(values)
         if table == "ego" and cfg.get("vehicle"):
@@ -225,12 +237,14 @@ def sidecar_text(scenario, steps: int | None = None) -> str:
         if table:
             lines.append(f"\n[{table}]")
         for name in names:
+            if name not in values:
+                continue
             value = values[name]
             if table == "" and name == "steps" and steps is not None:
                 value = int(steps)
             if table == "" and name == "model" and value not in ("nn", "bicycle"):
                 value = str((Path(scenario.source).parent / value).resolve())
-            lines.append(f"{name} = {json.dumps(value)}")
+            lines.append(f"{name} = {_toml_value(value)}")
     return "\n".join(lines) + "\n"
 
 
@@ -439,6 +453,37 @@ class TrackedVehicle:
         return np.where(outside[..., None], far, out)
 
 
+class _TrackTraffic:
+    """The `scenarios.traffic.Traffic` interface over vehicles that follow recorded
+    trajectories (`_Track.at`): true states, road coordinates and rates, and the same
+    predictions (exact, or constant-velocity from the state at step k)."""
+
+    predicted_states = Traffic.predicted_states  # uses only `states` and `dt`
+
+    def __init__(self, tracks: tuple, road: Road, dt: float):
+        self.tracks, self.road, self.dt = tuple(tracks), road, float(dt)
+
+    def __len__(self):
+        return len(self.tracks)
+
+    def states(self, k) -> np.ndarray:
+        k = np.asarray(k, dtype=float)
+        if not self.tracks:
+            return np.zeros(k.shape + (0, 4))
+        return np.stack([v.at(k) for v in self.tracks], axis=-2)
+
+    def road_coordinates(self, k):
+        """(s, n, ds/dt, dn/dt), four (..., M) arrays, from the states."""
+        x = self.states(k)
+        s, n = self.road.project(x[..., :2])
+        _, th, kappa = self.road.frame(s)
+        rel = x[..., 2] - th
+        along = x[..., 3] * np.cos(rel)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ds = np.where(np.abs(1 - kappa * n) > 1e-9, along / (1 - kappa * n), along)
+        return s, n, ds, x[..., 3] * np.sin(rel)
+
+
 class CommonRoadScenario(Scenario):
     """A `Scenario` read from a CommonRoad file: the road fitted to the route's lanelets, the
     obstacles following their trajectories (see the module docstring). `commonroad` holds the
@@ -447,6 +492,9 @@ class CommonRoadScenario(Scenario):
     def __init__(self, config: dict, source: str, vehicles: tuple, x0: np.ndarray, commonroad=None):
         super().__init__(config, source)
         self.vehicles = tuple(vehicles)
+        self.traffic = _TrackTraffic(self.vehicles, self.road, self.dt)
+        self.vehicle_lengths = np.array([v.length for v in self.vehicles], dtype=float)
+        self.vehicle_widths = np.array([v.width for v in self.vehicles], dtype=float)
         self._axes = np.array([superellipse_axes((self.ego_length + v.length) / 2, (self.ego_width + v.width) / 2, self.d_min)
                                for v in self.vehicles]).reshape(-1, 2)
         self.x0 = np.array(x0, dtype=float)
@@ -455,14 +503,11 @@ class CommonRoadScenario(Scenario):
 
     def obstacles_at(self, k) -> np.ndarray:
         """(..., M, 4) obstacle states [px, py, psi, v] at step k (scalar or array)."""
-        k = np.asarray(k, dtype=float)
-        if not self.vehicles:
-            return np.zeros(k.shape + (0, 4))
-        return np.stack([v.at(k) for v in self.vehicles], axis=-2)
+        return self.traffic.states(k)
 
     def obstacle_arc(self, k) -> np.ndarray:
         """(..., M) each obstacle's arc length along the fitted road at step k."""
-        return self.road.project(self.obstacles_at(k)[..., :2])[0]
+        return self.traffic.road_coordinates(k)[0]
 
 
 def sidecar_of(path) -> Path:

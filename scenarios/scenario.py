@@ -582,6 +582,15 @@ class Scenario:
                                        o[:2], o[2], v.length, v.width) for o, v in zip(obs, self.vehicles)])
 
     def road_excess(self, x) -> float:
-        """How far (m) the ego's side sticks out beyond the road edge; 0 when on the road."""
-        _, e = self.road.project(np.asarray(x[:2], dtype=float))
-        return max(0.0, abs(float(e)) - self.e_max)
+        """How far (m) the ego's footprint sticks out beyond the road edge: its farthest
+        corner's lateral offset past the road's half width; 0 when on the road.
+
+        Corners, not the centre: the road constraint the planners get (eq. 4) bounds the
+        centre's offset by half the road less half the car's width, which a yawed car's
+        front corner can exceed; this figure counts that, as CommonRoad's drivability
+        checker does (`enkmp.verify` holds the two equal)."""
+        x = np.asarray(x, dtype=float)
+        c, s = np.cos(x[2]), np.sin(x[2])
+        half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([self.ego_length / 2, self.ego_width / 2])
+        _, e = self.road.project(x[:2] + half @ np.array([[c, s], [-s, c]]))
+        return max(0.0, float(np.max(np.abs(e))) - self.road.half_width)

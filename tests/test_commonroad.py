@@ -15,7 +15,7 @@ import scenarios  # noqa: E402
 import solvers  # noqa: E402
 from enkmp import closed_loop, metrics  # noqa: E402
 from enkmp.cli import main  # noqa: E402
-from enkmp.verify import verify_episode  # noqa: E402
+from enkmp.verify import footprint_excess, verify_episode  # noqa: E402
 from scenarios import commonroad as crio  # noqa: E402
 
 
@@ -136,8 +136,9 @@ def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exp
 
 
 def _settings(config):
-    """A scenario config less what the CommonRoad file itself carries."""
-    out = {k: v for k, v in config.items() if k not in ("road", "obstacles", "commonroad")}
+    """A scenario config less what the CommonRoad file itself carries (and the randomized
+    family, whose ranges name the TOML's own fields)."""
+    out = {k: v for k, v in config.items() if k not in ("road", "obstacles", "commonroad", "family")}
     out["ego"] = {k: v for k, v in config["ego"].items() if k not in ("s", "lane", "speed")}
     return out
 
@@ -379,17 +380,18 @@ def test_an_imported_scenario_is_verified_against_its_own_file(overtake, exporte
     assert theirs["off_road"] == 10
 
 
-def test_a_yawed_corner_off_the_road_is_reported_as_a_disagreement(overtake):
-    # On the first straight, the centre 5 cm inside enkmp's limit, heading 0.2 rad to the left:
-    # the front-left corner is off the road, which enkmp's centre-based figure does not see.
+def test_a_yawed_corner_off_the_road_counts_for_both(overtake):
+    # On the first straight, the centre 5 cm inside the road constraint's limit, heading 0.2 rad
+    # to the left: the front-left corner is off the road. enkmp's road excess looks at the
+    # corners, as the checker does (it once looked at the centre and missed this).
     e = overtake.e_max - 0.05
     p, th = overtake.road.point(np.array([50.0]), np.array([e]))
     states = np.array([[p[0, 0], p[0, 1], th[0] + 0.2, 14.0]])
     report = verify_episode(overtake, states)
-    assert (report["off_road"], report["cr_off_road"]) == (0, 1)
-    assert not report["agree"] and report["off_road_steps"] == [0]
+    assert (report["off_road"], report["cr_off_road"]) == (1, 1) and report["agree"]
     corner = e + 2.25 * math.sin(0.2) + 0.9 * math.cos(0.2) - overtake.road.half_width
-    assert report["off_road_detail"][0]["footprint_excess_m"] == pytest.approx(corner, abs=1e-9)
+    assert overtake.road_excess(states[0]) == pytest.approx(corner, abs=1e-9)
+    assert footprint_excess(overtake, states[0]) == pytest.approx(corner, abs=1e-9)
 
 
 def test_a_shorter_export_loads_back_with_its_own_episode_length(tmp_path):
