@@ -5,7 +5,8 @@ seeded TPE sampler (sequential trials, so the same seed gives the same search). 
 `variants` x `horizons` closed-loop episodes of `steps` steps at ensemble size N (each
 training variant at each horizon the tables report, H = 40 and 60) on the *training*
 variants of `overtake` (`training_scenarios`: its family's "tune" split, a seed stream
-that the evaluated variants never use), scored by `objective`. Every sampling planner gets the same K, the
+that the evaluated variants never use), scored by `objective`; the first trial is always the planner's code defaults. Every
+sampling planner gets the same K, the
 same episodes and the same N; a planner without an ensemble (ipopt) has a handful of
 discrete options, evaluated exhaustively on the same training episodes instead.
 
@@ -135,7 +136,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 100, ho
         import optuna
     except ImportError:
         raise TuneError("tune needs Optuna: pip install 'enkmp[tune]'") from None
-    code = code_digest()  # the source the trials run, read before they start
+    digest = code_digest()  # the source the trials run, read before they start
     space = SPACES[planner]
     N = ensemble if solvers.takes(planner, "ensemble") else None
     training = training_scenarios(variants)
@@ -148,6 +149,11 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 100, ho
     else:
         sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(8, trials))
     study = optuna.create_study(direction="minimize", sampler=sampler)
+    if not exhaustive:
+        # the first trial is the planner's code defaults (clipped into the space): the search can
+        # only improve on what the planner would run untuned, for every planner alike
+        code = solvers.code_defaults(planner)
+        study.enqueue_trial({name: min(max(code[name], p.low), p.high) for name, p in space.items() if name in code})
     history = []
     bar = None
     if progress:
@@ -190,7 +196,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 100, ho
         "space": {name: p.describe() for name, p in space.items()},
         "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
                      "safety_penalty": SAFETY_PENALTY},
-        "history": history, "code": code, "libraries": library_versions(), "threads": requested(),
+        "history": history, "code": digest, "libraries": library_versions(), "threads": requested(),
         "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
-           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "defaults", "tuned"]
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "defaults", "code_defaults", "tuned"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -90,6 +90,11 @@ def make(name: str, **options) -> Planner:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
     return cls(**dict(tuned(name), **options))
+
+
+def code_defaults(name: str) -> dict:
+    """The constructor's own defaults of planner `name`, before tuning."""
+    return _defaults(_resolve(name))
 
 
 def defaults(name: str) -> dict:

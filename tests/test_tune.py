@@ -21,6 +21,8 @@ def test_the_same_seed_gives_the_same_search():
     assert a["options"] == b["options"] and a["objective"] == b["objective"]
     assert [h["options"] for h in a["history"]] != [h["options"] for h in c["history"]]
     assert a["objective"] == min(h["objective"] for h in a["history"])
+    # the search starts from the planner's own defaults, so it can only improve on them
+    assert a["history"][0]["options"] == {"penalty": solvers.code_defaults("random_shooting")["penalty"]}
     assert a["budget"] == {"trials": 3, "episodes_per_trial": 1, "steps": 4, "horizons": [10], "ensemble": 8}
     both = tuning.tune("random_shooting", trials=1, variants=1, steps=3, horizons=(8, 10), ensemble=8, progress=False)
     assert both["budget"]["episodes_per_trial"] == 2 and len(both["history"][0]["total_cost"]) == 2
