@@ -56,7 +56,8 @@ def cmd_compare_suite(args) -> int:
     from .cli import UsageError
     from .store import ResultsStore, StoreError
 
-    planners = solvers.available() if isinstance(args.planners, _DefaultList) else list(args.planners)
+    planners = (solvers.available() if args.planners is None or isinstance(args.planners, _DefaultList)
+                else list(args.planners))
     for name in planners:
         if name not in solvers.available():
             raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")

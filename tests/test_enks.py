@@ -12,6 +12,14 @@ from conftest import LinearModel, gaussian_optimum, qp_optimum, tracking_problem
 from solvers.enks import ensemble_update
 
 
+
+def _enks(**options):
+    """The planner with its code defaults where tuning chose others: these tests hold the
+    algorithm to exact references, which tuned settings (a wider first ensemble, a sharper
+    barrier) are not meant to keep."""
+    code = solvers.code_defaults("enks")
+    return solvers.make("enks", **dict({k: code[k] for k in solvers.tuned("enks")}, **options))
+
 def _linear_problem(H=15, u_box=1e3):
     return tracking_problem(H, u_box)
 
@@ -19,7 +27,7 @@ def _linear_problem(H=15, u_box=1e3):
 def _rms_error(N, p, u_exact, seeds=5):
     errors = []
     for seed in range(seeds):
-        planner = solvers.make("enks", ensemble=N, bound_barrier=False)
+        planner = _enks(ensemble=N, bound_barrier=False)
         planner.reset(seed)
         errors.append(np.sqrt(np.mean((planner.plan(p).controls - u_exact) ** 2)))
     return float(np.mean(errors))
@@ -34,7 +42,7 @@ def test_theorem1_linear_gaussian_matches_the_exact_optimum():
     # Monte-Carlo error: shrinks like N^(-1/2), a factor ~3.2 from N = 1000 to 10000
     assert err_1k < 0.5 * scale and err_10k < 0.15 * scale, (err_1k, err_10k, scale)
     assert err_10k < err_1k / 2
-    planner = solvers.make("enks", ensemble=10_000, bound_barrier=False)
+    planner = _enks(ensemble=10_000, bound_barrier=False)
     plan = planner.plan(p)
     best = float(p.cost(p.rollout(u_qp), u_qp))
     assert best <= plan.cost < 1.01 * best
@@ -74,13 +82,13 @@ def test_one_update_matches_filterpy_and_the_kalman_update():
 
 def test_control_box_bites():
     loose, tight = _linear_problem(u_box=1e3), _linear_problem(u_box=0.5)
-    free = solvers.make("enks", ensemble=400, bound_barrier=False).plan(tight).info["raw_controls"]
+    free = _enks(ensemble=400, bound_barrier=False).plan(tight).info["raw_controls"]
     assert free.max() > 0.9  # the unconstrained plan wants more than the box gives
-    planner = solvers.make("enks", ensemble=400, beta=20.0)
+    planner = _enks(ensemble=400, beta=20.0)
     plan = planner.plan(tight)
     raw = plan.info["raw_controls"]
     assert raw.max() < 0.5 + 0.1 and raw.min() > -0.5 - 0.1, raw.ravel()
-    assert plan.cost < solvers.make("enks", ensemble=400).plan(loose).cost * 3
+    assert plan.cost < _enks(ensemble=400).plan(loose).cost * 3
 
 
 class WithoutConstraints:
@@ -102,10 +110,10 @@ def test_obstacle_on_the_reference_path_bites(overtake):
     cfg = dict(overtake.config, lane_change=dict(overtake.config["lane_change"], ahead=0.0, behind=0.0))
     sc = scenarios.Scenario(cfg, overtake.source)
     # the harness would reject the blind planner's colliding plans: let them through to see them collide
-    blind = enkmp.metrics.summarize(enkmp.closed_loop(sc, WithoutConstraints(solvers.make("enks", ensemble=200)),
+    blind = enkmp.metrics.summarize(enkmp.closed_loop(sc, WithoutConstraints(_enks(ensemble=200)),
                                                       steps=100, accept_violation=np.inf))
     assert blind["collisions"] > 0
-    m = enkmp.metrics.summarize(enkmp.closed_loop(sc, solvers.make("enks", ensemble=200), steps=100))
+    m = enkmp.metrics.summarize(enkmp.closed_loop(sc, _enks(ensemble=200), steps=100))
     assert m["collisions"] == 0 and m["margin_violations"] == 0 and m["off_road"] == 0, m
 
 
@@ -131,17 +139,17 @@ def test_closed_loop_overtake(N, H, overtake):
 
 
 def test_closed_loop_is_deterministic_for_a_seed(overtake):
-    a = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=4)
-    b = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=4)
-    c = enkmp.closed_loop(overtake, solvers.make("enks", ensemble=50), steps=30, seed=5)
+    a = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=4)
+    b = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=4)
+    c = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=5)
     np.testing.assert_array_equal(a.states, b.states)
     assert not np.array_equal(a.controls, c.controls)
 
 
 def test_float32_plans_like_float64(overtake):
     problem = overtake.problem_at(0, overtake.x0)
-    p64 = solvers.make("enks", ensemble=200).plan(problem)
-    p32 = solvers.make("enks", ensemble=200, dtype="float32").plan(problem)
+    p64 = _enks(ensemble=200).plan(problem)
+    p32 = _enks(ensemble=200, dtype="float32").plan(problem)
     assert p32.info["u0_spread"].dtype == np.float64
     # different arithmetic, same draws: the plans agree far better than the ensemble spread
     assert np.abs(p32.controls - p64.controls).max() < 0.05
@@ -149,9 +157,9 @@ def test_float32_plans_like_float64(overtake):
 
 def test_covariance_only_when_asked(overtake):
     problem = overtake.problem_at(0, overtake.x0, horizon=10)
-    fast = solvers.make("enks", ensemble=100).plan(problem)
+    fast = _enks(ensemble=100).plan(problem)
     assert "covariance" not in fast.info
-    full = solvers.make("enks", ensemble=100, return_covariance=True).plan(problem)
+    full = _enks(ensemble=100, return_covariance=True).plan(problem)
     P = full.info["covariance"]
     assert P.shape == (11 * 6, 11 * 6) and np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > -1e-9
     assert full.info["prediction_covariance"].shape == (11, 6, 6)
@@ -162,7 +170,7 @@ def test_covariance_only_when_asked(overtake):
 
 
 def test_warm_start_uses_the_previous_ensemble(overtake):
-    planner = solvers.make("enks", ensemble=100)
+    planner = _enks(ensemble=100)
     p0 = overtake.problem_at(0, overtake.x0)
     plan = planner.plan(p0)
     x1 = overtake.plant_step(overtake.x0, plan.u)
@@ -186,21 +194,21 @@ class NaNModel(LinearModel):
 
 def test_degenerate_input():
     with pytest.raises(ValueError, match="ensemble"):
-        solvers.make("enks", ensemble=1)
+        _enks(ensemble=1)
     with pytest.raises(ValueError, match="beta"):
-        solvers.make("enks", beta=0.0)
+        _enks(beta=0.0)
     with pytest.raises(ValueError, match="x0"):
         dataclasses.replace(_linear_problem(), x0=np.array([np.nan, 0.0]))
     p = dataclasses.replace(_linear_problem(), model=NaNModel([[1, 0.1], [0, 1]], [[0.005], [0.1]]))
     with pytest.raises(FloatingPointError, match="non-finite"):
-        solvers.make("enks", ensemble=20).plan(p)
+        _enks(ensemble=20).plan(p)
     with pytest.raises(ValueError, match="input_weight"):
-        solvers.make("enks").plan(dataclasses.replace(_linear_problem(), input_weight=np.zeros((1, 1))))
+        _enks().plan(dataclasses.replace(_linear_problem(), input_weight=np.zeros((1, 1))))
 
 
 def test_singular_state_weight_is_not_measured():
     p = dataclasses.replace(_linear_problem(), state_weight=np.diag([1.0, 0.0]))
-    plan = solvers.make("enks", ensemble=2000, bound_barrier=False).plan(p)
+    plan = _enks(ensemble=2000, bound_barrier=False).plan(p)
     assert plan.info["measurements"] == 1
     assert np.all(np.isfinite(plan.controls)) and plan.cost < p.cost(p.rollout(np.zeros((16, 1))), np.zeros((16, 1)))
 
@@ -236,7 +244,7 @@ def test_no_update_from_what_the_plan_cannot_change(overtake):
     assert vs.size_at(0) == vs.size - p.ng and vs.size_at(1) == vs.size  # every constraint here is state-only
     for options, reach in (({}, 1.5), ({"passes": 3}, 0.5)):
         for seed in range(4):
-            planner = solvers.make("enks", ensemble=200, **options)
+            planner = _enks(ensemble=200, **options)
             planner.reset(seed)
             plan = planner.plan(p)
             raw = plan.info["raw_controls"]
@@ -258,7 +266,7 @@ def test_every_variant_tends_to_the_exact_optimum(options):
     for N in (300, 3000):
         e = []
         for seed in range(3):
-            planner = solvers.make("enks", ensemble=N, bound_barrier=False, **options)
+            planner = _enks(ensemble=N, bound_barrier=False, **options)
             planner.reset(seed)
             e.append(np.sqrt(np.mean((planner.plan(p).controls - u_qp) ** 2)))
         err.append(np.mean(e))
@@ -267,10 +275,10 @@ def test_every_variant_tends_to_the_exact_optimum(options):
 
 
 def test_antithetic_draws_come_in_pairs():
-    planner = solvers.make("enks", ensemble=7, draws="antithetic")
+    planner = _enks(ensemble=7, draws="antithetic")
     z = planner._normal((3, 7, 2))
     np.testing.assert_array_equal(z[:, :3], -z[:, 4:7])
-    even = solvers.make("enks", ensemble=8, draws="antithetic")._normal((3, 8, 2))
+    even = _enks(ensemble=8, draws="antithetic")._normal((3, 8, 2))
     np.testing.assert_allclose(even.sum(axis=1), 0.0, atol=1e-12)
 
 
@@ -280,8 +288,8 @@ def test_the_ensemble_space_form_equals_the_literal_update(overtake, options):
     """`_smooth_fast` (N x N transforms, backward accumulation) against `_smooth_full` (every block
     updated literally; `sqrt_update` forms T = (I + S S')^(-1/2) by an N x N eigendecomposition)."""
     problem = overtake.problem_at(0, overtake.x0, horizon=10)
-    fast = solvers.make("enks", ensemble=60, **options).plan(problem)
-    full = solvers.make("enks", ensemble=60, return_covariance=True, **options).plan(problem)
+    fast = _enks(ensemble=60, **options).plan(problem)
+    full = _enks(ensemble=60, return_covariance=True, **options).plan(problem)
     np.testing.assert_allclose(full.info["raw_controls"], fast.info["raw_controls"], atol=1e-9)
     np.testing.assert_allclose(full.info["u0_spread"], fast.info["u0_spread"], rtol=1e-8)
 
@@ -311,7 +319,7 @@ def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake):
     def mean_cost(passes):
         costs = []
         for seed in range(10):
-            planner = solvers.make("enks", ensemble=100, update="sqrt", passes=passes)
+            planner = _enks(ensemble=100, update="sqrt", passes=passes)
             planner.reset(seed)
             costs.append(planner.plan(p).cost)
         return float(np.mean(costs))
@@ -321,7 +329,7 @@ def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake):
 
 
 def test_shifted_warm_start_uses_every_block(overtake):
-    planner = solvers.make("enks", ensemble=50, warm_start="shifted")
+    planner = _enks(ensemble=50, warm_start="shifted")
     p0 = overtake.problem_at(0, overtake.x0, horizon=10)
     plan = planner.plan(p0)
     E = planner._previous_all
@@ -334,18 +342,18 @@ def test_shifted_warm_start_uses_every_block(overtake):
                                atol=1e-12)
     np.testing.assert_allclose(U.mean(axis=1), p1.warm_start, atol=1e-12)
     # without a previous ensemble (or with the paper's warm start) only u_0 is warm-started
-    paper = solvers.make("enks", ensemble=50)
+    paper = _enks(ensemble=50)
     paper.plan(p0)
     np.testing.assert_array_equal(paper._prior_controls(p1, W.copy())[1:], 0.0)
 
 
 def test_variants_are_named_and_checked():
-    assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"
+    assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"  # the tuned defaults go unnamed
     name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic").name
     assert name == "enks[ensemble=50,draws=antithetic,passes=3,update=sqrt,warm_start=shifted]"
     for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
         with pytest.raises(ValueError, match=key):
-            solvers.make("enks", **{key: value})
+            _enks(**{key: value})
 
 
 class DtypeWatch:
@@ -367,7 +375,7 @@ def test_float32_is_float32_all_the_way(overtake, monkeypatch):
     constraint's nonlinear rest (a float64 constant there used to promote every product),
     not the virtual system's measurement."""
     problem = overtake.problem_at(40, overtake.x0, horizon=20)
-    model = solvers.make("enks", dtype="float32")._model(problem.model)
+    model = _enks(dtype="float32")._model(problem.model)
     step = DtypeWatch(model.step)
     watches = []
     for c in problem.constraints:
@@ -382,7 +390,7 @@ def test_float32_is_float32_all_the_way(overtake, monkeypatch):
         return out
     monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict", watched_predict)
     for update in ("perturbed", "sqrt"):
-        planner = solvers.make("enks", ensemble=50, dtype="float32", update=update)
+        planner = _enks(ensemble=50, dtype="float32", update=update)
         planner._models[id(problem.model)] = (problem.model, types.SimpleNamespace(step=step))
         plan = planner.plan(problem)
         assert np.all(np.isfinite(plan.controls))

@@ -13,7 +13,13 @@ SEEDED = [name for name in PLANNERS if solvers.takes(name, "seed")]
 
 
 def _make(name):
-    return solvers.make(name, ensemble=100) if solvers.takes(name, "ensemble") else solvers.make(name)
+    """The planner with its code defaults where tuning chose others: these checks are about
+    the algorithm, on small problems far from the scenario it was tuned for."""
+    code = solvers.code_defaults(name)
+    options = {k: code[k] for k in solvers.tuned(name)}
+    if solvers.takes(name, "ensemble"):
+        options["ensemble"] = 100
+    return solvers.make(name, **options)
 
 
 class Wall(AffineFeatureConstraint):

@@ -169,13 +169,13 @@ def _overtake_spec(**changes):
 def test_one_run_spelled_three_ways_has_one_key():
     import solvers
 
-    default_beta = solvers.options_of("enks")["beta"]
-    assert isinstance(default_beta, float) and default_beta.is_integer()
-    spellings = [_overtake_spec(), _overtake_spec(options={"beta": default_beta}),
-                 _overtake_spec(options={"beta": int(default_beta)})]
+    default_alpha = solvers.options_of("enks")["alpha"]
+    assert isinstance(default_alpha, float) and default_alpha.is_integer()
+    spellings = [_overtake_spec(), _overtake_spec(options={"alpha": default_alpha}),
+                 _overtake_spec(options={"alpha": int(default_alpha)})]
     assert len({s.key for s in spellings}) == 1
     # and what changes the run changes the key: an option, the seed, the threads
-    assert _overtake_spec(options={"beta": default_beta / 2}).key != spellings[0].key
+    assert _overtake_spec(options={"alpha": default_alpha / 2}).key != spellings[0].key
     assert _overtake_spec(seed=1).key != spellings[0].key
     assert _overtake_spec(threads=2).key != spellings[0].key
 
