@@ -139,7 +139,7 @@ def cmd_verify(args) -> int:
             if r["off_road_detail"]:
                 worst = max(r["off_road_detail"], key=lambda d: abs(d["footprint_excess_m"] - d["road_excess_m"]))
                 verdict += (f" (step {worst['step']}: a corner {worst['footprint_excess_m']:+.3f} m beyond the edge, "
-                            f"enkmp's centre-based road excess {worst['road_excess_m']:.3f} m)")
+                            f"enkmp's road excess {worst['road_excess_m']:.3f} m)")
         print(f"{record['key'][:12]:<12}  {record['planner']:<28} {r['steps']:>6}  "
               f"{r['collisions']:>9} / {r['cr_collisions']:<7}  {r['off_road']:>8} / {r['cr_off_road']:<6}  {verdict}")
     return 0 if all(r["agree"] for _, r in rows) else 1

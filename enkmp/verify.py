@@ -20,10 +20,10 @@ at most `TOUCH_TOL` (1e-9 m) and the checker's verdict flips when the ego's half
 shrink by TOUCH_TOL is touching, not a disagreement; for the road (enkmp's excess at most the
 tolerance, the checker's verdict flipping within it) the tolerance is
 `ROAD_TOL` (1e-3 m: the lanelet polylines' chords lie up to 1e-4 m inside the true arcs and the
-buffer adds 5e-5 m). enkmp's road figure measures the ego centre's lateral offset against
-half the road width less half the ego width: it ignores the heading, so a yawed car's corner can
-leave the road before enkmp counts it. Those steps are reported as disagreements, with both
-figures.
+buffer adds 5e-5 m). enkmp's road figure (`Scenario.road_excess`) measures the footprint's
+farthest corner against the road's half width, as the checker's enclosure test does; until
+2026-12-14 it measured the centre and missed yawed cars' corners, which is how this check
+earned its keep. A disagreeing step is reported with both figures.
 
 Counts are over the T+1 states x_0..x_T, like `summarize`.
 """

@@ -123,10 +123,13 @@ def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exp
     np.testing.assert_allclose(back.x0, overtake.x0, atol=1e-9)
     assert (back.steps, back.dt, back.horizon, back.d_min) == (overtake.steps, overtake.dt, overtake.horizon, overtake.d_min)
     assert _settings(back.config) == _settings(overtake.config)
-    # A 100-step run on each gives the same metrics.
+    # A 100-step EnKS run on each gives the same metrics (the paper's barrier: with the tuned,
+    # sharper one the 1e-10 m differences of the fitted road grow to 0.5 % of the cost in 100 steps)
+    code = solvers.code_defaults("enks")
     summaries = []
     for scenario in (overtake, back):
-        episode = closed_loop(scenario, solvers.make("random_shooting", ensemble=50), steps=100, seed=3)
+        planner = solvers.make("enks", ensemble=50, **{k: code[k] for k in solvers.tuned("enks")})
+        episode = closed_loop(scenario, planner, steps=100, seed=3)
         summaries.append(metrics.summarize(episode))
     a, b = summaries
     for name in ("collisions", "margin_violations", "off_road", "failures", "not_ok", "steps"):
