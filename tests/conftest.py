@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 import scenarios
+from solvers.constraints import AffineFeatureConstraint
 
 
 @pytest.fixture(scope="session")
@@ -77,3 +78,26 @@ def gaussian_optimum(p):
 def linear_problem():
     """The tracking problem with a box of +-2: the zero plan is poor."""
     return tracking_problem(H=20, box=2.0, input_weight=0.01)
+
+
+def untuned(name):
+    """The code defaults of every option that tuning set for planner `name`: what tests that
+    hold an algorithm to exact references pass, since tuned settings are not meant to keep them."""
+    import solvers
+
+    code = solvers.code_defaults(name)
+    return {k: code[k] for k in solvers.tuned(name)}
+
+
+class FeatureBound(AffineFeatureConstraint):
+    """z_index <= limit at every step t = 0..H, z = [x; u] with nx states: one affine feature."""
+
+    ng = 1
+
+    def __init__(self, H, nz, index, limit, nx):
+        F = np.zeros((H + 1, nz, 1))
+        F[:, index, 0] = 1.0
+        super().__init__(F, np.full((H + 1, 1), -limit), nx=nx)
+
+    def from_features(self, q, xp):
+        return q

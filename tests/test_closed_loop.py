@@ -201,22 +201,12 @@ def test_one_constraints_excess_at_the_start_licenses_no_other(overtake):
     scenario = _past_the_edge(overtake, 0.3)
     problem = scenario.problem_at(0, scenario.x0, 10)
     # a second, input-dependent constraint (steering <= -0.2) broken by 0.21: the road's 0.3 at x_0 does not excuse it
-    from solvers.constraints import AffineFeatureConstraint
-
-    class SteerAtMost(AffineFeatureConstraint):
-        ng = 1
-
-        def __init__(self, H, limit):
-            F = np.zeros((H + 1, 6, 1))
-            F[:, 5, 0] = 1.0
-            super().__init__(F, np.full((H + 1, 1), -limit), nx=4)
-
-        def from_features(self, q, xp):
-            return q
-
     import dataclasses
 
-    both = dataclasses.replace(problem, constraints=problem.constraints + (SteerAtMost(10, -0.2),))
+    from conftest import FeatureBound
+
+    steer_at_most = FeatureBound(10, nz=6, index=5, limit=-0.2, nx=4)
+    both = dataclasses.replace(problem, constraints=problem.constraints + (steer_at_most,))
     slowly_back = np.zeros((11, 2))
     slowly_back[:, 1] = 0.01
     assert judge(problem, slowly_back)[3] is None

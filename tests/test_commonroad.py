@@ -125,10 +125,11 @@ def test_overtake_round_trip_keeps_road_vehicles_start_and_metrics(overtake, exp
     assert _settings(back.config) == _settings(overtake.config)
     # A 100-step EnKS run on each gives the same metrics (the paper's barrier: with the tuned,
     # sharper one the 1e-10 m differences of the fitted road grow to 0.5 % of the cost in 100 steps)
-    code = solvers.code_defaults("enks")
+    from conftest import untuned
+
     summaries = []
     for scenario in (overtake, back):
-        planner = solvers.make("enks", ensemble=50, **{k: code[k] for k in solvers.tuned("enks")})
+        planner = solvers.make("enks", ensemble=50, **untuned("enks"))
         episode = closed_loop(scenario, planner, steps=100, seed=3)
         summaries.append(metrics.summarize(episode))
     a, b = summaries

@@ -8,17 +8,14 @@ import pytest
 import enkmp
 import scenarios
 import solvers
-from conftest import LinearModel, gaussian_optimum, qp_optimum, tracking_problem
+from conftest import untuned, LinearModel, gaussian_optimum, qp_optimum, tracking_problem
 from solvers.enks import ensemble_update
 
 
 
 def _enks(**options):
-    """The planner with its code defaults where tuning chose others: these tests hold the
-    algorithm to exact references, which tuned settings (a wider first ensemble, a sharper
-    barrier) are not meant to keep."""
-    code = solvers.code_defaults("enks")
-    return solvers.make("enks", **dict({k: code[k] for k in solvers.tuned("enks")}, **options))
+    """The planner with its code defaults where tuning chose others (`conftest.untuned`)."""
+    return solvers.make("enks", **dict(untuned("enks"), **options))
 
 def _linear_problem(H=15, u_box=1e3):
     return tracking_problem(H, u_box)

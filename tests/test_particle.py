@@ -6,17 +6,14 @@ import pytest
 
 import enkmp
 import solvers
-from conftest import gaussian_optimum, tracking_problem
+from conftest import untuned, gaussian_optimum, tracking_problem
 from solvers.particle import effective_sample_size, normalise_log, systematic_resample
 
 
 
 def _particle(**options):
-    """The planner with its code defaults where tuning chose others: these tests hold the
-    algorithm to exact references, which tuned settings (a wider first ensemble, a sharper
-    barrier) are not meant to keep."""
-    code = solvers.code_defaults("particle")
-    return solvers.make("particle", **dict({k: code[k] for k in solvers.tuned("particle")}, **options))
+    """The planner with its code defaults where tuning chose others (`conftest.untuned`)."""
+    return solvers.make("particle", **dict(untuned("particle"), **options))
 
 def _linear_problem(H=8):
     return tracking_problem(H)

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 import solvers
-from conftest import tracking_problem
-from solvers.constraints import AffineFeatureConstraint
+from conftest import FeatureBound, tracking_problem, untuned
 
 PLANNERS = solvers.available()
 SEEDED = [name for name in PLANNERS if solvers.takes(name, "seed")]
@@ -15,25 +14,15 @@ SEEDED = [name for name in PLANNERS if solvers.takes(name, "seed")]
 def _make(name):
     """The planner with its code defaults where tuning chose others: these checks are about
     the algorithm, on small problems far from the scenario it was tuned for."""
-    code = solvers.code_defaults(name)
-    options = {k: code[k] for k in solvers.tuned(name)}
+    options = untuned(name)
     if solvers.takes(name, "ensemble"):
         options["ensemble"] = 100
     return solvers.make(name, **options)
 
 
-class Wall(AffineFeatureConstraint):
+def wall(H, limit):
     """position <= limit at every step (a state-only constraint: not imposed at t = 0)."""
-
-    ng = 1
-
-    def __init__(self, H, limit):
-        F = np.zeros((H + 1, 3, 1))
-        F[:, 0, 0] = 1.0
-        super().__init__(F, np.full((H + 1, 1), -limit), nx=2)
-
-    def from_features(self, q, xp):
-        return q
+    return FeatureBound(H, nz=3, index=0, limit=limit, nx=2)
 
 
 def _resolved(planner, problem, solves=10):
@@ -51,7 +40,7 @@ def _resolved(planner, problem, solves=10):
 def test_respects_a_tight_obstacle_and_the_bounds(name):
     # the double integrator is drawn to 1 m; a wall where it stands binds every planner
     free = tracking_problem(H=20, box=2.0, input_weight=0.1)
-    walled = dataclasses.replace(free, constraints=(Wall(20, 0.0),))
+    walled = dataclasses.replace(free, constraints=(wall(20, 0.0),))
     assert _resolved(_make(name), free).states[:, 0].max() > 0.03  # without the wall it goes past it
     plan = _resolved(_make(name), walled)
     raw = np.asarray(plan.info.get("raw_controls", plan.controls))
