@@ -325,9 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = sub.add_parser("tune", help="tune a planner's options with Optuna on the training scenarios (needs [tune])")
     tu.add_argument("planner", help="registry name")
-    tu.add_argument("--trials", type=_positive_int, default=20, help="trials (default 20; a grid for ipopt)")
-    tu.add_argument("--variants", type=_positive_int, default=2, help="training variants per trial (default 2)")
-    tu.add_argument("--steps", type=_positive_int, default=100, help="steps per episode (default 100)")
+    tu.add_argument("--trials", type=_positive_int, default=30, help="trials (default 30; a grid for ipopt)")
+    tu.add_argument("--variants", type=_positive_int, default=4, help="training variants per trial (default 4)")
+    tu.add_argument("--steps", type=_positive_int, default=200, help="steps per episode (default 200)")
     tu.add_argument("--horizons", type=_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
     tu.add_argument("--ensemble", type=_positive_int, default=100, help="N for every sampling planner (default 100)")
     tu.add_argument("--seed", type=_nonneg_int, default=0, help="the sampler's seed")

@@ -115,7 +115,7 @@ def _plain(value):
     return value.item() if isinstance(value, np.generic) else value
 
 
-def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 100, horizons=(40, 60), ensemble: int = 100,
+def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, horizons=(40, 60), ensemble: int = 100,
          seed: int = 0, progress: bool = True) -> dict:
     """Search `planner`'s space; returns the record `write_record` stores (see the module doc)."""
     import solvers
