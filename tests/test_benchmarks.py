@@ -56,3 +56,29 @@ def test_enks_vs_mppi_script_runs(capsys):
     assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 2
     n, h, enks, mppi, ratio = lines[1].split()
     assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02)
+
+
+def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was():
+    import numpy as np
+
+    import solvers
+    import solvers.enks
+    from benchmarks import enks_profile
+    from benchmarks.common import mid_episode_problem
+
+    p = enks_profile.profile(20, 10, repeat=2)
+    parts = (*enks_profile.PARTS, "updates, rest")
+    # every wrapped call is reached (a renamed method would show as a silent 0) ...
+    assert all(p[part] > 0 for part in enks_profile.PARTS), p
+    # ... and the parts add up to the instrumented step
+    assert sum(p[part] for part in parts) == pytest.approx(p["step"], rel=1e-9)
+    _, problem = mid_episode_problem(10)
+    timed, plain = solvers.make("enks", ensemble=20), solvers.make("enks", ensemble=20)
+    timed.reset(3), plain.reset(3)
+    undo = enks_profile.instrument(timed, enks_profile._Timed())
+    first = timed.plan(problem).controls
+    undo()
+    assert solvers.enks.VirtualSystem is solvers.virtual_system.VirtualSystem
+    assert "_gain" not in timed.__dict__ and solvers.base.Plan.from_controls.__func__.__name__ == "from_controls"
+    np.testing.assert_array_equal(first, plain.plan(problem).controls)  # timers change no number
+    np.testing.assert_array_equal(timed.plan(problem).controls, plain.plan(problem).controls)
