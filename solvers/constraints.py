@@ -54,6 +54,21 @@ class AffineFeatureConstraint:
     def params(self, t: int) -> np.ndarray:
         return np.concatenate([self.F[t].ravel(), self.f[t]])
 
+    def structure_token(self) -> tuple:
+        """What `casadi_param`'s graph depends on, cheaply: the class, the feature layout and
+        every attribute other than the step data (F, f) and the torch cache, since a subclass
+        may bake any of them (a margin, the axes) into `from_features`. Two constraints with
+        equal tokens have the same parametric graph, so a built NLP can be reused; the
+        solvers' build cache keys on this instead of stringifying the graph every step."""
+        baked = []
+        for name, value in sorted(vars(self).items()):
+            if name in ("F", "f", "_torch"):
+                continue
+            if isinstance(value, np.ndarray):
+                value = (value.dtype.str, value.shape, value.tobytes())
+            baked.append((name, value))
+        return (type(self).__module__, type(self).__qualname__, self.F.shape[1:], tuple(baked))
+
     def from_features(self, q, xp):
         raise NotImplementedError
 

@@ -24,15 +24,19 @@ def is_parametric(constraint) -> bool:
 
 def structure_key(problem: Problem) -> tuple:
     """What a CasADi build for `problem` depends on: the model, H and each constraint's
-    form. A parametric constraint is named by its symbolic graph (so constants baked into
-    it, such as a safety margin, are part of the key); any other constraint by its identity,
-    since its numeric per-step `casadi` form carries its data."""
+    form. A parametric constraint is named by its `structure_token` when it has one (the
+    class and every baked attribute: cheap, and computed inside the timed step), else by its
+    symbolic graph (so constants baked into it, such as a safety margin, are part of the key);
+    any other constraint by its identity, since its numeric per-step `casadi` form carries
+    its data."""
     import casadi as ca
 
-    xs, us = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
     parts = []
     for c in problem.constraints:
-        if is_parametric(c):
+        if is_parametric(c) and hasattr(c, "structure_token"):
+            parts.append(("param", c.ng, c.param_size, c.structure_token()))
+        elif is_parametric(c):
+            xs, us = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
             parts.append(("param", c.ng, c.param_size, str(c.casadi_param(xs, us, ca.SX.sym("theta", c.param_size)))))
         else:
             parts.append(("fixed", id(c)))

@@ -260,3 +260,14 @@ def test_every_planner_computes_in_float64_by_default():
     for name in solvers.available():
         if solvers.takes(name, "dtype"):
             assert solvers.defaults(name)["dtype"] == "float64", name
+
+
+def test_structure_key_shares_builds_across_steps_and_not_across_baked_constants(overtake):
+    from solvers.ipopt import structure_key
+
+    x = np.array(overtake.x0, dtype=float)
+    # other step data (obstacle poses, road anchors), same constants: one build serves both
+    assert structure_key(overtake.problem_at(0, x, 20)) == structure_key(overtake.problem_at(7, x, 20))
+    p0 = tracking_problem(H=20, box=2.0, input_weight=0.01)
+    keys = {structure_key(dataclasses.replace(p0, constraints=(CapFeature(20, cap),))) for cap in (0.6, 0.4, 0.6)}
+    assert len(keys) == 2  # the baked cap is part of the key
