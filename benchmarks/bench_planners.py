@@ -7,7 +7,7 @@ class for a quick check that everything runs (CI uses it).
 import os
 
 import solvers
-from benchmarks.common import mid_episode_problem
+from benchmarks.common import mid_episode_problem, next_step_problem
 from enkmp.threads import pin
 
 pin(1)  # every benchmark process: one BLAS/torch thread, as every enkmp run
@@ -67,6 +67,29 @@ class GradientPlanStep:
         self.planner.plan(self.problem)
 
     def peakmem_plan_step(self, planner, horizon):
+        self.planner.plan(self.problem)
+
+
+class WarmGradientPlanStep:
+    """One warm solve of each planner without an ensemble: the step after the mid-episode
+    state, from the previous plan shifted (and the previous duals), as in closed loop.
+    For sqp_rti this is the step it is deployed for (one SQP iteration from a good start);
+    `GradientPlanStep` times its cold path."""
+
+    params = (GRADIENT, HORIZONS)
+    param_names = ["planner", "horizon"]
+    number = 1
+    repeat = (2, 5, 60.0)
+    timeout = 600
+
+    def setup(self, planner, horizon):
+        import scenarios
+
+        self.planner, problem = _planner(planner, horizon)
+        self.previous = self.planner.plan(problem)  # the step before, whose plan and duals the timed one starts from
+        self.problem = next_step_problem(scenarios.load("overtake"), problem, self.previous)
+
+    def time_plan_step(self, planner, horizon):
         self.planner.plan(self.problem)
 
 

@@ -16,3 +16,14 @@ def mid_episode_problem(horizon: int, scenario_name: str = "overtake"):
     p, heading = sc.road.point(s_obstacle - 12.0, sc.road.lane_offset(sc.lane_change["passing_lane"]))
     x = np.array([p[0], p[1], heading, sc.reference_speed])
     return sc, sc.problem_at(MID_EPISODE_STEP, x, horizon=horizon)
+
+
+def next_step_problem(sc, problem, plan):
+    """The problem one step after `problem` in closed loop: the plant moved by the plan's
+    first control, and the plan shifted by one step as warm start, as `enkmp.closed_loop`
+    builds it. A warm planner is timed on this (its steady state), not on a cold start."""
+    from solvers import shift
+
+    x1 = sc.plant_step(problem.x0, plan.controls[0])
+    return sc.problem_at(MID_EPISODE_STEP + 1, x1, horizon=problem.horizon, warm_start=shift(plan.controls))
+

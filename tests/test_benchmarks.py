@@ -2,6 +2,8 @@
 import importlib
 import os
 
+import numpy as np
+
 import pytest
 
 
@@ -27,6 +29,12 @@ def test_plan_step_benchmarks_run(bench):
         b = bench.GradientPlanStep()
         b.setup(planner, "40")
         b.time_plan_step(planner, "40")
+        w = bench.WarmGradientPlanStep()
+        w.setup(planner, "40")
+        # the step after the mid-episode one, warm started from its plan shifted
+        assert w.problem.warm_start is not None and not np.allclose(w.problem.x0, b.problem.x0)
+        np.testing.assert_array_equal(w.problem.warm_start[:-1], w.previous.controls[1:])
+        w.time_plan_step(planner, "40")
 
 
 def test_closed_loop_benchmarks_track_numbers(bench):
@@ -55,7 +63,7 @@ def test_enks_vs_mppi_script_runs(capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 2
     n, h, enks, mppi, ratio = lines[1].split()
-    assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02)
+    assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02, abs=0.01)  # both printed to 2 decimals
 
 
 def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was():
