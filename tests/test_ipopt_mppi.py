@@ -271,3 +271,21 @@ def test_structure_key_shares_builds_across_steps_and_not_across_baked_constants
     p0 = tracking_problem(H=20, box=2.0, input_weight=0.01)
     keys = {structure_key(dataclasses.replace(p0, constraints=(CapFeature(20, cap),))) for cap in (0.6, 0.4, 0.6)}
     assert len(keys) == 2  # the baked cap is part of the key
+
+
+def test_ipopt_dual_warm_start_shifts_the_constraint_rows_too():
+    # a state-only cap x_0 <= 0.6 that binds on a stretch of the horizon: its multipliers
+    # move one step earlier with the problem, like the dynamics rows'
+    H = 40
+    p0 = dataclasses.replace(tracking_problem(H=H, box=2.0, input_weight=0.01), constraints=(CapFeature(H, 0.6),))
+    planner = solvers.make("ipopt", tol=1e-10, dual_warm_start=True)
+    p1 = _next_problem(p0, planner.plan(p0))
+    key, nlp = planner._nlp(p1)
+    start = planner.start(p1, key, nlp)
+    exact = solvers.make("ipopt", tol=1e-10)
+    exact.plan(p1)
+    lam_g = exact._last[4]
+    rows = slice(2 * (H + 1), 2 * (H + 1) + H // 2)  # the cap's rows t = 0..H/2 - 1
+    assert np.abs(lam_g[rows]).max() > 0.5 and np.abs(lam_g[rows]).min() < 1e-6  # it binds from mid-head on
+    # the LQ tail's truncation reaches into the head at the 1e-3 level: a relative match
+    np.testing.assert_allclose(start["lam_g0"][rows], lam_g[rows], rtol=5e-3, atol=1e-6)
