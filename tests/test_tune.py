@@ -86,3 +86,21 @@ def test_cli_tune_writes_the_record_and_rejects_bad_input(tmp_path):
     assert json.loads(out.read_text())["planner"] == "random_shooting" and "penalty =" in r.stdout
     r = run("nope", "--out", str(tmp_path / "x.json"))
     assert r.returncode == 2 and "nope" in r.stderr and not (tmp_path / "x.json").exists()
+
+
+def test_the_readme_table_shows_code_defaults_and_the_chosen_trial(tmp_path):
+    from paper_figures.tuning_table import table
+
+    record = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
+    tuning.write_record(record, tmp_path / "random_shooting.json")
+    line = table(tmp_path).splitlines()[2]
+    first, chosen = record["history"][0], min(record["history"], key=lambda h: (h["objective"], h["trial"]))
+    assert line.startswith("| `random_shooting` | penalty [100, 1e+08] log | 3 x 1 x 4 |")
+    assert f"{first['objective']:,.1f}" in line.split("|")[4]  # the code defaults' score in its column
+    if chosen is first:
+        assert "unchanged" in line
+    else:
+        assert f"{chosen['objective']:,.1f}" in line.split("|")[5] and "unchanged" not in line
+    record["options"] = first["options"]  # a search that kept the defaults says so
+    tuning.write_record(record, tmp_path / "random_shooting.json")
+    assert "unchanged" in table(tmp_path).splitlines()[2]
