@@ -109,6 +109,12 @@ class EnKS:
                        tail u_H from u_H plus fresh prior noise).
     draws:             "independent" or "antithetic" (members in +/- pairs for the control prior
                        and the perturbations, so their sample means are exactly zero).
+    fixed_draws:       the same random numbers at every planning step (common random numbers:
+                       the generator restarts from the seed of `reset` at each `plan`), so the
+                       Monte Carlo error of consecutive plans is correlated and the applied
+                       controls change less from step to step; the plan is then a
+                       deterministic function of the problem. False: fresh draws each step
+                       (Algorithm 1).
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
@@ -117,8 +123,8 @@ class EnKS:
 
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, update: str = "perturbed",
-                 warm_start: str = "paper", draws: str = "independent", dtype: str = "float64",
-                 return_covariance: bool = False, seed: int = 0):
+                 warm_start: str = "paper", draws: str = "independent", fixed_draws: bool = False,
+                 dtype: str = "float64", return_covariance: bool = False, seed: int = 0):
         check_integer("enks", "ensemble", ensemble, 2)
         check_integer("enks", "passes", passes, 1)
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
@@ -130,15 +136,16 @@ class EnKS:
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), bool(bound_barrier)
         self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
-        self.dtype, self.return_covariance = dtype, bool(return_covariance)
+        self.dtype, self.return_covariance, self.fixed_draws = dtype, bool(return_covariance), bool(fixed_draws)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, update=self.update, warm_start=self.warm_start, draws=self.draws,
-                                dtype=self.dtype)
+                                fixed_draws=self.fixed_draws, dtype=self.dtype)
         self._models = {}
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
+        self._seed = seed
         self._rng = np.random.default_rng(seed)
         self._previous = None  # the last solve's smoothed u_1 ensemble (N, nu), for the warm start
         self._previous_all = None  # ... and every block's, (H+1, N, nu), for warm_start="shifted"
@@ -184,6 +191,8 @@ class EnKS:
         return W
 
     def plan(self, problem: Problem) -> Plan:
+        if self.fixed_draws:
+            self._rng = np.random.default_rng(self._seed)
         dtype = np.dtype(self.dtype).type
         vs = VirtualSystem(problem, self.alpha, self.beta, self.r_eta, self.bound_barrier, dtype)
         N, H, nu, m = self.ensemble, problem.horizon, problem.nu, vs.size

@@ -251,7 +251,8 @@ def test_no_update_from_what_the_plan_cannot_change(overtake):
             assert float(p.violation(plan.states, plan.controls)) < 0.05
 
 
-VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3}]
+VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3},
+            {"fixed_draws": True}]
 
 
 @pytest.mark.parametrize("options", VARIANTS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
@@ -269,6 +270,18 @@ def test_every_variant_tends_to_the_exact_optimum(options):
         err.append(np.mean(e))
     # measured: 0.24-0.40 scale at N = 300, 0.07-0.12 at N = 3000 (Algorithm 1: 0.37, 0.08)
     assert err[1] < 0.15 * scale and err[1] < err[0] / 2, (err, scale)
+
+
+def test_fixed_draws_repeat_the_random_numbers_at_every_step(overtake):
+    p = overtake.problem_at(0, overtake.x0, horizon=10)  # no warm start: each plan starts alike
+    fixed, fresh = _enks(ensemble=30, fixed_draws=True), _enks(ensemble=30)
+    fixed.reset(4), fresh.reset(4)
+    first = fixed.plan(p).controls
+    np.testing.assert_array_equal(fixed.plan(p).controls, first)  # common random numbers
+    np.testing.assert_array_equal(fresh.plan(p).controls, first)  # the same first draws as Algorithm 1 ...
+    assert not np.allclose(fresh.plan(p).controls, first)  # ... which then draws afresh
+    fixed.reset(5)
+    assert not np.allclose(fixed.plan(p).controls, first)  # the seed still decides them
 
 
 def test_antithetic_draws_come_in_pairs():
@@ -348,6 +361,7 @@ def test_variants_are_named_and_checked():
     assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"  # the tuned defaults go unnamed
     name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic").name
     assert name == "enks[ensemble=50,draws=antithetic,passes=3,update=sqrt,warm_start=shifted]"
+    assert solvers.make("enks", ensemble=50, fixed_draws=True).name == "enks[ensemble=50,fixed_draws=True]"
     for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
         with pytest.raises(ValueError, match=key):
             _enks(**{key: value})
