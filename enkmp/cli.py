@@ -71,6 +71,8 @@ def _summary_text(summary: dict) -> str:
         ("off road", f"{summary['off_road']} steps"),
         ("max violation", f"{summary['max_violation']:.3f} m"),
         ("failures", f"{summary['failures']} fallback steps, {summary['not_ok']} steps not 'ok'"),
+        ("control change / step", f"mean |a_k - a_k-1| {summary['mean_abs_du_0']:.4f} m/s^2, "
+                                  f"|delta_k - delta_k-1| {summary['mean_abs_du_1']:.4f} rad"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -20,6 +20,7 @@ def test_run_writes_the_summary(tmp_path):
     assert REQUIRED <= set(data)
     assert data["steps"] == 5 and data["horizon"] == 20 and data["ensemble"] == 30 and data["seed"] == 0
     assert "total cost" in r.stdout
+    assert f"|delta_k - delta_k-1| {data['mean_abs_du_1']:.4f} rad" in r.stdout  # the smoothness metric, as stored
     assert [p.name for p in out.parent.iterdir()] == ["out.json"]  # no temporary file left behind
 
 
