@@ -21,14 +21,16 @@ ENSEMBLES = ["50"] if SMOKE else ["50", "100", "200"]
 STEPS = 10 if SMOKE else (500 if FULL else 50)
 
 
-def _planner(name, horizon, ensemble=None):
+def _planner(name, horizon, ensemble=None, scenario=False):
+    """The planner, set up and warmed up on the mid-episode problem (and, with `scenario`,
+    the scenario that made it: its next step must come from the same model object)."""
     planner = solvers.make(name, ensemble=int(ensemble)) if ensemble else solvers.make(name)
-    _, problem = mid_episode_problem(int(horizon))
+    sc, problem = mid_episode_problem(int(horizon))
     planner.reset(0)
     if hasattr(planner, "prepare"):
         planner.prepare(problem)
     planner.plan(problem)  # warm-up: caches, first-call costs
-    return planner, problem
+    return (planner, problem, sc) if scenario else (planner, problem)
 
 
 class SamplingPlanStep:
@@ -83,11 +85,9 @@ class WarmGradientPlanStep:
     timeout = 600
 
     def setup(self, planner, horizon):
-        import scenarios
-
-        self.planner, problem = _planner(planner, horizon)
+        self.planner, problem, sc = _planner(planner, horizon, scenario=True)
         self.previous = self.planner.plan(problem)  # the step before, whose plan and duals the timed one starts from
-        self.problem = next_step_problem(scenarios.load("overtake"), problem, self.previous)
+        self.problem = next_step_problem(sc, problem, self.previous)
 
     def time_plan_step(self, planner, horizon):
         self.planner.plan(self.problem)

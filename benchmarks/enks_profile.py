@@ -102,8 +102,9 @@ def instrument(planner, timer):
 
 
 def profile(N: int, H: int, repeat: int, dtype: str = "float64", options: dict | None = None) -> dict:
-    """Median seconds per part (and "step", the instrumented total; "bare", the step
-    without timers, measured alternately with it)."""
+    """Seconds per part, each its mean over the faster half of the steps (and "step", the
+    instrumented total over the same steps; "bare", the median step without timers,
+    measured alternately with it)."""
     _, problem = mid_episode_problem(H)
     planner = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
     planner.reset(0)

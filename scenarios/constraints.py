@@ -49,6 +49,8 @@ class CollisionConstraint(AffineFeatureConstraint):
     axes:  (M, 2) the (A_i, B_i).
     """
 
+    baked = ("ng", "_scale")  # what from_features reads besides F, f (structure_token)
+
     def __init__(self, poses: np.ndarray, axes: np.ndarray):
         poses, axes = np.asarray(poses, dtype=float), np.asarray(axes, dtype=float)
         ox, oy, c, s = poses[..., 0], poses[..., 1], np.cos(poses[..., 2]), np.sin(poses[..., 2])
@@ -79,6 +81,7 @@ class RoadBoundaryConstraint(AffineFeatureConstraint):
     """
 
     ng = 2
+    baked = ("e_max",)  # what from_features reads besides F, f (structure_token)
 
     def __init__(self, anchors: np.ndarray, e_max: float):
         anchors = np.asarray(anchors, dtype=float)

@@ -272,6 +272,15 @@ def check_integer(planner: str, key: str, value, low: int) -> int:
     return int(value)
 
 
+def check_flag(planner: str, key: str, value) -> bool:
+    """`value` as a bool, or ValueError "<planner>: <key> must be true or false": a flag is a
+    bool (or 0/1, the store's canonical spelling), never a string such as "False", which
+    `bool()` would silently read as True."""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, np.integer)) and value in (0, 1)):
+        return bool(value)
+    raise ValueError(f"{planner}: {key} must be true or false, got {value!r}")
+
+
 def check_number(planner: str, key: str, value, strict: bool = True) -> float:
     """`value` as a float, or ValueError unless it is finite and > 0 (>= 0 when not `strict`)."""
     bad = isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not np.isfinite(value)

@@ -54,20 +54,32 @@ class AffineFeatureConstraint:
     def params(self, t: int) -> np.ndarray:
         return np.concatenate([self.F[t].ravel(), self.f[t]])
 
-    def structure_token(self) -> tuple:
-        """What `casadi_param`'s graph depends on, cheaply: the class, the feature layout and
-        every attribute other than the step data (F, f) and the torch cache, since a subclass
-        may bake any of them (a margin, the axes) into `from_features`. Two constraints with
-        equal tokens have the same parametric graph, so a built NLP can be reused; the
-        solvers' build cache keys on this instead of stringifying the graph every step."""
-        baked = []
-        for name, value in sorted(vars(self).items()):
-            if name in ("F", "f", "_torch"):
-                continue
+    # The attributes `from_features` reads besides the step data (F, f): a class that declares
+    # them here (itself, not by inheritance) gets a cheap `structure_token`; any other falls
+    # back to its symbolic graph, which names whatever it bakes in.
+    baked: tuple[str, ...] | None = None
+
+    def structure_token(self):
+        """What `casadi_param`'s graph depends on, cheaply, or None when the class cannot say:
+        the class itself and the values of the attributes it declares in its own `baked`
+        (arrays by dtype, shape and bytes). Equal tokens mean the same parametric graph, so
+        the solvers' build cache reuses the NLP; None makes it compare graphs instead. A
+        subclass inherits no `baked`: it may read more than its parent in `from_features`."""
+        baked = type(self).__dict__.get("baked")
+        if baked is None:
+            return None
+        values = []
+        for name in baked:
+            value = getattr(self, name)
             if isinstance(value, np.ndarray):
                 value = (value.dtype.str, value.shape, value.tobytes())
-            baked.append((name, value))
-        return (type(self).__module__, type(self).__qualname__, self.F.shape[1:], tuple(baked))
+            values.append((name, value))
+        token = (type(self), self.F.shape[1:], tuple(values))
+        try:
+            hash(token)
+        except TypeError:  # an attribute that does not hash: let the graph decide
+            return None
+        return token
 
     def from_features(self, q, xp):
         raise NotImplementedError

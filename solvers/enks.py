@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number
+from .base import Plan, Problem, check_flag, check_integer, check_number
 from .virtual_system import VirtualSystem
 
 UPDATES = ("perturbed", "sqrt")
@@ -113,8 +113,8 @@ class EnKS:
                        the generator restarts from the seed of `reset` at each `plan`), so the
                        Monte Carlo error of consecutive plans is correlated and the applied
                        controls change less from step to step; the plan is then a
-                       deterministic function of the problem. False: fresh draws each step
-                       (Algorithm 1).
+                       deterministic function of the problem and the previous plan. False:
+                       fresh draws each step (Algorithm 1).
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
@@ -134,9 +134,10 @@ class EnKS:
             if value not in allowed:
                 raise ValueError(f"enks: {key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
-        self.init_spread, self.bound_barrier = float(init_spread), bool(bound_barrier)
+        self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
-        self.dtype, self.return_covariance, self.fixed_draws = dtype, bool(return_covariance), bool(fixed_draws)
+        self.dtype, self.return_covariance = dtype, check_flag("enks", "return_covariance", return_covariance)
+        self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, update=self.update, warm_start=self.warm_start, draws=self.draws,

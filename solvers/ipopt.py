@@ -10,7 +10,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number, shift
+from .base import Plan, Problem, check_flag, check_integer, check_number, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 CACHE_SIZE = 8  # NLPs kept per planner; only constraints without casadi_param make more than one per problem
@@ -24,8 +24,8 @@ def is_parametric(constraint) -> bool:
 
 def structure_key(problem: Problem) -> tuple:
     """What a CasADi build for `problem` depends on: the model, H and each constraint's
-    form. A parametric constraint is named by its `structure_token` when it has one (the
-    class and every baked attribute: cheap, and computed inside the timed step), else by its
+    form. A parametric constraint is named by its `structure_token` when it gives one (the
+    class and the attributes it declares baked: cheap, computed inside the timed step), else by its
     symbolic graph (so constants baked into it, such as a safety margin, are part of the key);
     any other constraint by its identity, since its numeric per-step `casadi` form carries
     its data."""
@@ -33,8 +33,9 @@ def structure_key(problem: Problem) -> tuple:
 
     parts = []
     for c in problem.constraints:
-        if is_parametric(c) and hasattr(c, "structure_token"):
-            parts.append(("param", c.ng, c.param_size, c.structure_token()))
+        token = c.structure_token() if is_parametric(c) and hasattr(c, "structure_token") else None
+        if token is not None:
+            parts.append(("param", c.ng, c.param_size, token))
         elif is_parametric(c):
             xs, us = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
             parts.append(("param", c.ng, c.param_size, str(c.casadi_param(xs, us, ca.SX.sym("theta", c.param_size)))))
@@ -294,8 +295,9 @@ class Ipopt:
         if mu_strategy not in ("adaptive", "monotone"):
             raise ValueError(f"ipopt: mu_strategy must be 'adaptive' or 'monotone', got {mu_strategy!r}")
         self.max_iter, self.max_cpu_time, self.tol = int(max_iter), float(max_cpu_time), float(tol)
-        self.hessian, self.linear_solver, self.verbose = hessian, linear_solver, bool(verbose)
-        self.mu_strategy, self.dual_warm_start = mu_strategy, bool(dual_warm_start)
+        self.hessian, self.linear_solver, self.verbose = hessian, linear_solver, check_flag("ipopt", "verbose", verbose)
+        self.mu_strategy = mu_strategy
+        self.dual_warm_start = check_flag("ipopt", "dual_warm_start", dual_warm_start)
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
                                 dual_warm_start=self.dual_warm_start)

@@ -5,7 +5,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number
+from .base import Plan, Problem, check_flag, check_integer, check_number
 from .virtual_system import VirtualSystem
 
 SMOOTHERS = ("ffbs", "backward_simulation")
@@ -81,7 +81,7 @@ class ParticlePlanner:
         self.ensemble, self.resample_threshold, self.smoother = int(ensemble), float(resample_threshold), smoother
         self.trajectories = int(trajectories) if trajectories is not None else int(ensemble)
         self.kernel_width, self.alpha, self.beta, self.r_eta = float(kernel_width), float(alpha), float(beta), float(r_eta)
-        self.bound_barrier = bool(bound_barrier)
+        self.bound_barrier = check_flag("particle", "bound_barrier", bound_barrier)
         self.name = stable_name("particle", ParticlePlanner, ("ensemble",), ensemble=self.ensemble,
                                 resample_threshold=self.resample_threshold, smoother=self.smoother,
                                 trajectories=None if trajectories is None else self.trajectories,

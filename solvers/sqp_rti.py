@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number
+from .base import Plan, Problem, check_flag, check_integer, check_number
 from .ipopt import BuildCache, Shooting
 
 OK = ("solved", "solved inaccurate")
@@ -171,9 +171,7 @@ class SQPRTI:
         self.tol = check_number("sqp_rti", "tol", tol, strict=False)
         self.eps_abs = check_number("sqp_rti", "eps_abs", eps_abs)
         self.eps_rel = check_number("sqp_rti", "eps_rel", eps_rel)
-        if not isinstance(warm_start, (bool, np.bool_)):
-            raise ValueError(f"sqp_rti: warm_start must be True or False, got {warm_start!r}")
-        self.warm_start = bool(warm_start)
+        self.warm_start = check_flag("sqp_rti", "warm_start", warm_start)
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
                                 eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
                                 cold_iter=self.cold_iter)

@@ -100,3 +100,14 @@ def test_registry():
 def test_shift_repeats_the_last_control():
     U = np.arange(6.0).reshape(3, 2)
     np.testing.assert_array_equal(solvers.shift(U), [[2, 3], [4, 5], [4, 5]])
+
+
+def test_every_flag_option_refuses_a_string():
+    # `-o flag=False` that is not JSON arrives as the string "False", which bool() reads as True
+    flags = [(name, key) for name in solvers.available()
+             for key, value in solvers.code_defaults(name).items() if isinstance(value, bool)]
+    assert len(flags) >= 6
+    for name, key in flags:
+        with pytest.raises(ValueError, match=f"{name}: {key} must be true or false, got 'False'"):
+            solvers.make(name, **{key: "False"})
+        assert solvers.make(name, **{key: 0}) is not None  # the store's canonical 0/1 spelling

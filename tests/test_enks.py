@@ -251,8 +251,7 @@ def test_no_update_from_what_the_plan_cannot_change(overtake):
             assert float(p.violation(plan.states, plan.controls)) < 0.05
 
 
-VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3},
-            {"fixed_draws": True}]
+VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3}]
 
 
 @pytest.mark.parametrize("options", VARIANTS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
@@ -362,6 +361,9 @@ def test_variants_are_named_and_checked():
     name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic").name
     assert name == "enks[ensemble=50,draws=antithetic,passes=3,update=sqrt,warm_start=shifted]"
     assert solvers.make("enks", ensemble=50, fixed_draws=True).name == "enks[ensemble=50,fixed_draws=True]"
+    for key in ("fixed_draws", "bound_barrier", "return_covariance"):
+        with pytest.raises(ValueError, match=f"{key} must be true or false, got 'False'"):
+            _enks(**{key: "False"})  # a string would read as True
     for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
         with pytest.raises(ValueError, match=key):
             _enks(**{key: value})

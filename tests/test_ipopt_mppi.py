@@ -268,9 +268,31 @@ def test_structure_key_shares_builds_across_steps_and_not_across_baked_constants
     x = np.array(overtake.x0, dtype=float)
     # other step data (obstacle poses, road anchors), same constants: one build serves both
     assert structure_key(overtake.problem_at(0, x, 20)) == structure_key(overtake.problem_at(7, x, 20))
+    assert all(c.structure_token() is not None for c in overtake.problem_at(0, x, 20).constraints)  # the cheap path
     p0 = tracking_problem(H=20, box=2.0, input_weight=0.01)
-    keys = {structure_key(dataclasses.replace(p0, constraints=(CapFeature(20, cap),))) for cap in (0.6, 0.4, 0.6)}
-    assert len(keys) == 2  # the baked cap is part of the key
+
+    def keys(make):
+        return {structure_key(dataclasses.replace(p0, constraints=(make(cap),))) for cap in (0.6, 0.4, 0.6)}
+
+    class DeclaredCap(CapFeature):
+        baked = ("cap",)
+
+    def factory(cap):  # a constant in a closure: only the graph shows it
+        class Closure(CapFeature):
+            def from_features(self, q, xp):
+                return q - cap
+        return Closure(20, 0.0)
+
+    class Listed(CapFeature):
+        baked = ("caps",)
+
+        def __init__(self, H, cap):
+            super().__init__(H, cap)
+            self.caps = [cap]  # unhashable: the graph decides
+
+    assert CapFeature(20, 0.6).structure_token() is None  # declares nothing: the graph names the cap
+    for make in (lambda cap: CapFeature(20, cap), lambda cap: DeclaredCap(20, cap), factory, lambda cap: Listed(20, cap)):
+        assert len(keys(make)) == 2  # the baked cap is part of the key, however it is baked
 
 
 def test_ipopt_dual_warm_start_shifts_the_constraint_rows_too():
