@@ -50,6 +50,11 @@ class SuiteEntry:
 DISTURBED = {"disturbance.process_noise_std": [0.02, 0.02, 0.002, 0.02], "disturbance.wheelbase_factor": 1.15,
              "disturbance.tyre_limit": 3.0}
 CV = {"prediction": "constant_velocity"}
+# A real-time budget for the one planner whose step has no fixed cost: with constant-velocity
+# prediction Ipopt took up to 35 s (500 iterations) per 0.1 s step in oncoming/cv, hours per
+# suite. Capped at 1 s of CPU (ten sampling periods) it returns its current iterate, which the
+# closed loop judges like every plan (status recorded, not used).
+SUITE_OPTIONS = {"ipopt": {"max_cpu_time": 1.0}}
 SUITE = (
     SuiteEntry("overtake", "overtake"),
     SuiteEntry("s_bend", "s_bend"),
@@ -162,7 +167,8 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
             for H in horizons:
                 for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                     for seed in range(seeds):
-                        runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner, {}, int(H),
+                        runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner,
+                                                                  dict(SUITE_OPTIONS.get(planner, {})), int(H),
                                                                   None if N is None else int(N), seed, steps)))
     return runs
 

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+import solvers
 from enkmp import suite
 from enkmp.suite import bootstrap_median_interval, group_statistics, paired_ratios, wilson_interval
 
@@ -130,3 +131,11 @@ def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
     assert main(["compare", "--suite", "--families", "nope", "--db", str(tmp_path / "r.db")]) == 2
     err = capsys.readouterr().err
     assert "--families" in err and "nope" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_suite_gives_ipopt_a_real_time_budget_and_no_one_else_options():
+    specs = suite.suite_specs(["ipopt", "enks", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3)
+    options = {r.spec.planner: r.spec.options for r in specs}
+    assert options == {"ipopt": {"max_cpu_time": 1.0}, "enks": {}, "sqp_rti": {}}
+    # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
+    assert solvers.make("ipopt", **options["ipopt"]).max_cpu_time == 1.0
