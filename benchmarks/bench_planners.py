@@ -72,25 +72,16 @@ class GradientPlanStep:
         self.planner.plan(self.problem)
 
 
-class WarmGradientPlanStep:
+class WarmGradientPlanStep(GradientPlanStep):
     """One warm solve of each planner without an ensemble: the step after the mid-episode
     state, from the previous plan shifted (and the previous duals), as in closed loop.
     For sqp_rti this is the step it is deployed for (one SQP iteration from a good start);
-    `GradientPlanStep` times its cold path."""
-
-    params = (GRADIENT, HORIZONS)
-    param_names = ["planner", "horizon"]
-    number = 1
-    repeat = (2, 5, 60.0)
-    timeout = 600
+    `GradientPlanStep` times its cold path. Same grid and repeats as `GradientPlanStep`."""
 
     def setup(self, planner, horizon):
         self.planner, problem, sc = _planner(planner, horizon, scenario=True)
         self.previous = self.planner.plan(problem)  # the step before, whose plan and duals the timed one starts from
         self.problem = next_step_problem(sc, problem, self.previous)
-
-    def time_plan_step(self, planner, horizon):
-        self.planner.plan(self.problem)
 
 
 class ClosedLoop:
