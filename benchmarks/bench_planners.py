@@ -21,16 +21,16 @@ ENSEMBLES = ["50"] if SMOKE else ["50", "100", "200"]
 STEPS = 10 if SMOKE else (500 if FULL else 50)
 
 
-def _planner(name, horizon, ensemble=None, scenario=False):
-    """The planner, set up and warmed up on the mid-episode problem (and, with `scenario`,
-    the scenario that made it: its next step must come from the same model object)."""
+def _planner(name, horizon, ensemble=None):
+    """(planner, problem, scenario): the planner set up and warmed up on the mid-episode
+    problem, and the scenario that made it (a next step must come from the same model object)."""
     planner = solvers.make(name, ensemble=int(ensemble)) if ensemble else solvers.make(name)
     sc, problem = mid_episode_problem(int(horizon))
     planner.reset(0)
     if hasattr(planner, "prepare"):
         planner.prepare(problem)
     planner.plan(problem)  # warm-up: caches, first-call costs
-    return (planner, problem, sc) if scenario else (planner, problem)
+    return planner, problem, sc
 
 
 class SamplingPlanStep:
@@ -43,7 +43,7 @@ class SamplingPlanStep:
     timeout = 300
 
     def setup(self, planner, horizon, ensemble):
-        self.planner, self.problem = _planner(planner, horizon, ensemble)
+        self.planner, self.problem, _ = _planner(planner, horizon, ensemble)
 
     def time_plan_step(self, planner, horizon, ensemble):
         self.planner.plan(self.problem)
@@ -63,7 +63,7 @@ class GradientPlanStep:
     timeout = 600
 
     def setup(self, planner, horizon):
-        self.planner, self.problem = _planner(planner, horizon)
+        self.planner, self.problem, _ = _planner(planner, horizon)
 
     def time_plan_step(self, planner, horizon):
         self.planner.plan(self.problem)
@@ -79,7 +79,7 @@ class WarmGradientPlanStep(GradientPlanStep):
     `GradientPlanStep` times its cold path. Same grid and repeats as `GradientPlanStep`."""
 
     def setup(self, planner, horizon):
-        self.planner, problem, sc = _planner(planner, horizon, scenario=True)
+        self.planner, problem, sc = _planner(planner, horizon)
         self.previous = self.planner.plan(problem)  # the step before, whose plan and duals the timed one starts from
         self.problem = next_step_problem(sc, problem, self.previous)
 

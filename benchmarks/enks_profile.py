@@ -106,14 +106,15 @@ def profile(N: int, H: int, repeat: int, dtype: str = "float64", options: dict |
     instrumented total over the same steps; "bare", the median step without timers,
     measured alternately with it)."""
     _, problem = mid_episode_problem(H)
-    planner = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
-    planner.reset(0)
-    for _ in range(3):
-        planner.plan(problem)  # warm-up: caches, the float32 model copy
-    bare = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
-    bare.reset(0)
-    for _ in range(3):
-        bare.plan(problem)
+
+    def warmed():
+        made = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
+        made.reset(0)
+        for _ in range(3):
+            made.plan(problem)  # warm-up: caches, the float32 model copy
+        return made
+
+    planner, bare = warmed(), warmed()
     timer = _Timed()
     samples = defaultdict(list)
 

@@ -5,9 +5,9 @@ seeded TPE sampler (sequential trials, so the same seed gives the same search). 
 `variants` x `horizons` closed-loop episodes of `steps` steps at ensemble size N (each
 training variant at each horizon the tables report, H = 40 and 60) on the *training*
 variants of `overtake` (`training_scenarios`: its family's "tune" split, a seed stream
-that the evaluated variants never use), scored by `objective`; the first trial is always the planner's code defaults. Every
-sampling planner gets the same K, the
-same episodes and the same N; a planner without an ensemble (ipopt) has a handful of
+that the evaluated variants never use), scored by `objective`; the first trial is always
+the planner's code defaults. Every sampling planner gets the same K, the same episodes and
+the same N; a planner without an ensemble (ipopt) has a handful of
 discrete options, evaluated exhaustively on the same training episodes instead.
 
 The result is a JSON record (`solvers/tuned/<planner>.json`) that `solvers.make` reads as
