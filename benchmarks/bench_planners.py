@@ -34,7 +34,9 @@ def _planner(name, horizon, ensemble=None):
 
 
 class SamplingPlanStep:
-    """One planning step from the fixed mid-episode state of `overtake`."""
+    """One warm planning step: the step after the fixed mid-episode state of `overtake`, from
+    the planner's own plan of that state shifted, as in closed loop (the steady state; a cold
+    start happens once per episode)."""
 
     params = (SAMPLING, HORIZONS, ENSEMBLES)
     param_names = ["planner", "horizon", "ensemble"]
@@ -43,7 +45,8 @@ class SamplingPlanStep:
     timeout = 300
 
     def setup(self, planner, horizon, ensemble):
-        self.planner, self.problem, _ = _planner(planner, horizon, ensemble)
+        self.planner, problem, sc = _planner(planner, horizon, ensemble)
+        self.problem = next_step_problem(sc, problem, self.planner.plan(problem))
 
     def time_plan_step(self, planner, horizon, ensemble):
         self.planner.plan(self.problem)

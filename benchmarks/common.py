@@ -27,3 +27,16 @@ def next_step_problem(sc, problem, plan):
     x1 = sc.plant_step(problem.x0, plan.controls[0])
     return sc.problem_at(MID_EPISODE_STEP + 1, x1, horizon=problem.horizon, warm_start=shift(plan.controls))
 
+
+
+def warm_step_problem(planner, horizon: int, scenario_name: str = "overtake"):
+    """(scenario, problem, previous plan): the step after the mid-episode one, warm started
+    from `planner`'s own plan of the mid-episode problem (shifted), as in closed loop. What
+    the planning-step benchmarks time: a warm-started planner spends 499 of 500 steps of an
+    episode there, and a cold start (no warm start; `smoother="ienks"` then iterates
+    `cold_passes` times) once."""
+    sc, problem = mid_episode_problem(horizon, scenario_name)
+    if hasattr(planner, "prepare"):
+        planner.prepare(problem)
+    previous = planner.plan(problem)
+    return sc, next_step_problem(sc, problem, previous), previous

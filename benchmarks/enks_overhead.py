@@ -2,11 +2,13 @@
 
 The floor is H sequential forward passes of the NN model on N samples: any sampling
 planner over this model must do them. The ratio step / floor is what the EnKS adds on
-top (measurements, gains, updates, the final rollout). Run:
+top (measurements, gains, updates, the line search, the final rollout). The step timed is
+the warm one (`benchmarks.common.warm_step_problem`): the step after the mid-episode one,
+from the planner's own previous plan, as in closed loop. Run:
 
     python -m benchmarks.enks_overhead [--repeat 30] [--dtype float64] [--options update=sqrt,passes=2]
 
-Target (issue 3): ratio <= 1.5 at N = 200, H = 60 in float64. Times are medians.
+Target (issue 11): ratio <= 1.25 at N = 200, H = 60 in float64. Times are medians.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import time
 import numpy as np
 
 import solvers
-from benchmarks.common import mid_episode_problem
+from benchmarks.common import warm_step_problem
 from enkmp.threads import pin
 
 PAPER_S = {(50, 40): 0.158, (100, 40): 0.242, (200, 40): 0.366, (50, 60): 0.250, (100, 60): 0.385, (200, 60): 0.561}
@@ -47,14 +49,24 @@ def floor(model, x0, N: int, H: int, rng):
 
 
 def parse_options(text: str) -> dict:
-    """"update=sqrt,passes=2" -> {"update": "sqrt", "passes": 2} (integers where they parse)."""
+    """"update=sqrt,passes=2,perturbation=0.01" -> {"update": "sqrt", "passes": 2, "perturbation": 0.01}
+    (integers, then floats, where they parse)."""
     options = {}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"enks_overhead: --options items must be key=value, got {item!r}")
-        options[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else value.strip()
+        options[key.strip()] = _number(value.strip())
     return options
+
+
+def _number(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def main(argv=None):
@@ -68,10 +80,10 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     print(f"{'N':>4} {'H':>3} {'EnKS step (ms)':>15} {'floor (ms)':>11} {'ratio':>6} {'paper (ms)':>11}  [{args.dtype}{',' + args.options if args.options else ''}]")
     for H in (40, 60):
-        _, problem = mid_episode_problem(H)
         for N in (50, 100, 200):
             planner = solvers.make("enks", ensemble=N, dtype=args.dtype, **options)
             planner.reset(0)
+            _, problem, _ = warm_step_problem(planner, H)
             for _ in range(3):
                 planner.plan(problem)  # warm-up: caches, the float32 model copy
             model = planner._model(problem.model)

@@ -1,25 +1,29 @@
 """Where one EnKS planning step spends its time, part by part, measured in one process.
 
 The parts are the step's calls into the pieces it is made of, each wrapped in a timer
-(benchmark-side only: `solvers/` is not changed):
+(benchmark-side only: `solvers/` is not changed). A part's time excludes the timed parts it
+calls (the line search's model passes count as line search, not as model passes):
 
 - set-up:        building the virtual system (barrier constants, observations) per step;
-- draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20);
+- draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20;
+                 for smoother="ienks" the bundle's directions);
 - model passes:  the NN model's H forward passes on N members (eq. 17) - the floor;
 - measurements:  the measurement map h(z) for every t (reference rows and barriers, eq. 10-11);
-- gains:         the per-step gain solves (innovations, anomalies, P_t^{-1} A_t', eq. 21-23);
+- gains:         the per-step gain solves (innovations, anomalies, P_t^{-1} A_t', eq. 21-23),
+                 or smoother="ienks"'s Gauss-Newton step (the regression and its k x k solve);
+- line search:   smoother="ienks"'s batched rollout of the step lengths and their objective;
 - rollout:       the final plan's rollout and cost under the model (`Plan.from_controls`);
 - updates, rest: the ensemble updates Z += D_t (G_t Z), the backward accumulation of the
                  smoothed means, clipping and bookkeeping (the step minus the parts above).
 
 Run:
 
-    python -m benchmarks.enks_profile [--repeat 30] [--dtype float64] [--options update=sqrt]
+    python -m benchmarks.enks_profile [--repeat 30] [--dtype float64] [--options smoother=sequential]
 
-Each part's time is its mean over the faster half of `--repeat` steps of the mid-episode
-overtake problem (the problem `benchmarks.enks_overhead` times), so the parts add up to
-"step"; one BLAS/torch thread. "bare step" is the median of the same step without timers,
-timed alternately with the instrumented one, so the timers' own cost shows.
+Each part's time is its mean over the faster half of `--repeat` warm steps (the step after
+the mid-episode overtake state, the step `benchmarks.enks_overhead` times), so the parts add
+up to "step"; one BLAS/torch thread. "bare step" is the median of the same step without
+timers, timed alternately with the instrumented one, so the timers' own cost shows.
 """
 from __future__ import annotations
 
@@ -32,28 +36,34 @@ import numpy as np
 import solvers
 import solvers.base
 import solvers.enks
-from benchmarks.common import mid_episode_problem
+from benchmarks.common import warm_step_problem
 from benchmarks.enks_overhead import paired_medians, parse_options
 from enkmp.threads import pin
 
-PARTS = ("set-up", "draws", "model passes", "measurements", "gains", "rollout")
+PARTS = ("set-up", "draws", "model passes", "measurements", "gains", "line search", "rollout")
 
 
 class _Timed:
-    """Accumulates seconds per part for the current step."""
+    """Accumulates seconds per part for the current step, each part's own: the time of the
+    timed parts it calls is charged to them, not to it."""
 
     def __init__(self):
         self.seconds = defaultdict(float)
+        self._inner = []  # per open timed call: the seconds spent in timed calls inside it
 
     def wrap(self, part, fn):
-        seconds = self.seconds
+        seconds, inner = self.seconds, self._inner
 
         def timed(*args, **kwargs):
+            inner.append(0.0)
             start = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                seconds[part] += time.perf_counter() - start
+                elapsed = time.perf_counter() - start
+                seconds[part] += elapsed - inner.pop()
+                if inner:
+                    inner[-1] += elapsed
         return timed
 
 
@@ -74,27 +84,20 @@ def instrument(planner, timer):
     original_from_controls = plan_cls.__dict__["from_controls"]
 
     class TimedVirtualSystem(VS):
-        def __init__(self, *args, **kwargs):
-            start = time.perf_counter()
-            super().__init__(*args, **kwargs)
-            timer.seconds["set-up"] += time.perf_counter() - start
-
-        def predict(self, *args, **kwargs):
-            start = time.perf_counter()
-            try:
-                return super().predict(*args, **kwargs)
-            finally:
-                timer.seconds["measurements"] += time.perf_counter() - start
+        __init__ = timer.wrap("set-up", VS.__init__)
+        predict = timer.wrap("measurements", VS.predict)
+        predict_all = timer.wrap("measurements", VS.predict_all)
 
     model_of = planner._model
-    planner._normal = timer.wrap("draws", planner._normal)
-    planner._gain = timer.wrap("gains", planner._gain)
+    wrapped = {"_normal": "draws", "_gain": "gains", "_gauss_newton_step": "gains", "_line_search": "line search"}
+    for name, part in wrapped.items():
+        setattr(planner, name, timer.wrap(part, getattr(planner, name)))
     planner._model = lambda model: _TimedModel(model_of(model), timer)
     solvers.enks.VirtualSystem = TimedVirtualSystem
     plan_cls.from_controls = classmethod(timer.wrap("rollout", original_from_controls.__func__))
 
     def undo():
-        for name in ("_normal", "_gain", "_model"):
+        for name in (*wrapped, "_model"):
             del planner.__dict__[name]
         solvers.enks.VirtualSystem = VS
         plan_cls.from_controls = original_from_controls
@@ -105,16 +108,16 @@ def profile(N: int, H: int, repeat: int, dtype: str = "float64", options: dict |
     """Seconds per part, each its mean over the faster half of the steps (and "step", the
     instrumented total over the same steps; "bare", the median step without timers,
     measured alternately with it)."""
-    _, problem = mid_episode_problem(H)
-
     def warmed():
         made = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
         made.reset(0)
-        for _ in range(3):
-            made.plan(problem)  # warm-up: caches, the float32 model copy
         return made
 
     planner, bare = warmed(), warmed()
+    _, problem, _ = warm_step_problem(planner, H)
+    for made in (planner, bare):
+        for _ in range(3):
+            made.plan(problem)  # warm-up: caches, the float32 model copy
     timer = _Timed()
     samples = defaultdict(list)
 

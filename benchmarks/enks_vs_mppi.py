@@ -1,7 +1,9 @@
 """EnKS against MPPI, one planning step each, timed alternately in one process.
 
-Both planners get the same problem (`overtake` at its mid-episode state, every constraint
-active), the same N and H, the same dtype and one BLAS/torch thread; each is warmed up,
+Both planners get the same step (`overtake` one step after its mid-episode state, every
+constraint active, warm started from the planner's own plan of the mid-episode state as in
+closed loop: `benchmarks.common.warm_step_problem`), the same N and H, the same dtype and
+one BLAS/torch thread; each is warmed up,
 then the two are called in turn `--repeat` times so that load on a noisy machine hits
 both alike. Prints medians and the ratio EnKS / MPPI (target, issue 11: <= 1 at
 N = 200, H = 40, float64). Run:
@@ -13,7 +15,7 @@ from __future__ import annotations
 import argparse
 
 import solvers
-from benchmarks.common import mid_episode_problem
+from benchmarks.common import warm_step_problem
 from benchmarks.enks_overhead import paired_medians
 from enkmp.threads import pin
 
@@ -34,16 +36,15 @@ def main(argv=None):
     print(f"{'N':>4} {'H':>3} {'EnKS (ms)':>10} {'MPPI (ms)':>10} {'EnKS/MPPI':>10}  "
           f"[{args.dtype}, {args.threads} thread(s)]")
     for H in args.horizons:
-        _, problem = mid_episode_problem(H)
         for N in args.ensembles:
             planners = [solvers.make(name, ensemble=N, dtype=args.dtype) for name in ("enks", "mppi")]
+            problems = []
             for planner in planners:
                 planner.reset(0)
-                if hasattr(planner, "prepare"):
-                    planner.prepare(problem)
+                problems.append(warm_step_problem(planner, H)[1])
                 for _ in range(3):
-                    planner.plan(problem)  # warm-up: caches, model copies, the library's controller
-            enks, mppi = paired_medians(lambda: planners[0].plan(problem), lambda: planners[1].plan(problem),
+                    planner.plan(problems[-1])  # warm-up: caches, model copies, the library's controller
+            enks, mppi = paired_medians(lambda: planners[0].plan(problems[0]), lambda: planners[1].plan(problems[1]),
                                         args.repeat)
             print(f"{N:>4} {H:>3} {enks * 1e3:>10.2f} {mppi * 1e3:>10.2f} {enks / mppi:>10.2f}")
 

@@ -233,10 +233,11 @@ class Plan:
     info: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def from_controls(cls, problem: Problem, controls: np.ndarray, status: str = "ok", **info) -> "Plan":
-        """Build a plan from planned controls: roll them out and score them with the shared cost."""
+    def from_controls(cls, problem: Problem, controls: np.ndarray, status: str = "ok", states=None, **info) -> "Plan":
+        """Build a plan from planned controls: roll them out (unless the planner passes their
+        rollout under ``problem.model`` as `states`) and score them with the shared cost."""
         controls = np.asarray(controls, dtype=np.float64)
-        states = problem.rollout(controls)
+        states = problem.rollout(controls) if states is None else np.asarray(states, dtype=np.float64)
         cost = float(problem.cost(states, controls))
         if status == "ok" and not (np.all(np.isfinite(controls)) and np.all(np.isfinite(states)) and np.isfinite(cost)):
             status = "nan"

@@ -13,11 +13,13 @@ import numpy as np
 
 from . import stable_name
 from .base import Plan, Problem, check_flag, check_integer, check_number
-from .virtual_system import VirtualSystem
+from .virtual_system import VirtualSystem, _buffer
 
 UPDATES = ("perturbed", "sqrt")
 WARM_STARTS = ("paper", "shifted")
 DRAWS = ("independent", "antithetic")
+SMOOTHERS = ("sequential", "ienks")
+LINE_SEARCH = np.array([1.0, 0.5, 0.25, 0.1])  # the step lengths smoother="ienks" tries at once
 
 
 def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarray) -> None:
@@ -124,25 +126,38 @@ class EnKS:
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, update: str = "perturbed",
                  warm_start: str = "paper", draws: str = "independent", fixed_draws: bool = False,
+                 smoother: str = "ienks", perturbation: float = 0.001, cold_passes: int = 5,
                  dtype: str = "float64", return_covariance: bool = False, seed: int = 0):
         check_integer("enks", "ensemble", ensemble, 2)
         check_integer("enks", "passes", passes, 1)
-        for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
+        check_integer("enks", "cold_passes", cold_passes, 1)
+        for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread),
+                           ("perturbation", perturbation)):
             check_number("enks", key, value)
         for key, value, allowed in (("update", update, UPDATES), ("warm_start", warm_start, WARM_STARTS),
-                                    ("draws", draws, DRAWS), ("dtype", dtype, ("float64", "float32"))):
+                                    ("draws", draws, DRAWS), ("smoother", smoother, SMOOTHERS),
+                                    ("dtype", dtype, ("float64", "float32"))):
             if value not in allowed:
                 raise ValueError(f"enks: {key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+        if smoother == "ienks":
+            for key, value, default in (("update", update, "perturbed"), ("warm_start", warm_start, "paper"),
+                                        ("return_covariance", return_covariance, False)):
+                if value != default:
+                    raise ValueError(f"enks: {key}={value!r} is an option of the sequential smoother; "
+                                     f"smoother='ienks' takes only {key}={default!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
         self.dtype, self.return_covariance = dtype, check_flag("enks", "return_covariance", return_covariance)
         self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
+        self.smoother, self.perturbation, self.cold_passes = smoother, float(perturbation), int(cold_passes)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, update=self.update, warm_start=self.warm_start, draws=self.draws,
-                                fixed_draws=self.fixed_draws, dtype=self.dtype)
+                                fixed_draws=self.fixed_draws, smoother=self.smoother, perturbation=self.perturbation,
+                                cold_passes=self.cold_passes, dtype=self.dtype)
         self._models = {}
+        self._buffers = {}  # smoother="ienks"'s work arrays, reused between plans
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
@@ -196,6 +211,8 @@ class EnKS:
             self._rng = np.random.default_rng(self._seed)
         dtype = np.dtype(self.dtype).type
         vs = VirtualSystem(problem, self.alpha, self.beta, self.r_eta, self.bound_barrier, dtype)
+        if self.smoother == "ienks":
+            return self._plan_ienks(problem, vs, self._model(problem.model), dtype)
         N, H, nu, m = self.ensemble, problem.horizon, problem.nu, vs.size
         U = (self._normal((H + 1, N, nu)) @ vs.control_chol.T).astype(dtype)  # control prior w_t (eq. 17)
         model = self._model(problem.model)
@@ -224,6 +241,119 @@ class EnKS:
         info.update(raw_controls=raw, measurements=m, passes=self.passes,
                     raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
         return Plan.from_controls(problem, controls, **info)
+
+    def _plan_ienks(self, problem: Problem, vs: VirtualSystem, model, dtype) -> Plan:
+        """smoother="ienks": Gauss-Newton iterations over the whole horizon in the ensemble's
+        subspace (the iterative ensemble Kalman smoother of Bocquet and Sakov, QJRMS 2014, its
+        "bundle" variant; Sakov, Oliver and Bertino, MWR 2012, for the filter).
+
+        The virtual system's negative log-posterior (eq. 8-12) is, with whitened innovations
+        d(U) = R^{-1/2} (y - h(U)) over every measurement of t = 0..H (the state-only rows at
+        t = 0 left out, as in the sequential pass) and v(U) = the controls whitened by the
+        prior (u_t ~ N(0, Q^{-1}), so ||v||^2 = sum_t u_t' Q u_t):
+
+            J(U) = 1/2 ||d(U)||^2 + 1/2 ||v(U)||^2,
+
+        the NMPC cost (7) with the constraints as softplus penalties. Each iteration rolls out
+        N members: the iterate U itself and N - 1 perturbations U + eps L w_i (L L' = Q^{-1},
+        w_i ~ N(0, I), eps = `perturbation`); their measurement anomalies S_i = (h_i - h_0)
+        / std give the sensitivities by regression on the whitened perturbations W (the
+        bundle's finite differences: exact for a linear h, and spanning every direction once
+        N - 1 >= (H+1) nu). With W = Q_W R_W (thin QR, k = min(N - 1, (H+1) nu) columns) the
+        step Delta v = eps R_W' a minimises the linearised J over that span:
+
+            (P P' + eps^2 R_W R_W') a = P d_0 - eps R_W v(U),   P = Q_W' S   (k x k)
+
+        The prior is the virtual system's own, exact in closed form, not the ensemble's sample
+        covariance (which the IEnKS uses when the prior is an ensemble): so a linear-Gaussian
+        problem's optimum is reached in one iteration once N - 1 >= (H+1) nu. The iterate starts
+        at the warm start (the previous plan shifted) and takes `passes` iterations; a cold
+        start (no warm start) takes `cold_passes`. As for the real-time iteration of the
+        gradient planners (Diehl et al. 2005), one iteration per planning step is the point:
+        the receding horizon carries the iterate from step to step.
+        """
+        N, H, nx, nu = self.ensemble, problem.horizon, problem.nx, problem.nu
+        H1, n = H + 1, (H + 1) * nu
+        L = vs.control_chol.astype(np.float64)
+        L_inv_T = np.linalg.inv(L).T
+        eps = self.perturbation
+        U = np.zeros((H1, nu)) if problem.warm_start is None else problem.warm_start
+        U = np.clip(U, problem.u_min, problem.u_max)  # the iterate stays in the box (a projected step)
+        iterations = self.passes if problem.warm_start is not None else max(self.passes, self.cold_passes)
+        buffers = self._buffers
+        X = _buffer(buffers, "X", (H1, N, nx), dtype)
+        E = _buffer(buffers, "E", (H1, N, nu), dtype)
+        Wext = _buffer(buffers, "W", (N, n), dtype)
+        J0, states, steps = None, None, []
+        with np.errstate(all="ignore"):
+            for _ in range(iterations):
+                # the bundle: member 0 the iterate, members 1..N-1 its perturbations (whitened W)
+                W = Wext[1:].reshape(N - 1, H1, nu)
+                W[:] = self._normal((H1, N - 1, nu)).transpose(1, 0, 2)
+                np.matmul(W.transpose(1, 0, 2), dtype(eps) * L.T.astype(dtype), out=E[:, 1:])
+                E[:, 1:] += U[:, None, :].astype(dtype)
+                E[:, 0] = U
+                X[0] = problem.x0
+                for t in range(H):
+                    X[t + 1] = model.step(X[t], E[t])  # eq. (17)
+                e = vs.predict_all(X, E, whitened=True, buffers=buffers)  # (h - y) / std, (H+1, N, m)
+                Em = e.transpose(0, 2, 1).reshape(-1, N)  # (M, N), a view
+                e0 = Em[:, 0].astype(np.float64)
+                v = (U @ L_inv_T).reshape(-1)  # the iterate's whitened controls: ||v||^2 = sum u' Q u
+                if J0 is None:
+                    J0 = 0.5 * float(e0 @ e0 + v @ v)
+                step = self._gauss_newton_step(Em, Wext, v, L)
+                U, J0, states, length = self._line_search(problem, vs, model, U, step, J0, states, L_inv_T)
+                steps.append(length)
+        if not (np.all(np.isfinite(U)) and np.isfinite(J0)):
+            raise FloatingPointError("enks: the iterate became non-finite (the model or a constraint returned NaN or inf)")
+        if states is not None and (model is not problem.model):
+            states = None  # a float32 copy's rollout: the plan states come from problem.model
+        info = dict(measurements=vs.size, passes=iterations, objective=J0, step=steps[-1])
+        return Plan.from_controls(problem, U, states=states, **info)
+
+    def _gauss_newton_step(self, Em: np.ndarray, Wext: np.ndarray, v: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton step (H+1, nu) of `_plan_ienks` from the whitened bundle
+        measurements Em (M, N) (member 0 the iterate), the whitened perturbations
+        Wext[1:] (N - 1, n) and the iterate's whitened controls v (n,)."""
+        N, n = Wext.shape
+        eps = self.perturbation
+        e0 = Em[:, 0].astype(np.float64)
+        Wm = Wext[1:].astype(np.float64, copy=False)
+        if N - 1 >= n:
+            # every direction spanned: restrict c = W alpha (c in null(W') moves no control,
+            # only the finite differences' rounding, and must not be fitted), so that
+            # Delta v = eps G alpha, S'c = C alpha with G = W'W, C = S'W:
+            #   (C'C + eps^2 G^2) alpha = -C'e_0 - eps G v
+            Wext[0] = -Wext[1:].sum(axis=0)
+            C = (Em @ Wext).astype(np.float64, copy=False)  # = S'W, S_i = e_i - e_0
+            G = Wm.T @ Wm
+            alpha = _spd_solve(C.T @ C + (eps * eps) * (G @ G), -(C.T @ e0) - eps * (G @ v))
+            dv = eps * (G @ alpha)
+        else:  # the subspace of the N - 1 directions: Delta v = eps W'c, S'c
+            St = (Em[:, 1:] - Em[:, :1]).astype(np.float64, copy=False)
+            c = _spd_solve(St.T @ St + (eps * eps) * (Wm @ Wm.T), -(St.T @ e0) - eps * (Wm @ v))
+            dv = eps * (Wm.T @ c)
+        return dv.reshape(-1, L.shape[0]) @ L.T
+
+    def _line_search(self, problem: Problem, vs: VirtualSystem, model, U, step, J0: float, states, L_inv_T):
+        """A projected line search in one batched rollout: the best of clip(U + a step) for a
+        in LINE_SEARCH by J, if it is below J0. Returns (U, J, its states or `states`, a or 0)."""
+        H1, nx = U.shape[0], problem.nx
+        dtype = vs.dtype
+        candidates = np.clip(U + LINE_SEARCH[:, None, None] * step, problem.u_min, problem.u_max)
+        Ec = candidates.transpose(1, 0, 2).astype(dtype)
+        Xc = np.empty((H1, len(LINE_SEARCH), nx), dtype=dtype)
+        Xc[0] = problem.x0
+        for t in range(H1 - 1):
+            Xc[t + 1] = model.step(Xc[t], Ec[t])
+        ec = vs.predict_all(Xc, Ec, whitened=True).astype(np.float64)
+        vc = (candidates @ L_inv_T).reshape(len(LINE_SEARCH), -1)
+        Jc = 0.5 * (np.einsum("tkj,tkj->k", ec, ec) + np.einsum("kj,kj->k", vc, vc))
+        best = int(np.argmin(Jc))
+        if Jc[best] < J0:
+            return candidates[best], float(Jc[best]), Xc[:, best], float(LINE_SEARCH[best])
+        return U, J0, states, 0.0  # no step length lowers J: keep the iterate
 
     def _gain(self, vs, t: int, h: np.ndarray, YV, scale: float, average: np.ndarray):
         """(D_t, G_t), (N, m_t) and (m_t, N), with this step's update Z <- Z + D_t (G_t Z).
@@ -367,3 +497,12 @@ def _solve(P: np.ndarray, rhs: np.ndarray, members: int) -> np.ndarray:
     if members - 1 >= P.shape[0]:
         return np.linalg.solve(P, rhs)
     return np.linalg.lstsq(P, rhs, rcond=None)[0]
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^{-1} b for a symmetric positive semi-definite A; least squares when A is singular.
+    numpy's LAPACK, not scipy's (see `_solve`)."""
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=None)[0]

@@ -98,6 +98,7 @@ class VirtualSystem:
             F[:, :, col:col + c.features], f[:, col:col + c.features] = c.F, c.f
             col += c.features
         self._F, self._f = F.astype(dtype), f.astype(dtype)
+        self._FT = None  # their transposes for `predict_all`, made on first use
         self._direct = r + nb  # measurements that are the affine map itself
         self.barrier_size = nb + problem.ng
         self.size = r + self.barrier_size
@@ -108,6 +109,7 @@ class VirtualSystem:
         # t = 0: drop the barriers of constraints that do not depend on u (x_0 is given)
         used = np.ones(self.size, dtype=bool)
         used[r + nb:] = problem.binding[0] if problem.ng else used[r + nb:]
+        self.used0 = used  # (m,) the rows measured at t = 0
         self._rows0 = None if used.all() else np.flatnonzero(used)
         try:
             self.control_chol = np.linalg.cholesky(np.linalg.inv(problem.input_weight)).astype(dtype)
@@ -146,24 +148,77 @@ class VirtualSystem:
             out = np.empty((xu.shape[0], self.size), dtype=self.dtype)
         lin = xu @ self._F[t]
         lin += self._f[t]
+        return self._finish(xu, lin, t, out)
+
+    def predict_all(self, x, u, whitened: bool = False, buffers: dict | None = None):
+        """h at every step at once for a batch of trajectories: x (H+1, N, nx), u (H+1, N, nu),
+        step t in row t, -> (H+1, N, m), all m rows at t = 0 too (``used0`` says which count
+        there). With `whitened`, (h - y) / std instead, the rows left out at t = 0 set to 0.
+
+        The result is a view of an (H+1, m, N) array: stored member-last, so that every
+        elementwise pass of the constraints and the barrier runs over N contiguous members
+        (with the feature axis last, numpy's inner loops would be 2-4 long), and its (H+1) m
+        rows reshape into one (M, N) matrix without a copy. One batched product for the
+        affine part and one barrier call for every step, instead of H+1 calls of `predict`.
+        `buffers`: a dict the caller keeps between calls, so that the work arrays are reused
+        (fresh ones of this size cost page faults on every call)."""
+        H1, N = x.shape[:2]
+        nx, m = self.problem.nx, self.size
+        if self._FT is None:  # (H+1, q, nx), (H+1, q, nu), (H+1, q, 1): F_t' per step
+            self._FT = tuple(np.ascontiguousarray(a) for a in (self._F[:, :nx, :].transpose(0, 2, 1),
+                                                                 self._F[:, nx:, :].transpose(0, 2, 1),
+                                                                 self._f[:, :, None]))
+        Fx, Fu, f = (a[:H1] for a in self._FT)
+        buffers = {} if buffers is None else buffers
+        q = Fx.shape[1]
+        lin = _buffer(buffers, "lin", (H1, q, N), self.dtype)
+        tmp = _buffer(buffers, "lin_u", (H1, q, N), self.dtype)
+        np.matmul(Fx, x.transpose(0, 2, 1), out=lin)
+        lin += np.matmul(Fu, u.transpose(0, 2, 1), out=tmp)
+        lin += f
+        out = _buffer(buffers, "h", (H1, m, N), self.dtype).transpose(0, 2, 1)
+        xu = np.concatenate([x, u], axis=-1) if self.other else None
+        scale = 1.0 / self.alpha
+        if whitened:  # every barrier row has the noise std sqrt(r_eta); the reference rows 1
+            scale /= float(self.noise_std[-1]) if self.barrier_size else 1.0
+        self._finish(xu, lin.transpose(0, 2, 1), np.arange(H1)[:, None], out, scale)
+        if whitened:
+            r = self.reference_size
+            out[..., :r] -= self.observations[:H1, None, :r]  # the barriers are observed as 0
+            if self._rows0 is not None:
+                out[0][:, ~self.used0] = 0.0
+        return out
+
+    def _finish(self, xu, lin, t, out, scale=None):
+        """The measurements from the affine features `lin` (..., q_all): the reference and
+        bound rows are `lin` itself, the constraints' rest and the barrier (times `scale`,
+        default 1 / alpha) follow."""
         k = self._direct
-        out[:, :k] = lin[:, :k]
+        out[..., :k] = lin[..., :k]
         col, fcol = k, k
         for c in self.affine:
-            out[:, col:col + c.ng] = c.from_features(lin[:, fcol:fcol + c.features], numpy_ops)
+            out[..., col:col + c.ng] = c.from_features(lin[..., fcol:fcol + c.features], numpy_ops)
             col, fcol = col + c.ng, fcol + c.features
         if self.other:
             nx = self.problem.nx
             for c in self.other:
-                out[:, col:col + c.ng] = c(xu[:, :nx], xu[:, nx:], t)
+                out[..., col:col + c.ng] = c(xu[..., :nx], xu[..., nx:], t)
                 col += c.ng
-        barrier = out[:, self.reference_size:]
+        barrier = out[..., self.reference_size:]
         barrier *= self.dtype(self.beta)
         softplus(barrier, out=barrier)  # phi, eq. (11)
-        barrier *= self.dtype(1.0 / self.alpha)
+        barrier *= self.dtype(1.0 / self.alpha if scale is None else scale)
         return out
 
     def log_likelihood(self, xu, t: int):
         """log p(observation(t) | x, u) up to a constant: -1/2 sum_j ((y_j - h_j) / std_j)^2. (N,)"""
         r = (self.observation(t) - self.predict(xu, t)) / self.noise_at(t)
         return -0.5 * np.einsum("ij,ij->i", r, r)
+
+
+def _buffer(buffers: dict, name: str, shape: tuple, dtype) -> np.ndarray:
+    """buffers[name] if it has this shape and dtype, else a new one kept there."""
+    array = buffers.get(name)
+    if array is None or array.shape != shape or array.dtype != dtype:
+        array = buffers[name] = np.empty(shape, dtype=dtype)
+    return array

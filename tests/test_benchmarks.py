@@ -70,7 +70,8 @@ def test_enks_vs_mppi_script_runs(capsys):
     assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02, abs=0.01)  # both printed to 2 decimals
 
 
-def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was():
+@pytest.mark.parametrize("smoother", ["ienks", "sequential"])
+def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was(smoother):
     import numpy as np
 
     import solvers
@@ -78,19 +79,38 @@ def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was():
     from benchmarks import enks_profile
     from benchmarks.common import mid_episode_problem
 
-    p = enks_profile.profile(20, 10, repeat=2)
+    p = enks_profile.profile(20, 10, repeat=2, options={"smoother": smoother})
     parts = (*enks_profile.PARTS, "updates, rest")
     # every wrapped call is reached (a renamed method would show as a silent 0), and the
     # parts timed directly stay inside the step
-    assert all(p[part] > 0 for part in enks_profile.PARTS), p
+    used = [part for part in enks_profile.PARTS if smoother == "ienks" or part != "line search"]
+    assert all(p[part] > 0 for part in used), p
     assert p["updates, rest"] > 0 and set(parts) < set(p)
+    if smoother == "sequential":
+        assert p["line search"] == 0
     _, problem = mid_episode_problem(10)
-    timed, plain = solvers.make("enks", ensemble=20), solvers.make("enks", ensemble=20)
+    timed, plain = (solvers.make("enks", ensemble=20, smoother=smoother) for _ in range(2))
     timed.reset(3), plain.reset(3)
     undo = enks_profile.instrument(timed, enks_profile._Timed())
     first = timed.plan(problem).controls
     undo()
     assert solvers.enks.VirtualSystem is solvers.virtual_system.VirtualSystem
-    assert "_gain" not in timed.__dict__ and solvers.base.Plan.from_controls.__func__.__name__ == "from_controls"
+    assert not {"_gain", "_line_search", "_model"} & set(timed.__dict__)
+    assert solvers.base.Plan.from_controls.__func__.__name__ == "from_controls"
     np.testing.assert_array_equal(first, plain.plan(problem).controls)  # timers change no number
     np.testing.assert_array_equal(timed.plan(problem).controls, plain.plan(problem).controls)
+
+
+def test_nested_timers_charge_each_part_its_own_time():
+    import time
+
+    from benchmarks.enks_profile import _Timed
+
+    timer = _Timed()
+    inner = timer.wrap("inner", lambda: time.sleep(0.02))
+
+    def outer_fn():
+        time.sleep(0.01)
+        inner()
+    timer.wrap("outer", outer_fn)()
+    assert 0.018 < timer.seconds["inner"] < 0.05 and 0.008 < timer.seconds["outer"] < 0.018, dict(timer.seconds)

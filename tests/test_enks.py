@@ -14,8 +14,9 @@ from solvers.enks import ensemble_update
 
 
 def _enks(**options):
-    """The planner with its code defaults where tuning chose others (`conftest.untuned`)."""
-    return solvers.make("enks", **dict(untuned("enks"), **options))
+    """Algorithm 1 (smoother="sequential") with its code defaults where tuning chose others
+    (`conftest.untuned`); smoother="ienks" has its own tests (test_ienks.py)."""
+    return solvers.make("enks", **{**untuned("enks"), "smoother": "sequential", **options})
 
 def _linear_problem(H=15, u_box=1e3):
     return tracking_problem(H, u_box)
@@ -120,7 +121,7 @@ def test_closed_loop_overtake(N, H, overtake):
     # the algorithm with its code defaults (the paper's barrier), not whatever tuning chose
     from solvers.enks import EnKS
 
-    ep = enkmp.closed_loop(overtake, EnKS(ensemble=N), steps=120, horizon=H, seed=0)
+    ep = enkmp.closed_loop(overtake, EnKS(ensemble=N, smoother="sequential"), steps=120, horizon=H, seed=0)
     m = enkmp.metrics.summarize(ep)
     assert m["collisions"] == 0 and m["margin_violations"] == 0, m
     # The harness rejects a plan whose prediction violates a constraint anywhere in the horizon.
@@ -135,10 +136,10 @@ def test_closed_loop_overtake(N, H, overtake):
     assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]  # it has passed the first vehicle
 
 
-def test_closed_loop_is_deterministic_for_a_seed(overtake):
-    a = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=4)
-    b = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=4)
-    c = enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=5)
+@pytest.mark.parametrize("smoother", ["sequential", "ienks"])
+def test_closed_loop_is_deterministic_for_a_seed(overtake, smoother):
+    a, b, c = (enkmp.closed_loop(overtake, _enks(ensemble=50, smoother=smoother), steps=30, seed=seed)
+               for seed in (4, 4, 5))
     np.testing.assert_array_equal(a.states, b.states)
     assert not np.array_equal(a.controls, c.controls)
 
@@ -318,23 +319,36 @@ def test_sqrt_update_matches_the_kalman_update():
     np.testing.assert_allclose(np.cov(Z, rowvar=False), P - K @ Hm @ P, atol=1e-12)
 
 
-def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake):
-    """A nonlinear problem (the NN car, the barriers) whose optimum Ipopt finds: three ES-MDA
-    passes end nearer it in cost than one pass at the same N, averaged over seeds."""
+ITERATED = [  # (options, the iteration count's name, N, seeds, at most this far above Ipopt's cost with 5 iterations)
+    ({"update": "sqrt"}, "passes", 100, 10, None),  # ES-MDA
+    ({"smoother": "ienks", "beta": 50.0}, "cold_passes", 50, 5, 0.01),  # Gauss-Newton from a cold start
+]
+
+
+@pytest.mark.parametrize("options, count, N, seeds, near", ITERATED, ids=["es-mda", "ienks"])
+def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake, options, count, N, seeds, near):
+    """A nonlinear problem (the NN car, the barriers) whose optimum Ipopt finds: five
+    iterations (ES-MDA passes, or Gauss-Newton iterations) end nearer it in cost than one at
+    the same N, averaged over seeds; the Gauss-Newton ones within 1 % of it (the barrier is
+    soft, so a little below Ipopt's hard-constrained cost is possible)."""
     p = overtake.problem_at(0, overtake.x0, horizon=15)
     best = solvers.make("ipopt").plan(p)
     assert best.status == "ok"
 
-    def mean_cost(passes):
+    def mean_cost(iterations):
         costs = []
-        for seed in range(10):
-            planner = _enks(ensemble=100, update="sqrt", passes=passes)
+        for seed in range(seeds):
+            planner = _enks(ensemble=N, **options, **{count: iterations})
             planner.reset(seed)
             costs.append(planner.plan(p).cost)
         return float(np.mean(costs))
 
-    one, three = mean_cost(1), mean_cost(3)
-    assert best.cost <= three < one, (best.cost, one, three)
+    one, five = mean_cost(1), mean_cost(5)
+    assert five < one, (best.cost, one, five)
+    if near is None:
+        assert best.cost <= five, (best.cost, five)
+    else:
+        assert abs(five - best.cost) < near * best.cost, (best.cost, one, five)
 
 
 def test_shifted_warm_start_uses_every_block(overtake):
@@ -358,15 +372,20 @@ def test_shifted_warm_start_uses_every_block(overtake):
 
 def test_variants_are_named_and_checked():
     assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"  # the tuned defaults go unnamed
-    name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic").name
-    assert name == "enks[ensemble=50,draws=antithetic,passes=3,update=sqrt,warm_start=shifted]"
+    name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic",
+                        smoother="sequential").name
+    assert name == "enks[ensemble=50,draws=antithetic,passes=3,smoother=sequential,update=sqrt,warm_start=shifted]"
     assert solvers.make("enks", ensemble=50, fixed_draws=True).name == "enks[ensemble=50,fixed_draws=True]"
     for key in ("fixed_draws", "bound_barrier", "return_covariance"):
         with pytest.raises(ValueError, match=f"{key} must be true or false, got 'False'"):
             _enks(**{key: "False"})  # a string would read as True
-    for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol")):
+    for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol"),
+                       ("smoother", "4dvar"), ("perturbation", 0.0), ("cold_passes", 0)):
         with pytest.raises(ValueError, match=key):
             _enks(**{key: value})
+    for key, value in (("update", "sqrt"), ("warm_start", "shifted"), ("return_covariance", True)):
+        with pytest.raises(ValueError, match=f"{key}=.* is an option of the sequential smoother"):
+            solvers.make("enks", smoother="ienks", **{key: value})
 
 
 class DtypeWatch:
@@ -402,8 +421,17 @@ def test_float32_is_float32_all_the_way(overtake, monkeypatch):
         seen.update((xu.dtype, out.dtype))
         return out
     monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict", watched_predict)
-    for update in ("perturbed", "sqrt"):
-        planner = _enks(ensemble=50, dtype="float32", update=update)
+    original_all = solvers.virtual_system.VirtualSystem.predict_all
+
+    def watched_predict_all(self, x, u, *args, **kwargs):
+        out = original_all(self, x, u, *args, **kwargs)
+        seen.update((x.dtype, u.dtype, out.dtype))
+        return out
+    monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict_all", watched_predict_all)
+    # smoother="ienks": the model passes, constraints and measurement map; its k x k solves
+    # are float64 on purpose
+    for options in ({"update": "perturbed"}, {"update": "sqrt"}, {"smoother": "ienks"}):
+        planner = _enks(ensemble=50, dtype="float32", **options)
         planner._models[id(problem.model)] = (problem.model, types.SimpleNamespace(step=step))
         plan = planner.plan(problem)
         assert np.all(np.isfinite(plan.controls))

@@ -1,0 +1,157 @@
+"""smoother="ienks" (Gauss-Newton in the ensemble's subspace) against exact answers: the
+linear-Gaussian optimum, the batched measurement map, Ipopt's optimum on a nonlinear problem."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import enkmp
+import solvers
+from conftest import gaussian_optimum, qp_optimum, tracking_problem, untuned
+from solvers.virtual_system import VirtualSystem
+from test_enks import _off_road_start
+
+
+def _ienks(**options):
+    """The iterative smoother with its code defaults where tuning chose others."""
+    return solvers.make("enks", **{**untuned("enks"), "smoother": "ienks", **options})
+
+
+def test_one_iteration_reaches_the_linear_gaussian_optimum_once_the_directions_span():
+    """Linear model, no barrier: J is quadratic, so one Gauss-Newton step is exact once the
+    N - 1 perturbations span the (H+1) nu controls; with fewer it is the best point of their
+    span, and the error falls as N grows."""
+    p = tracking_problem(15)
+    u_qp = qp_optimum(p)
+    np.testing.assert_allclose(u_qp, gaussian_optimum(p), atol=1e-6)
+    n = (p.horizon + 1) * p.nu
+    errors = {}
+    for N in (4, 9, 13, n + 1, 3 * n):
+        e = []
+        for seed in range(3):
+            planner = _ienks(ensemble=N, bound_barrier=False, cold_passes=1)
+            planner.reset(seed)
+            e.append(np.abs(planner.plan(p).controls - u_qp).max())
+        errors[N] = float(np.mean(e))
+    assert errors[n + 1] < 1e-7 and errors[3 * n] < 1e-9, errors
+    assert errors[4] > errors[9] > errors[13] > 1e-3, errors  # a subspace: not yet the optimum
+    # from any warm start: the step is to the optimum, not only by the measurements' pull
+    warm = dataclasses.replace(p, warm_start=np.random.default_rng(1).normal(0, 1, (p.horizon + 1, p.nu)))
+    np.testing.assert_allclose(_ienks(ensemble=n + 5, bound_barrier=False).plan(warm).controls, u_qp, atol=1e-7)
+    # iterations in fresh subspaces converge there too
+    planner = _ienks(ensemble=9, bound_barrier=False, cold_passes=40)
+    assert np.abs(planner.plan(p).controls - u_qp).max() < 1e-4
+
+
+def test_the_perturbation_size_does_not_matter_for_a_linear_model():
+    p = tracking_problem(10)
+    u_qp = qp_optimum(p)
+    for eps in (1e-4, 1e-2, 1.0):
+        plan = _ienks(ensemble=40, bound_barrier=False, cold_passes=1, perturbation=eps).plan(p)
+        np.testing.assert_allclose(plan.controls, u_qp, atol=1e-7)
+
+
+def test_the_batched_measurement_map_equals_the_per_step_one(overtake):
+    """`VirtualSystem.predict_all` (one call for every t, member-last storage) against
+    `predict` at each t, raw and whitened, with the t = 0 state-only rows left out."""
+    x = np.array(overtake.x0, dtype=float) - [0, 2.4, 0, 0]  # near the edge: the road rows are state-only
+    p = overtake.problem_at(30, x, horizon=12)
+    vs = VirtualSystem(p, 1.0, 20.0, 0.01)
+    rng = np.random.default_rng(0)
+    X = p.x0 + rng.normal(0, [2.0, 1.0, 0.1, 1.0], (13, 7, 4))
+    U = rng.normal(0, 0.2, (13, 7, 2))
+    raw, white = vs.predict_all(X, U), vs.predict_all(X, U, whitened=True, buffers={})
+    for t in range(13):
+        h = vs.predict(np.concatenate([X[t], U[t]], axis=-1), t)
+        rows = vs.rows(t)
+        np.testing.assert_allclose(raw[t][:, rows], h, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(white[t][:, rows], (h - vs.observation(t)) / vs.noise_at(t), rtol=1e-12, atol=1e-12)
+    assert not vs.used0.all()
+    np.testing.assert_array_equal(white[0][:, ~vs.used0], 0.0)
+
+
+def test_the_line_search_never_raises_the_objective(overtake):
+    """Each iteration keeps the iterate unless a step length lowers J; the plan's J is at most
+    the warm start's, however bad the warm start is."""
+    p = overtake.problem_at(0, overtake.x0, horizon=20)
+    bad = np.tile([1.5, 0.3], (21, 1))  # full throttle, hard left: through the barriers
+    warm = dataclasses.replace(p, warm_start=bad)
+    vs = VirtualSystem(warm, 1.0, 20.0, 0.01)
+    planner = _ienks(ensemble=30, passes=1)
+
+    def objective(controls):
+        states = np.array(warm.rollout(controls))
+        e = vs.predict_all(states[:, None, :], controls[:, None, :], whitened=True)
+        v = controls @ np.linalg.inv(vs.control_chol).T
+        return 0.5 * float(np.sum(e * e) + np.sum(v * v))
+
+    start = objective(np.clip(bad, p.u_min, p.u_max))
+    # a cold start at H = 60, N = 50 (full Gauss-Newton steps in 49 of 122 directions
+    # overshoot: without the line search J grew to ~1e9 there)
+    cold = overtake.problem_at(0, overtake.x0, horizon=60)
+    vs60 = VirtualSystem(cold, 1.0, 20.0, 0.01)
+    zero = np.zeros((61, 2))
+    e = vs60.predict_all(np.array(cold.rollout(zero))[:, None, :], zero[:, None, :], whitened=True)
+    plan = _ienks(ensemble=50).plan(cold)
+    assert plan.info["objective"] <= 0.5 * float(np.sum(e * e))
+    for seed in range(5):
+        planner.reset(seed)
+        plan = planner.plan(warm)
+        assert plan.info["objective"] <= start
+        np.testing.assert_allclose(objective(plan.controls), plan.info["objective"], rtol=1e-9)
+        assert plan.info["step"] in (1.0, 0.5, 0.25, 0.1)
+    # from a good warm start (Ipopt's plan) with a coarse bundle some steps are worse at every
+    # length: then the iterate stays (measured: seeds 3 and 4 of 5)
+    optimal = dataclasses.replace(p, warm_start=solvers.make("ipopt").plan(p).controls)
+    steps = []
+    for seed in range(5):
+        planner = _ienks(ensemble=30, perturbation=0.3)
+        planner.reset(seed)
+        plan = planner.plan(optimal)
+        assert plan.info["objective"] <= objective(optimal.warm_start) + 1e-9
+        steps.append(plan.info["step"])
+    assert 0.0 in steps, steps
+
+
+def test_control_box_bites():
+    tight = tracking_problem(15, 0.5)
+    plan = _ienks(ensemble=40, beta=20.0).plan(tight)
+    assert plan.controls.max() <= 0.5 and plan.info["objective"] > 0
+    free = _ienks(ensemble=40, bound_barrier=False).plan(tracking_problem(15, 1e3))
+    assert free.controls.max() > 0.9  # what the box takes away
+
+
+@pytest.mark.parametrize("H", [40, 60])
+@pytest.mark.parametrize("N", [50, 200])
+def test_closed_loop_overtake(N, H, overtake):
+    """The code defaults, 120 steps: no collision, margin violation or rejected plan, and past
+    the first vehicle (Algorithm 1 brakes through most of N = 50, H = 60: test_enks.py)."""
+    ep = enkmp.closed_loop(overtake, _ienks(ensemble=N), steps=120, horizon=H, seed=0)
+    m = enkmp.metrics.summarize(ep)
+    assert m["collisions"] == 0 and m["margin_violations"] == 0 and m["off_road"] == 0, m
+    assert m["failures"] == 0, m
+    s, _ = overtake.road.project(ep.states[-1, :2])
+    assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]
+
+
+def test_cold_starts_iterate_more(overtake):
+    p = overtake.problem_at(0, overtake.x0, horizon=10)
+    planner = _ienks(ensemble=30, passes=2, cold_passes=6)
+    plan = planner.plan(p)
+    assert plan.info["passes"] == 6
+    warm = overtake.problem_at(1, overtake.plant_step(overtake.x0, plan.u), horizon=10,
+                               warm_start=solvers.shift(plan.controls))
+    assert planner.plan(warm).info["passes"] == 2
+
+
+def test_no_update_from_what_the_plan_cannot_change(overtake):
+    """Ego 0.3 m past the road edge (test_enks.py's case): the plan stays in the box and
+    brings the car back on the road."""
+    x = _off_road_start(overtake)
+    p = overtake.problem_at(0, x, horizon=20)
+    for seed in range(3):
+        planner = _ienks(ensemble=100)
+        planner.reset(seed)
+        plan = planner.plan(p)
+        g = p.constraint_values(plan.states, plan.controls)
+        assert g[3:].max() < 0.0, (seed, g[3:].max())
