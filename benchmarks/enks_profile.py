@@ -2,7 +2,7 @@
 
 The parts are the step's calls into the pieces it is made of, each wrapped in a timer
 (benchmark-side only: `solvers/` is not changed). A part's time excludes the timed parts it
-calls (the line search's model passes count as line search, not as model passes):
+calls, and model passes on fewer than N members (the line search's) count as line search:
 
 - set-up:        building the virtual system (barrier constants, observations) per step;
 - draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20;
@@ -68,10 +68,14 @@ class _Timed:
 
 
 class _TimedModel:
-    """The planner's model with its `step` timed; everything else passes through."""
+    """The planner's model with its `step` timed: on the planner's N members as "model
+    passes" (the floor's work), on fewer (the line search's candidates) as "line search";
+    everything else passes through."""
 
-    def __init__(self, model, timer):
-        self._model, self.step = model, timer.wrap("model passes", model.step)
+    def __init__(self, model, timer, members: int):
+        full, few = timer.wrap("model passes", model.step), timer.wrap("line search", model.step)
+        self._model = model
+        self.step = lambda x, u: (full if len(x) >= members else few)(x, u)
 
     def __getattr__(self, name):
         return getattr(self._model, name)
@@ -92,7 +96,7 @@ def instrument(planner, timer):
     wrapped = {"_normal": "draws", "_gain": "gains", "_gauss_newton_step": "gains", "_line_search": "line search"}
     for name, part in wrapped.items():
         setattr(planner, name, timer.wrap(part, getattr(planner, name)))
-    planner._model = lambda model: _TimedModel(model_of(model), timer)
+    planner._model = lambda model: _TimedModel(model_of(model), timer, planner.ensemble)
     solvers.enks.VirtualSystem = TimedVirtualSystem
     plan_cls.from_controls = classmethod(timer.wrap("rollout", original_from_controls.__func__))
 

@@ -18,14 +18,29 @@ EXTRA_PLANNERS = _extra_planners()  # every registered planner beyond the paper'
 EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
-def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake"):
+def algorithm_1() -> dict:
+    """The options of the paper's Algorithm 1 (``smoother="sequential"``) as it was tuned,
+    under the same protocol as every planner, while it was `enks`'s default: the record
+    ``solvers/tuned/enks_sequential.json``. `enks`'s default is now the iterative smoother,
+    whose own tuned settings `solvers.make("enks")` reads; these rows keep the paper's
+    algorithm in the comparison with its own tuning."""
+    import json
+
+    import solvers
+
+    record = json.loads((Path(solvers.__file__).parent / "tuned" / "enks_sequential.json").read_text())
+    return {"smoother": "sequential", **record["options"]}
+
+
+def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake",
+         options: dict | None = None):
     """The RunSpec of one run of the comparison (ensemble None for a planner without one)."""
     import scenarios
     import solvers
     from enkmp.sweep import RunSpec
 
     sc = scenarios.load(scenario)
-    return RunSpec(sc.name, sc.config, sc.source, planner, {}, int(horizon),
+    return RunSpec(sc.name, sc.config, sc.source, planner, dict(options or {}), int(horizon),
                    ensemble if solvers.takes(planner, "ensemble") else None, int(seed), int(steps))
 
 
@@ -53,6 +68,8 @@ def label(record: dict) -> str:
     names = {"ipopt": "Optimization (Ipopt)", "enks": "EnKS", "particle": "Particle", "mppi": "MPPI",
              "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)"}
     name = names.get(planner, planner)
+    if planner == "enks" and record["config"]["planner_options"].get("smoother") == "sequential":
+        name = "EnKS, Algorithm 1"
     return name if N is None else f"{name} (N = {N})"
 
 

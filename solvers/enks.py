@@ -307,8 +307,8 @@ class EnKS:
                 steps.append(length)
         if not (np.all(np.isfinite(U)) and np.isfinite(J0)):
             raise FloatingPointError("enks: the iterate became non-finite (the model or a constraint returned NaN or inf)")
-        if states is not None and (model is not problem.model):
-            states = None  # a float32 copy's rollout: the plan states come from problem.model
+        if states is not None and self.dtype != "float64" and hasattr(problem.model, "astype"):
+            states = None  # the float32 copy's rollout (`_model`): the plan states come from problem.model
         info = dict(measurements=vs.size, passes=iterations, objective=J0, step=steps[-1])
         return Plan.from_controls(problem, U, states=states, **info)
 

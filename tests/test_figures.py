@@ -37,9 +37,13 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
     text = paths[0].read_text()
     records = {r["planner"]: r for r in store.runs(steps=5, horizon=10)}
     ipopt, enks = records["ipopt"], records["enks[ensemble=20]"]
-    row = next(line for line in text.splitlines() if "EnKS (N = 20)" in line).split("|")
+    row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
     assert row[3].strip() == f"{enks['total_cost']:,.1f}" and row[4].strip() == f"{enks['mean_solve_time_s']:.4f}"
     assert row[5].strip() == f"{100 * (enks['total_cost'] / ipopt['total_cost'] - 1):+.1f}"
+    # the paper's Algorithm 1 beside it, with its own tuned options
+    paper = next(r for r in store.runs(steps=5, horizon=10) if "smoother=sequential" in r["planner"])
+    row = next(line for line in text.splitlines() if "| EnKS, Algorithm 1 (N = 20)" in line).split("|")
+    assert row[3].strip() == f"{paper['total_cost']:,.1f}" and paper["total_cost"] != enks["total_cost"]
     assert "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
