@@ -2,7 +2,7 @@
 
 The parts are the step's calls into the pieces it is made of, each wrapped in a timer
 (benchmark-side only: `solvers/` is not changed). A part's time excludes the timed parts it
-calls, and model passes on fewer than N members (the line search's) count as line search:
+calls, but the line search's model passes count as line search, not as the floor's:
 
 - set-up:        building the virtual system (barrier constants, observations) per step;
 - draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20;
@@ -11,7 +11,8 @@ calls, and model passes on fewer than N members (the line search's) count as lin
 - measurements:  the measurement map h(z) for every t (reference rows and barriers, eq. 10-11);
 - gains:         the per-step gain solves (innovations, anomalies, P_t^{-1} A_t', eq. 21-23),
                  or smoother="ienks"'s Gauss-Newton step (the regression and its k x k solve);
-- line search:   smoother="ienks"'s batched rollout of the step lengths and their objective;
+- line search:   smoother="ienks"'s batched rollout of the step lengths and their objective
+                 (its measurement call counts as measurements);
 - rollout:       the final plan's rollout and cost under the model (`Plan.from_controls`);
 - updates, rest: the ensemble updates Z += D_t (G_t Z), the backward accumulation of the
                  smoothed means, clipping and bookkeeping (the step minus the parts above).
@@ -50,6 +51,7 @@ class _Timed:
     def __init__(self):
         self.seconds = defaultdict(float)
         self._inner = []  # per open timed call: the seconds spent in timed calls inside it
+        self.in_line_search = False
 
     def wrap(self, part, fn):
         seconds, inner = self.seconds, self._inner
@@ -68,14 +70,14 @@ class _Timed:
 
 
 class _TimedModel:
-    """The planner's model with its `step` timed: on the planner's N members as "model
-    passes" (the floor's work), on fewer (the line search's candidates) as "line search";
+    """The planner's model with its `step` timed: as "model passes" (the floor's work), or
+    as "line search" while the planner's `_line_search` runs (its candidates' rollout);
     everything else passes through."""
 
-    def __init__(self, model, timer, members: int):
+    def __init__(self, model, timer):
         full, few = timer.wrap("model passes", model.step), timer.wrap("line search", model.step)
         self._model = model
-        self.step = lambda x, u: (full if len(x) >= members else few)(x, u)
+        self.step = lambda x, u: (few if timer.in_line_search else full)(x, u)
 
     def __getattr__(self, name):
         return getattr(self._model, name)
@@ -96,7 +98,16 @@ def instrument(planner, timer):
     wrapped = {"_normal": "draws", "_gain": "gains", "_gauss_newton_step": "gains", "_line_search": "line search"}
     for name, part in wrapped.items():
         setattr(planner, name, timer.wrap(part, getattr(planner, name)))
-    planner._model = lambda model: _TimedModel(model_of(model), timer, planner.ensemble)
+    line_search = planner._line_search
+
+    def flagged(*args, **kwargs):
+        timer.in_line_search = True
+        try:
+            return line_search(*args, **kwargs)
+        finally:
+            timer.in_line_search = False
+    planner._line_search = flagged
+    planner._model = lambda model: _TimedModel(model_of(model), timer)
     solvers.enks.VirtualSystem = TimedVirtualSystem
     plan_cls.from_controls = classmethod(timer.wrap("rollout", original_from_controls.__func__))
 

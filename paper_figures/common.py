@@ -19,17 +19,10 @@ EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:
 
 
 def algorithm_1() -> dict:
-    """The options of the paper's Algorithm 1 (``smoother="sequential"``) as it was tuned,
-    under the same protocol as every planner, while it was `enks`'s default: the record
-    ``solvers/tuned/enks_sequential.json``. `enks`'s default is now the iterative smoother,
-    whose own tuned settings `solvers.make("enks")` reads; these rows keep the paper's
-    algorithm in the comparison with its own tuning."""
-    import json
-
-    import solvers
-
-    record = json.loads((Path(solvers.__file__).parent / "tuned" / "enks_sequential.json").read_text())
-    return {"smoother": "sequential", **record["options"]}
+    """The options that select the paper's Algorithm 1 (``smoother="sequential"``); `solvers.make`
+    fills in its own tuned settings (``solvers/tuned/enks_sequential.json``, tuned under the
+    same protocol as every planner while it was `enks`'s default)."""
+    return {"smoother": "sequential"}
 
 
 def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake",
@@ -68,8 +61,9 @@ def label(record: dict) -> str:
     names = {"ipopt": "Optimization (Ipopt)", "enks": "EnKS", "particle": "Particle", "mppi": "MPPI",
              "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)"}
     name = names.get(planner, planner)
-    if planner == "enks" and record["config"]["planner_options"].get("smoother") == "sequential":
-        name = "EnKS, Algorithm 1"
+    if planner == "enks":  # the two smoothers (solvers.enks)
+        smoother = record["config"]["planner_options"].get("smoother")
+        name = {"sequential": "EnKS, Algorithm 1", "ienks": "EnKS, iterative"}.get(smoother, name)
     return name if N is None else f"{name} (N = {N})"
 
 
@@ -83,10 +77,11 @@ def conditions(records: list[dict]) -> str:
     import solvers
 
     alone = all(r["concurrent"] == 1 for r in records)
+    def tuned(r):
+        return solvers.tuned(r["config"]["planner"], r["config"]["planner_options"])
+
     untuned = sorted({r["config"]["planner"] for r in records
-                      if not solvers.tuned(r["config"]["planner"])
-                      or any(r["config"]["planner_options"].get(k) != v
-                             for k, v in solvers.tuned(r["config"]["planner"]).items())})
+                      if not tuned(r) or any(r["config"]["planner_options"].get(k) != v for k, v in tuned(r).items())})
     settings = "tuned settings (solvers/tuned)" + (f", except {', '.join(untuned)}" if untuned else "")
     dtypes = (r["config"]["planner_options"].get("dtype", "float64") for r in records)
     return (f"{one((r['steps'] for r in records), 'steps')} steps of {one((r['scenario'] for r in records), 'scenarios')}, "

@@ -2,7 +2,8 @@
 
     python -m paper_figures.tuning_table [--dir solvers/tuned]
 
-One row per record: the space, the budget, the code defaults' score (trial 0, which
+One row per record (a record's ``fixed_options``, such as ``smoother = sequential`` for
+Algorithm 1's, named beside the planner): the space, the budget, the code defaults' score (trial 0, which
 `enkmp tune` always enqueues) and the chosen settings' score, with the unsafe steps
 (collision, margin violation, off-road state or failure) summed over the episodes.
 """
@@ -47,7 +48,9 @@ def row(record: dict) -> str:
         tuned = f"{_settings(chosen['options'])}: {chosen['objective']:,.1f} ({sum(chosen['unsafe_steps'])} unsafe)"
     b = record["budget"]
     budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}"
-    return f"| `{record['planner']}` | {space} | {budget} | {default} | {tuned} |"
+    fixed = record.get("fixed_options", {})
+    name = f"`{record['planner']}`" + (f" ({_settings(fixed)})" if fixed else "")
+    return f"| {name} | {space} | {budget} | {default} | {tuned} |"
 
 
 def table(directory: Path) -> str:

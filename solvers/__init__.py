@@ -8,7 +8,8 @@
 dependency (CasADi, torch) is needed only by the planner that uses it.
 
 Tuned defaults: `make` starts from the constructor's defaults overridden by the committed
-file ``solvers/tuned/<name>.json`` (written by ``enkmp tune``) where there is one, so the
+file ``solvers/tuned/<name>.json`` (written by ``enkmp tune``) where there is one (or by a
+variant's record ``<name>_<variant>.json`` when the options select that variant: `tuned`), so the
 CLI, sweeps, asv and the figures all run every planner with its tuned settings. A planner
 class constructed directly keeps its code defaults; its stable name then spells out
 every option that differs from the tuned ones, so two configurations never share a name.
@@ -65,18 +66,42 @@ def _tuned_file(name: str) -> dict:
     path = TUNED_DIR / f"{name}.json"
     if not path.is_file():
         return {}
+    return _read_record(path)
+
+
+def _read_record(path: Path) -> dict:
     try:
         record = json.loads(path.read_text())
         options = dict(record["options"])
+        fixed = dict(record.get("fixed_options", {}))
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"tuned settings {path}: not an `enkmp tune` record ({exc})") from None
-    return {"options": options, "record": record}
+    return {"options": options, "fixed": fixed, "record": record}
 
 
-def tuned(name: str) -> dict:
-    """The tuned options of planner `name` (from ``solvers/tuned/<name>.json``; {} if none)."""
+@functools.lru_cache(maxsize=None)
+def _variant_files(name: str) -> tuple:
+    """The records ``solvers/tuned/<name>_<variant>.json`` of planner `name` that say which
+    options they were tuned under (``fixed_options``), e.g. Algorithm 1's for enks."""
+    found = []
+    for path in sorted(TUNED_DIR.glob(f"{name}_*.json")):
+        entry = _read_record(path)
+        if entry["record"].get("planner") == name and entry["fixed"]:
+            found.append(entry)
+    return tuple(found)
+
+
+def tuned(name: str, options: dict | None = None) -> dict:
+    """The tuned options of planner `name` for a configuration that sets `options`: those of
+    the variant record whose ``fixed_options`` `options` all give (``enks_sequential.json``
+    for ``smoother="sequential"``), else of ``solvers/tuned/<name>.json``; {} if none. So a
+    variant runs with the settings tuned for it, not with another variant's."""
     if name not in _REGISTRY:
         return {}
+    options = options or {}
+    for entry in _variant_files(name):
+        if all(k in options and options[k] == v for k, v in entry["fixed"].items()):
+            return dict(entry["options"])
     return dict(_tuned_file(name).get("options", {}))
 
 
@@ -89,7 +114,7 @@ def make(name: str, **options) -> Planner:
         if key not in params:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
-    return cls(**dict(tuned(name), **options))
+    return cls(**dict(tuned(name, options), **options))
 
 
 def code_defaults(name: str) -> dict:
@@ -125,7 +150,7 @@ def stable_name(base: str, cls: type, always: tuple[str, ...] = (), **values) ->
     defaults are read from the signature and the tuned file, never copied."""
     reference = _defaults(cls)
     if base in _REGISTRY and _resolve(base) is cls:
-        reference.update(tuned(base))
+        reference.update(tuned(base, values))
     shown = {k: v for k, v in values.items() if k in always or k not in reference or v != reference[k]}
     return planner_id(base, shown, always)
 
@@ -142,4 +167,4 @@ def options_of(name: str, **options) -> dict:
     """Every constructor option of planner `name` with the value it takes given `options`
     (the defaults filled in): what a results store must key on, so that changing a default
     never reuses an old result."""
-    return dict(defaults(name), **options)
+    return dict(_defaults(_resolve(name)), **tuned(name, options), **options)

@@ -1,4 +1,5 @@
-"""The Ensemble Kalman Motion Planner: NMPC solved by a sequential ensemble Kalman smoother.
+"""The Ensemble Kalman Motion Planner: NMPC solved by an ensemble Kalman smoother, the
+paper's sequential one (Algorithm 1) or an iterative one in Gauss-Newton form (the default).
 
 Equation numbers are those of the paper (Askari, Wang, Deshpande and Fang), counted in
 /work/shared/paper/enks_motion_planning.tex: the NMPC problem (7), the virtual system (8),
@@ -65,16 +66,21 @@ def sqrt_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarray, n
 
 class EnKS:
     """Ensemble Kalman Motion Planner (Askari, Wang, Deshpande and Fang, "Motion Planning for
-    Autonomous Vehicles: When Model Predictive Control Meets Ensemble Kalman Smoothing",
-    Algorithm 1), with the sequential smoother of Evensen and van Leeuwen (MWR, 2000), and
-    options from the later ensemble-smoothing literature (defaults: Algorithm 1, which was
-    the best of them in closed loop on `overtake`: 250 steps, seed 0, N = 200, H = 40, total
-    cost 166.4 against 174.8 for passes=2, 188.8 for update="sqrt", 210.2 for
-    warm_start="shifted", 166.3 for draws="antithetic" (which lost at N = 100 and 50:
-    its pairs give only N/2 independent directions); see the README's "EnKS variants").
+    Autonomous Vehicles: When Model Predictive Control Meets Ensemble Kalman Smoothing"), with
+    two smoothers of the same virtual system (`smoother`):
 
-    The NMPC problem (7) becomes the virtual system (12) of `solvers.virtual_system`; one
-    forward pass over t = 0..H propagates the ensemble of augmented states [x_t; u_t]
+    - "ienks" (default): Gauss-Newton iterations on the virtual system's negative
+      log-posterior over the horizon, with the sensitivities from an ensemble of small
+      perturbations of the iterate (`_plan_ienks`: the iterative ensemble Kalman smoother's
+      bundle form, with the prior in closed form). On `overtake` (500 steps, seed 0, tuned)
+      it comes within 0.6 % (H = 40) and 2.1 % (H = 60) of Ipopt's closed-loop cost at N = 200
+      with Ipopt's smoothness, where Algorithm 1 is 38-384 % above it (README, Table I).
+    - "sequential": the paper's Algorithm 1, the sequential smoother of Evensen and van
+      Leeuwen (MWR, 2000), with options from the later ensemble-smoothing literature
+      (`passes`, `update`, `warm_start`, `draws`, `fixed_draws`; the README's "EnKS variants").
+
+    Algorithm 1: the NMPC problem (7) becomes the virtual system (12) of
+    `solvers.virtual_system`; one forward pass over t = 0..H propagates the ensemble of augmented states [x_t; u_t]
     (eq. 17), forms perturbed predicted measurements (eq. 20) and updates every member of
     the stacked trajectory with the cross-covariance gain (eq. 22-23). The plan is the
     smoothed mean (24a) of the controls, clipped to the bounds (the barrier is soft), and
@@ -92,24 +98,33 @@ class EnKS:
                        beta = 20 was the best of beta in {2, 5, 10, 20}, r_eta in {0.001, ..., 0.1}
                        on 250 steps of `overtake` (N = 50, 100, 200; H = 40, 60).
     r_eta:             variance of the barrier measurement noise eta (R_eta = r_eta I, eq. 10).
-    init_spread:       scale of the first control ensemble's spread, in units of the prior
+    init_spread:       [sequential] scale of the first control ensemble's spread, in units of the prior
                        std Q^{-1/2}, when there is no previous ensemble to warm start from.
     bound_barrier:     include the control bounds (eq. 5) as barrier measurements.
-    passes:            K >= 1 passes over the horizon (ES-MDA, Emerick and Reynolds, Computers
-                       & Geosciences 2013): each pass starts from the previous pass's smoothed
-                       control ensemble, its measurement noise covariance multiplied by
-                       alpha_i = K (sum 1/alpha_i = 1: the passes together assimilate the
-                       data once, so for a linear-Gaussian problem K passes equal one as
-                       N -> inf), perturbations redrawn each pass. K = 1: Algorithm 1.
-    update:            "perturbed" (eq. 20-23, the paper's) or "sqrt", the deterministic
+    smoother:          "ienks" or "sequential" (above). The options marked [sequential] are
+                       refused with "ienks" when set away from their defaults, and those
+                       marked [ienks] with "sequential".
+    passes:            "ienks": Gauss-Newton iterations per planning step with a warm start.
+                       "sequential": K >= 1 passes over the horizon (ES-MDA, Emerick and
+                       Reynolds, Computers & Geosciences 2013): each pass starts from the
+                       previous pass's smoothed control ensemble, its measurement noise
+                       covariance multiplied by alpha_i = K (sum 1/alpha_i = 1: the passes
+                       together assimilate the data once, so for a linear-Gaussian problem K
+                       passes equal one as N -> inf), perturbations redrawn each pass. K = 1:
+                       Algorithm 1.
+    perturbation:      [ienks] the bundle's perturbation size eps, in units of the prior std
+                       Q^{-1/2} (finite differences: small; tuned).
+    cold_passes:       [ienks] iterations when the problem has no warm start (the first step,
+                       and after a fallback to the brake).
+    update:            [sequential] "perturbed" (eq. 20-23, the paper's) or "sqrt", the deterministic
                        ensemble transform (`sqrt_update`; Hunt et al. 2007, Sakov and Oke 2008):
                        no perturbed measurements, so no perturbation noise in small ensembles.
-    warm_start:        "paper": u_0's members are the previous solve's smoothed u_1 members
+    warm_start:        [sequential] "paper": u_0's members are the previous solve's smoothed u_1 members
                        re-centred on ``problem.warm_start[0]`` (Algorithm 1 line 9); "shifted":
                        every block's members are the previous smoothed ensemble shifted by one
                        step (u_t from u_{t+1}, re-centred on ``problem.warm_start[t]``; the new
                        tail u_H from u_H plus fresh prior noise).
-    draws:             "independent" or "antithetic" (members in +/- pairs for the control prior
+    draws:             [sequential] "independent" or "antithetic" (members in +/- pairs for the control prior
                        and the perturbations, so their sample means are exactly zero).
     fixed_draws:       the same random numbers at every planning step (common random numbers:
                        the generator restarts from the seed of `reset` at each `plan`), so the
@@ -118,7 +133,7 @@ class EnKS:
                        deterministic function of the problem and the previous plan. False:
                        fresh draws each step (Algorithm 1).
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
-    return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
+    return_covariance: [sequential] put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
     seed:              seeds the generator until `reset` reseeds it.
     """
@@ -139,12 +154,18 @@ class EnKS:
                                     ("dtype", dtype, ("float64", "float32"))):
             if value not in allowed:
                 raise ValueError(f"enks: {key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
-        if smoother == "ienks":
-            for key, value, default in (("update", update, "perturbed"), ("warm_start", warm_start, "paper"),
-                                        ("return_covariance", return_covariance, False)):
-                if value != default:
-                    raise ValueError(f"enks: {key}={value!r} is an option of the sequential smoother; "
-                                     f"smoother='ienks' takes only {key}={default!r}")
+        # an option the chosen smoother ignores is refused (away from its default), so that two
+        # names never run the same planner; `draws="antithetic"` would give the bundle only
+        # N/2 independent directions (a singular regression)
+        ignored = {"ienks": (("update", update, "perturbed"), ("warm_start", warm_start, "paper"),
+                             ("draws", draws, "independent"), ("init_spread", init_spread, 1.0),
+                             ("return_covariance", return_covariance, False)),
+                   "sequential": (("perturbation", perturbation, 0.001), ("cold_passes", cold_passes, 5))}
+        for key, value, default in ignored[smoother]:
+            if value != default:
+                other = "sequential" if smoother == "ienks" else "ienks"
+                raise ValueError(f"enks: {key}={value!r} is an option of smoother={other!r}; "
+                                 f"smoother={smoother!r} takes only {key}={default!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
@@ -243,34 +264,41 @@ class EnKS:
         return Plan.from_controls(problem, controls, **info)
 
     def _plan_ienks(self, problem: Problem, vs: VirtualSystem, model, dtype) -> Plan:
-        """smoother="ienks": Gauss-Newton iterations over the whole horizon in the ensemble's
-        subspace (the iterative ensemble Kalman smoother of Bocquet and Sakov, QJRMS 2014, its
-        "bundle" variant; Sakov, Oliver and Bertino, MWR 2012, for the filter).
+        """smoother="ienks": Gauss-Newton iterations over the whole horizon with sensitivities
+        from an ensemble, in the manner of the iterative ensemble Kalman smoother (Bocquet and
+        Sakov, QJRMS 2014, its "bundle" variant; Sakov, Oliver and Bertino, MWR 2012, for the
+        filter), with a projected line search.
 
         The virtual system's negative log-posterior (eq. 8-12) is, with whitened innovations
-        d(U) = R^{-1/2} (y - h(U)) over every measurement of t = 0..H (the state-only rows at
+        e(U) = R^{-1/2} (h(U) - y) over every measurement of t = 0..H (the state-only rows at
         t = 0 left out, as in the sequential pass) and v(U) = the controls whitened by the
         prior (u_t ~ N(0, Q^{-1}), so ||v||^2 = sum_t u_t' Q u_t):
 
-            J(U) = 1/2 ||d(U)||^2 + 1/2 ||v(U)||^2,
+            J(U) = 1/2 ||e(U)||^2 + 1/2 ||v(U)||^2,
 
         the NMPC cost (7) with the constraints as softplus penalties. Each iteration rolls out
         N members: the iterate U itself and N - 1 perturbations U + eps L w_i (L L' = Q^{-1},
-        w_i ~ N(0, I), eps = `perturbation`); their measurement anomalies S_i = (h_i - h_0)
-        / std give the sensitivities by regression on the whitened perturbations W (the
-        bundle's finite differences: exact for a linear h, and spanning every direction once
-        N - 1 >= (H+1) nu). With W = Q_W R_W (thin QR, k = min(N - 1, (H+1) nu) columns) the
-        step Delta v = eps R_W' a minimises the linearised J over that span:
+        w_i ~ N(0, I), eps = `perturbation`); their measurement anomalies S_i = e_i - e_0,
+        regressed on the whitened perturbations, give the sensitivities, and the step
+        minimises the linearised J over the span of the perturbations (`_gauss_newton_step`;
+        every direction once N - 1 >= (H+1) nu). Then `_line_search` takes the best of the
+        step lengths in LINE_SEARCH, clipped to the box, or keeps U if none lowers J.
 
-            (P P' + eps^2 R_W R_W') a = P d_0 - eps R_W v(U),   P = Q_W' S   (k x k)
+        Where it departs from the IEnKS: the prior is the virtual system's own, exact in closed
+        form, not an ensemble's sample covariance, so the ensemble serves the sensitivities
+        only (with N - 1 >= (H+1) nu this is a finite-difference Gauss-Newton method along
+        random directions); the differences are one-sided against the iterate's own member,
+        not against the perturbed members' mean; no posterior ensemble is formed or carried
+        to the next step, only the iterate; and the line search and the projection on the
+        box are added. Consequences the tests hold: for a linear model without barriers (or
+        with inactive ones) and float64, one iteration reaches the optimum exactly once
+        N - 1 >= (H+1) nu, from any warm start and for any eps; J never rises.
 
-        The prior is the virtual system's own, exact in closed form, not the ensemble's sample
-        covariance (which the IEnKS uses when the prior is an ensemble): so a linear-Gaussian
-        problem's optimum is reached in one iteration once N - 1 >= (H+1) nu. The iterate starts
-        at the warm start (the previous plan shifted) and takes `passes` iterations; a cold
-        start (no warm start) takes `cold_passes`. As for the real-time iteration of the
-        gradient planners (Diehl et al. 2005), one iteration per planning step is the point:
-        the receding horizon carries the iterate from step to step.
+        The iterate starts at the warm start (the previous plan shifted) and takes `passes`
+        iterations; a cold start (no warm start) takes `cold_passes`, at the prior mean. As in
+        the real-time iteration of the gradient planners (Diehl et al. 2005), one iteration
+        per planning step is the point: the receding horizon carries the iterate from step
+        to step. The plan is the last iterate, and its states the line search's rollout.
         """
         N, H, nx, nu = self.ensemble, problem.horizon, problem.nx, problem.nu
         H1, n = H + 1, (H + 1) * nu
@@ -307,33 +335,51 @@ class EnKS:
                 steps.append(length)
         if not (np.all(np.isfinite(U)) and np.isfinite(J0)):
             raise FloatingPointError("enks: the iterate became non-finite (the model or a constraint returned NaN or inf)")
-        if states is not None and self.dtype != "float64" and hasattr(problem.model, "astype"):
-            states = None  # the float32 copy's rollout (`_model`): the plan states come from problem.model
+        if self.dtype != "float64":
+            states = None  # a float32 rollout: the plan's states come from problem.model in float64
         info = dict(measurements=vs.size, passes=iterations, objective=J0, step=steps[-1])
         return Plan.from_controls(problem, U, states=states, **info)
 
     def _gauss_newton_step(self, Em: np.ndarray, Wext: np.ndarray, v: np.ndarray, L: np.ndarray) -> np.ndarray:
         """The Gauss-Newton step (H+1, nu) of `_plan_ienks` from the whitened bundle
         measurements Em (M, N) (member 0 the iterate), the whitened perturbations
-        Wext[1:] (N - 1, n) and the iterate's whitened controls v (n,)."""
+        Wext[1:] (N - 1, n) and the iterate's whitened controls v (n,).
+
+        S_i = e_i - e_0 (M,) are the measurement anomalies of the perturbations eps w_i.
+        With N - 1 >= n the sensitivities are the regression J~ = S'W (W'W)^{-1} (M x n,
+        eps times the Jacobian for a linear h), and the step Delta v = eps b solves
+        (J~'J~ + eps^2 I) b = -J~'e_0 - eps v: the restriction of the coefficients c (with
+        Delta v = eps W'c, S'c the linearised change) to c = W alpha, because c in null(W')
+        moves no control and would only fit the finite differences' rounding. With N - 1 < n
+        the same over the span of the directions: W' = Q_W R_W (thin QR), P = S'c's map
+        S'R_W^{-1} in the coordinates g = R_W c, Delta v = eps Q_W g with
+        (P'P + eps^2 I) g = -P'e_0 - eps Q_W'v. Both systems are conditioned like the
+        problem's own J'J + I, not squared by the directions' Gram matrix."""
         N, n = Wext.shape
         eps = self.perturbation
         e0 = Em[:, 0].astype(np.float64)
         Wm = Wext[1:].astype(np.float64, copy=False)
-        if N - 1 >= n:
-            # every direction spanned: restrict c = W alpha (c in null(W') moves no control,
-            # only the finite differences' rounding, and must not be fitted), so that
-            # Delta v = eps G alpha, S'c = C alpha with G = W'W, C = S'W:
-            #   (C'C + eps^2 G^2) alpha = -C'e_0 - eps G v
+        if Em.dtype == np.float64:
+            # S'W = E Wext with Wext[0] = -sum_i w_i: one product, no (M, N - 1) copy
             Wext[0] = -Wext[1:].sum(axis=0)
-            C = (Em @ Wext).astype(np.float64, copy=False)  # = S'W, S_i = e_i - e_0
-            G = Wm.T @ Wm
-            alpha = _spd_solve(C.T @ C + (eps * eps) * (G @ G), -(C.T @ e0) - eps * (G @ v))
-            dv = eps * (G @ alpha)
-        else:  # the subspace of the N - 1 directions: Delta v = eps W'c, S'c
-            St = (Em[:, 1:] - Em[:, :1]).astype(np.float64, copy=False)
-            c = _spd_solve(St.T @ St + (eps * eps) * (Wm @ Wm.T), -(St.T @ e0) - eps * (Wm @ v))
-            dv = eps * (Wm.T @ c)
+            C = Em @ Wext if N - 1 >= n else None
+            St = None if N - 1 >= n else Em[:, 1:] - Em[:, :1]
+        else:  # float32: subtract before the product, which would cancel e_0 in float32
+            St = (Em[:, 1:] - Em[:, :1]).astype(np.float64)
+            C = St @ Wm if N - 1 >= n else None
+        if C is not None:
+            if not np.all(np.isfinite(C)):
+                raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
+            Jt_T = np.linalg.solve(Wm.T @ Wm, C.T)  # J~' (n, M)
+            b = _spd_solve(Jt_T @ Jt_T.T + (eps * eps) * np.eye(n), -(Jt_T @ e0) - eps * v)
+            dv = eps * b
+        else:
+            if not np.all(np.isfinite(St)):
+                raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
+            Q, R = np.linalg.qr(Wm.T)  # (n, N - 1), (N - 1, N - 1)
+            P = np.linalg.solve(R.T, St.T.astype(np.float64, copy=False)).T  # S' R^{-1} (M, N - 1)
+            g = _spd_solve(P.T @ P + (eps * eps) * np.eye(N - 1), -(P.T @ e0) - eps * (Q.T @ v))
+            dv = eps * (Q @ g)
         return dv.reshape(-1, L.shape[0]) @ L.T
 
     def _line_search(self, problem: Problem, vs: VirtualSystem, model, U, step, J0: float, states, L_inv_T):
@@ -350,6 +396,7 @@ class EnKS:
         ec = vs.predict_all(Xc, Ec, whitened=True).astype(np.float64)
         vc = (candidates @ L_inv_T).reshape(len(LINE_SEARCH), -1)
         Jc = 0.5 * (np.einsum("tkj,tkj->k", ec, ec) + np.einsum("kj,kj->k", vc, vc))
+        Jc[~np.isfinite(Jc)] = np.inf  # a length that sends the model to NaN is just not taken
         best = int(np.argmin(Jc))
         if Jc[best] < J0:
             return candidates[best], float(Jc[best]), Xc[:, best], float(LINE_SEARCH[best])

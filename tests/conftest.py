@@ -80,13 +80,14 @@ def linear_problem():
     return tracking_problem(H=20, box=2.0, input_weight=0.01)
 
 
-def untuned(name):
-    """The code defaults of every option that tuning set for planner `name`: what tests that
-    hold an algorithm to exact references pass, since tuned settings are not meant to keep them."""
+def untuned(name, **options):
+    """The code defaults of every option that tuning set for planner `name` (for the variant
+    that `options` select, `solvers.tuned`): what tests that hold an algorithm to exact
+    references pass, since tuned settings are not meant to keep them."""
     import solvers
 
     code = solvers.code_defaults(name)
-    return {k: code[k] for k in solvers.tuned(name)}
+    return {k: code[k] for k in solvers.tuned(name, options)}
 
 
 class FeatureBound(AffineFeatureConstraint):

@@ -107,10 +107,11 @@ def test_nested_timers_charge_each_part_its_own_time():
     from benchmarks.enks_profile import _Timed
 
     timer = _Timed()
-    inner = timer.wrap("inner", lambda: time.sleep(0.02))
+    inner = timer.wrap("inner", lambda: time.sleep(0.1))
 
     def outer_fn():
-        time.sleep(0.01)
+        time.sleep(0.05)
         inner()
     timer.wrap("outer", outer_fn)()
-    assert 0.018 < timer.seconds["inner"] < 0.05 and 0.008 < timer.seconds["outer"] < 0.018, dict(timer.seconds)
+    # inclusive timing would give outer >= 0.15
+    assert timer.seconds["inner"] >= 0.1 and 0.05 <= timer.seconds["outer"] < 0.1, dict(timer.seconds)

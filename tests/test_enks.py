@@ -16,7 +16,7 @@ from solvers.enks import ensemble_update
 def _enks(**options):
     """Algorithm 1 (smoother="sequential") with its code defaults where tuning chose others
     (`conftest.untuned`); smoother="ienks" has its own tests (test_ienks.py)."""
-    return solvers.make("enks", **{**untuned("enks"), "smoother": "sequential", **options})
+    return solvers.make("enks", **{**untuned("enks", smoother="sequential"), "smoother": "sequential", **options})
 
 def _linear_problem(H=15, u_box=1e3):
     return tracking_problem(H, u_box)
@@ -380,12 +380,19 @@ def test_variants_are_named_and_checked():
         with pytest.raises(ValueError, match=f"{key} must be true or false, got 'False'"):
             _enks(**{key: "False"})  # a string would read as True
     for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol"),
-                       ("smoother", "4dvar"), ("perturbation", 0.0), ("cold_passes", 0)):
+                       ("smoother", "4dvar")):
         with pytest.raises(ValueError, match=key):
             _enks(**{key: value})
-    for key, value in (("update", "sqrt"), ("warm_start", "shifted"), ("return_covariance", True)):
-        with pytest.raises(ValueError, match=f"{key}=.* is an option of the sequential smoother"):
+    for key, value in (("perturbation", 0.0), ("cold_passes", 0)):
+        with pytest.raises(ValueError, match=key):
+            _enks(smoother="ienks", **{key: value})
+    for key, value in (("update", "sqrt"), ("warm_start", "shifted"), ("return_covariance", True),
+                       ("draws", "antithetic"), ("init_spread", 2.0)):
+        with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='sequential'"):
             solvers.make("enks", smoother="ienks", **{key: value})
+    for key, value in (("perturbation", 0.01), ("cold_passes", 2)):
+        with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='ienks'"):
+            _enks(**{key: value})
 
 
 class DtypeWatch:

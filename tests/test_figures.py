@@ -37,7 +37,7 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
     text = paths[0].read_text()
     records = {r["planner"]: r for r in store.runs(steps=5, horizon=10)}
     ipopt, enks = records["ipopt"], records["enks[ensemble=20]"]
-    row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
+    row = next(line for line in text.splitlines() if "| EnKS, iterative (N = 20)" in line).split("|")
     assert row[3].strip() == f"{enks['total_cost']:,.1f}" and row[4].strip() == f"{enks['mean_solve_time_s']:.4f}"
     assert row[5].strip() == f"{100 * (enks['total_cost'] / ipopt['total_cost'] - 1):+.1f}"
     # the paper's Algorithm 1 beside it, with its own tuned options
@@ -53,7 +53,7 @@ def test_cli_compare_and_figures(tmp_path):
                         "20", "--planners", "ipopt,enks", "--db", str(db), "--out", str(out), "--quiet"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert "| 10 | EnKS (N = 20) |" in r.stdout
+    assert "| 10 | EnKS, iterative (N = 20) |" in r.stdout and "| 10 | EnKS, Algorithm 1 (N = 20) |" in r.stdout
     for name in ("table1.md", "fig1_trajectories.png", "fig2_controls.pdf", "fig3_cost.png", "pareto.png", "uncertainty.pdf"):
         assert (out / name).stat().st_size > 0, name
     r = subprocess.run([sys.executable, "-m", "enkmp", "figures", "nope", "--db", str(db)], capture_output=True, text=True)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import enkmp
+from enkmp.closed_loop import judge
 import solvers
 from conftest import gaussian_optimum, qp_optimum, tracking_problem, untuned
 from solvers.virtual_system import VirtualSystem
@@ -86,14 +87,11 @@ def test_the_line_search_never_raises_the_objective(overtake):
         return 0.5 * float(np.sum(e * e) + np.sum(v * v))
 
     start = objective(np.clip(bad, p.u_min, p.u_max))
-    # a cold start at H = 60, N = 50 (full Gauss-Newton steps in 49 of 122 directions
-    # overshoot: without the line search J grew to ~1e9 there)
+    # a cold start at H = 60, N = 50: full Gauss-Newton steps in 49 of 122 directions
+    # overshoot (without the line search J grew to ~1e9 and the plan left the road by 18 m)
     cold = overtake.problem_at(0, overtake.x0, horizon=60)
-    vs60 = VirtualSystem(cold, 1.0, 20.0, 0.01)
-    zero = np.zeros((61, 2))
-    e = vs60.predict_all(np.array(cold.rollout(zero))[:, None, :], zero[:, None, :], whitened=True)
     plan = _ienks(ensemble=50).plan(cold)
-    assert plan.info["objective"] <= 0.5 * float(np.sum(e * e))
+    assert judge(cold, plan.controls)[3] is None  # an acceptable plan
     for seed in range(5):
         planner.reset(seed)
         plan = planner.plan(warm)
@@ -114,11 +112,84 @@ def test_the_line_search_never_raises_the_objective(overtake):
 
 
 def test_control_box_bites():
+    """The box is active (the unconstrained optimum goes to 0.96): the bound barrier keeps the
+    iterate inside it, where the clip alone would sit on it, at a cost near the
+    box-constrained optimum (the bounded QP; measured 1.08x: the soft barrier keeps a
+    distance from the bound)."""
     tight = tracking_problem(15, 0.5)
+    u_box = qp_optimum(tight, bounded=True)
+    assert qp_optimum(tracking_problem(15, 1e3)).max() > 0.9  # what the box takes away
+    best = float(tight.cost(tight.rollout(u_box), u_box))
     plan = _ienks(ensemble=40, beta=20.0).plan(tight)
-    assert plan.controls.max() <= 0.5 and plan.info["objective"] > 0
-    free = _ienks(ensemble=40, bound_barrier=False).plan(tracking_problem(15, 1e3))
-    assert free.controls.max() > 0.9  # what the box takes away
+    assert plan.controls.max() < 0.45 and plan.cost < 1.1 * best, (plan.controls.max(), plan.cost, best)
+    clipped = _ienks(ensemble=40, bound_barrier=False).plan(tight)  # the projection alone
+    assert clipped.controls.max() == 0.5
+
+
+class NonAffineSpeedCap:
+    """v <= limit + 0.1 sin(psi) + 0.05 t, a constraint that is not an `AffineFeatureConstraint`
+    (evaluated through its own __call__ with an array t)."""
+
+    ng = 1
+
+    def __init__(self, limit):
+        self.limit = limit
+
+    def __call__(self, x, u, t):
+        return (x[..., 3] - self.limit - 0.1 * np.sin(x[..., 2]) - 0.05 * np.asarray(t))[..., None]
+
+
+def test_the_batched_map_calls_other_constraints_with_an_array_t(overtake):
+    p = dataclasses.replace(overtake.problem_at(30, overtake.x0, horizon=6),
+                            constraints=overtake.problem_at(30, overtake.x0, horizon=6).constraints
+                            + (NonAffineSpeedCap(12.0),))
+    vs = VirtualSystem(p, 1.0, 20.0, 0.01)
+    assert vs.other
+    rng = np.random.default_rng(1)
+    X = p.x0 + rng.normal(0, [1.0, 1.0, 0.1, 2.0], (7, 5, 4))
+    U = rng.normal(0, 0.2, (7, 5, 2))
+    h = vs.predict_all(X, U)
+    for t in range(7):
+        np.testing.assert_allclose(h[t][:, vs.rows(t)], vs.predict(np.concatenate([X[t], U[t]], -1), t), rtol=1e-12)
+
+
+def test_a_non_finite_bundle_is_an_error_not_a_silent_step():
+    from conftest import LinearModel
+
+    class NaNModel(LinearModel):
+        def step(self, x, u):
+            out = super().step(x, u)
+            if len(out) > 4:  # only the bundle, not the line search's candidates
+                out[3, 0] = np.nan
+            return out
+    p = dataclasses.replace(tracking_problem(10), model=NaNModel([[1, 0.1], [0, 1]], [[0.005], [0.1]]))
+    for N in (10, 40):  # the subspace and the full-span branch
+        with pytest.raises(FloatingPointError, match="non-finite"):
+            _ienks(ensemble=N).plan(p)
+
+
+def test_a_step_length_that_fails_is_not_taken_but_a_shorter_one_is():
+    from conftest import LinearModel
+
+    class FragileModel(LinearModel):  # NaN beyond |u| = 0.6, where the full step goes (0.96)
+        def step(self, x, u):
+            out = super().step(x, u)
+            out[np.abs(np.asarray(u)[..., 0]) > 0.6] = np.nan
+            return out
+    p = dataclasses.replace(tracking_problem(10), model=FragileModel([[1, 0.1], [0, 1]], [[0.005], [0.1]]))
+    plan = _ienks(ensemble=40, bound_barrier=False, cold_passes=1, perturbation=1e-3).plan(p)
+    assert plan.info["step"] == 0.5 and np.all(np.isfinite(plan.states)), plan.info
+
+
+def test_one_planner_serves_several_horizons_and_sizes(overtake):
+    """The work arrays kept between plans follow the problem's shape."""
+    short, long = (overtake.problem_at(0, overtake.x0, horizon=H) for H in (8, 20))
+    planner = _ienks(ensemble=30)
+    for p in (short, long, short):
+        planner.reset(2)
+        fresh = _ienks(ensemble=30)
+        fresh.reset(2)
+        np.testing.assert_array_equal(planner.plan(p).controls, fresh.plan(p).controls)
 
 
 @pytest.mark.parametrize("H", [40, 60])

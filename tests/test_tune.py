@@ -53,11 +53,16 @@ def test_ipopt_options_are_searched_exhaustively():
         (False, "adaptive"), (True, "adaptive"), (False, "monotone"), (True, "monotone")}
 
 
+def _clear_tuned_caches():
+    solvers._tuned_file.cache_clear()
+    solvers._variant_files.cache_clear()
+
+
 def test_make_reads_tuned_defaults(tmp_path, monkeypatch):
     record = {"planner": "enks", "options": {"beta": 7.5, "r_eta": 0.02}}
     (tmp_path / "enks.json").write_text(json.dumps(record))
     monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
-    solvers._tuned_file.cache_clear()
+    _clear_tuned_caches()
     try:
         planner = solvers.make("enks", ensemble=50)
         assert (planner.beta, planner.r_eta) == (7.5, 0.02)
@@ -67,13 +72,25 @@ def test_make_reads_tuned_defaults(tmp_path, monkeypatch):
         from solvers.enks import EnKS
 
         assert "beta=" in EnKS(ensemble=50).name  # code defaults differ from the tuned ones: named
+        # a variant's own record: the options that select it get its tuned settings, in the
+        # planner, its name and the store's key alike
+        variant = {"planner": "enks", "options": {"beta": 3.0, "init_spread": 0.5},
+                   "fixed_options": {"smoother": "sequential"}}
+        (tmp_path / "enks_sequential.json").write_text(json.dumps(variant))
+        _clear_tuned_caches()
+        paper = solvers.make("enks", ensemble=50, smoother="sequential")
+        assert (paper.beta, paper.init_spread, paper.r_eta) == (3.0, 0.5, 0.01)  # r_eta: the code default
+        assert paper.name == "enks[ensemble=50,smoother=sequential]"
+        key = solvers.options_of("enks", smoother="sequential")
+        assert (key["beta"], key["init_spread"], key["r_eta"]) == (3.0, 0.5, 0.01)
+        assert solvers.make("enks", ensemble=50).beta == 7.5  # the default variant keeps enks.json
         (tmp_path / "enks.json").write_text("{not json")
-        solvers._tuned_file.cache_clear()
+        _clear_tuned_caches()
         with pytest.raises(ValueError, match="enks.json"):
             solvers.make("enks")
     finally:
         monkeypatch.undo()
-        solvers._tuned_file.cache_clear()
+        _clear_tuned_caches()
 
 
 def test_cli_tune_writes_the_record_and_rejects_bad_input(tmp_path):
