@@ -167,4 +167,4 @@ def options_of(name: str, **options) -> dict:
     """Every constructor option of planner `name` with the value it takes given `options`
     (the defaults filled in): what a results store must key on, so that changing a default
     never reuses an old result."""
-    return dict(_defaults(_resolve(name)), **tuned(name, options), **options)
+    return {**_defaults(_resolve(name)), **tuned(name, options), **options}

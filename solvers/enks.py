@@ -154,6 +154,7 @@ class EnKS:
                                     ("dtype", dtype, ("float64", "float32"))):
             if value not in allowed:
                 raise ValueError(f"enks: {key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+        return_covariance = check_flag("enks", "return_covariance", return_covariance)
         # an option the chosen smoother ignores is refused (away from its default), so that two
         # names never run the same planner; `draws="antithetic"` would give the bundle only
         # N/2 independent directions (a singular regression)
