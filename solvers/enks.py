@@ -21,6 +21,7 @@ WARM_STARTS = ("paper", "shifted")
 DRAWS = ("independent", "antithetic")
 SMOOTHERS = ("sequential", "ienks")
 LINE_SEARCH = np.array([1.0, 0.5, 0.25, 0.1])  # the step lengths smoother="ienks" tries at once
+GRAM_RATIO = 0.7  # N - 1 >= n / GRAM_RATIO directions: smoother="ienks" solves with their Gram matrix
 
 
 def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarray) -> None:
@@ -346,41 +347,55 @@ class EnKS:
         measurements Em (M, N) (member 0 the iterate), the whitened perturbations
         Wext[1:] (N - 1, n) and the iterate's whitened controls v (n,).
 
-        S_i = e_i - e_0 (M,) are the measurement anomalies of the perturbations eps w_i.
-        With N - 1 >= n the sensitivities are the regression J~ = S'W (W'W)^{-1} (M x n,
-        eps times the Jacobian for a linear h), and the step Delta v = eps b solves
-        (J~'J~ + eps^2 I) b = -J~'e_0 - eps v: the restriction of the coefficients c (with
-        Delta v = eps W'c, S'c the linearised change) to c = W alpha, because c in null(W')
-        moves no control and would only fit the finite differences' rounding. With N - 1 < n
-        the same over the span of the directions: W' = Q_W R_W (thin QR), P = S'c's map
-        S'R_W^{-1} in the coordinates g = R_W c, Delta v = eps Q_W g with
-        (P'P + eps^2 I) g = -P'e_0 - eps Q_W'v. Both systems are conditioned like the
-        problem's own J'J + I, not squared by the directions' Gram matrix."""
+        S_i = e_i - e_0 (M,) is the measurement anomaly of the perturbation eps w_i, and a
+        step c (N - 1,) moves the controls by Delta v = eps W'c and the measurements, to
+        first order, by S'c. The linearised J(c) = 1/2 ||e_0 + S'c||^2 + 1/2 ||v + Delta v||^2
+        is minimised over c in the row space of W': with N - 1 >= n, c = W~ g with the
+        orthonormal W~ = W Lg^{-T} (Cholesky-QR, G = W'W = Lg Lg'), because c in null(W')
+        moves no control and would only fit the finite differences' rounding; with N - 1 < n
+        over every c, with W' = Q R (thin QR) and g = R c. Either way, with P = S'W~ (or
+        S'R^{-1}) and B = Lg (or Q), Delta v = eps B g and
+
+            (P'P + eps^2 B'B) g = -P'e_0 - eps B'v,
+
+        whose matrix is B'(J'J + I)B-like: conditioned by the directions' Gram matrix once,
+        not squared (the normal equations in c would square it). With many more directions
+        than controls (N - 1 >= n / GRAM_RATIO, float64) the Gram matrix is well conditioned
+        and the cheaper normal equations are solved instead."""
         N, n = Wext.shape
         eps = self.perturbation
         e0 = Em[:, 0].astype(np.float64)
         Wm = Wext[1:].astype(np.float64, copy=False)
-        if Em.dtype == np.float64:
-            # S'W = E Wext with Wext[0] = -sum_i w_i: one product, no (M, N - 1) copy
+        if (N - 1) * GRAM_RATIO >= n and Em.dtype == np.float64:
+            # many more directions than controls: G = W'W is well conditioned (cond ~ 60 at
+            # N = 200, n = 122, Marchenko-Pastur), and the normal equations in c = W alpha,
+            # (C'C + eps^2 G^2) alpha = -C'e_0 - eps G v with C = S'W, cost one product less
+            # than the orthonormalisation below, at a conditioning squared by G only
             Wext[0] = -Wext[1:].sum(axis=0)
-            C = Em @ Wext if N - 1 >= n else None
-            St = None if N - 1 >= n else Em[:, 1:] - Em[:, :1]
-        else:  # float32: subtract before the product, which would cancel e_0 in float32
-            St = (Em[:, 1:] - Em[:, :1]).astype(np.float64)
-            C = St @ Wm if N - 1 >= n else None
-        if C is not None:
+            C = Em @ Wext  # S'W = E [-sum_i w_i; W]
             if not np.all(np.isfinite(C)):
                 raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
-            Jt_T = np.linalg.solve(Wm.T @ Wm, C.T)  # J~' (n, M)
-            b = _spd_solve(Jt_T @ Jt_T.T + (eps * eps) * np.eye(n), -(Jt_T @ e0) - eps * v)
-            dv = eps * b
+            G = Wm.T @ Wm
+            alpha = _spd_solve(C.T @ C + (eps * eps) * (G @ G), -(C.T @ e0) - eps * (G @ v))
+            return (eps * (G @ alpha)).reshape(-1, L.shape[0]) @ L.T
+        full = N - 1 >= n
+        if full:
+            Lg = np.linalg.cholesky(Wm.T @ Wm)
+            Wt = np.linalg.solve(Lg, Wm.T).T  # W Lg^{-T}: orthonormal columns
+            if Em.dtype == np.float64:  # S'W~ = E [-sum_i w~_i; W~]: one product, no (M, N - 1) copy
+                P = Em @ np.concatenate([-Wt.sum(axis=0, keepdims=True), Wt])
+            else:  # float32: subtract before the product, which would cancel e_0 in float32
+                P = (Em[:, 1:] - Em[:, :1]).astype(np.float64) @ Wt
+            B, BtB = Lg, Lg.T @ Lg
         else:
-            if not np.all(np.isfinite(St)):
-                raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
-            Q, R = np.linalg.qr(Wm.T)  # (n, N - 1), (N - 1, N - 1)
-            P = np.linalg.solve(R.T, St.T.astype(np.float64, copy=False)).T  # S' R^{-1} (M, N - 1)
-            g = _spd_solve(P.T @ P + (eps * eps) * np.eye(N - 1), -(P.T @ e0) - eps * (Q.T @ v))
-            dv = eps * (Q @ g)
+            St = (Em[:, 1:] - Em[:, :1]).astype(np.float64, copy=False)
+            B, R = np.linalg.qr(Wm.T)  # (n, N - 1), (N - 1, N - 1)
+            P = np.linalg.solve(R.T, St.T).T  # S'R^{-1}
+            BtB = np.eye(N - 1)
+        if not np.all(np.isfinite(P)):
+            raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
+        g = _spd_solve(P.T @ P + (eps * eps) * BtB, -(P.T @ e0) - eps * (B.T @ v))
+        dv = eps * (B @ g)
         return dv.reshape(-1, L.shape[0]) @ L.T
 
     def _line_search(self, problem: Problem, vs: VirtualSystem, model, U, step, J0: float, states, L_inv_T):

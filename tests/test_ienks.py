@@ -38,7 +38,8 @@ def test_one_iteration_reaches_the_linear_gaussian_optimum_once_the_directions_s
     assert errors[4] > errors[9] > errors[13] > 1e-3, errors  # a subspace: not yet the optimum
     # from any warm start: the step is to the optimum, not only by the measurements' pull
     warm = dataclasses.replace(p, warm_start=np.random.default_rng(1).normal(0, 1, (p.horizon + 1, p.nu)))
-    np.testing.assert_allclose(_ienks(ensemble=n + 5, bound_barrier=False).plan(warm).controls, u_qp, atol=1e-7)
+    for N in (n + 5, 3 * n):  # the orthonormalised directions, and their Gram matrix (solvers.enks.GRAM_RATIO)
+        np.testing.assert_allclose(_ienks(ensemble=N, bound_barrier=False).plan(warm).controls, u_qp, atol=1e-7)
     # iterations in fresh subspaces converge there too
     planner = _ienks(ensemble=9, bound_barrier=False, cold_passes=40)
     assert np.abs(planner.plan(p).controls - u_qp).max() < 1e-4
@@ -163,7 +164,7 @@ def test_a_non_finite_bundle_is_an_error_not_a_silent_step():
                 out[3, 0] = np.nan
             return out
     p = dataclasses.replace(tracking_problem(10), model=NaNModel([[1, 0.1], [0, 1]], [[0.005], [0.1]]))
-    for N in (10, 40):  # the subspace and the full-span branch
+    for N in (10, 12, 40):  # the subspace, the orthonormalised and the Gram branch (n = 11)
         with pytest.raises(FloatingPointError, match="non-finite"):
             _ienks(ensemble=N).plan(p)
 
