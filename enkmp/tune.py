@@ -71,6 +71,11 @@ SPACES = {
 }
 
 
+# Options that select a planner variant with settings of its own: a record is tuned for the
+# variant its search ran and says so (``fixed_options``), see `solvers.tuned`.
+VARIANT_KEYS = {"enks": ("smoother",)}
+
+
 class TuneError(ValueError):
     """A tuning request that cannot be carried out; the message names the field."""
 
@@ -190,8 +195,11 @@ def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, ho
         # best objective, the one with the fewest iterations per step (a count, not a timing)
         close = [h for h in history if h["objective"] <= best["objective"] * 1.001]
         best = min(close, key=lambda h: (float(np.mean(h["mean_iterations"])), h["trial"]))
+    code = solvers.code_defaults(planner)
     return {
         "planner": planner, "options": best["options"], "objective": best["objective"],
+        # the variant the search ran (its code defaults): `solvers.tuned` applies the record to it only
+        "fixed_options": {k: code[k] for k in VARIANT_KEYS.get(planner, ()) if k in code},
         "method": "grid (every combination)" if exhaustive else f"Optuna {optuna.__version__} TPESampler(seed={seed})",
         "budget": {"trials": trials, "episodes_per_trial": variants * len(horizons), "steps": steps,
                    "horizons": list(horizons), "ensemble": N},

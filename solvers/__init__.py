@@ -93,16 +93,19 @@ def _variant_files(name: str) -> tuple:
 
 def tuned(name: str, options: dict | None = None) -> dict:
     """The tuned options of planner `name` for a configuration that sets `options`: those of
-    the variant record whose ``fixed_options`` `options` all give (``enks_sequential.json``
-    for ``smoother="sequential"``), else of ``solvers/tuned/<name>.json``; {} if none. So a
-    variant runs with the settings tuned for it, not with another variant's."""
+    the record whose ``fixed_options`` (the variant its search ran, e.g. ``smoother``) the
+    configuration has, its code defaults filled in: a variant record
+    ``solvers/tuned/<name>_<variant>.json`` first (``enks_sequential.json`` for
+    ``smoother="sequential"``), then ``solvers/tuned/<name>.json``; {} if none matches. So
+    a variant runs with the settings tuned for it, never with another variant's (and a
+    record stops applying if the code's default variant changes under it)."""
     if name not in _REGISTRY:
         return {}
-    options = options or {}
-    for entry in _variant_files(name):
-        if all(k in options and options[k] == v for k, v in entry["fixed"].items()):
+    effective = dict(_defaults(_resolve(name)), **(options or {}))
+    for entry in (*_variant_files(name), _tuned_file(name)):
+        if entry and all(k in effective and effective[k] == v for k, v in entry["fixed"].items()):
             return dict(entry["options"])
-    return dict(_tuned_file(name).get("options", {}))
+    return {}
 
 
 def make(name: str, **options) -> Planner:
@@ -123,7 +126,8 @@ def code_defaults(name: str) -> dict:
 
 
 def defaults(name: str) -> dict:
-    """The options `make(name)` runs with: the constructor's defaults, tuned ones applied."""
+    """The options `make(name)` runs with: the constructor's defaults, tuned ones applied
+    (the default variant's; `options_of` for a variant's)."""
     return dict(_defaults(_resolve(name)), **tuned(name))
 
 

@@ -323,6 +323,8 @@ class EnKS:
                 np.matmul(W.transpose(1, 0, 2), dtype(eps) * L.T.astype(dtype), out=E[:, 1:])
                 E[:, 1:] += U[:, None, :].astype(dtype)
                 E[:, 0] = U
+                if dtype is not np.float64:  # adding to U rounded the perturbations: regress on those applied
+                    W[:] = (((E[:, 1:] - E[:, :1]).astype(np.float64) @ L_inv_T) / eps).transpose(1, 0, 2)
                 X[0] = problem.x0
                 for t in range(H):
                     X[t + 1] = model.step(X[t], E[t])  # eq. (17)
@@ -350,11 +352,11 @@ class EnKS:
         S_i = e_i - e_0 (M,) is the measurement anomaly of the perturbation eps w_i, and a
         step c (N - 1,) moves the controls by Delta v = eps W'c and the measurements, to
         first order, by S'c. The linearised J(c) = 1/2 ||e_0 + S'c||^2 + 1/2 ||v + Delta v||^2
-        is minimised over c in the row space of W': with N - 1 >= n, c = W~ g with the
-        orthonormal W~ = W Lg^{-T} (Cholesky-QR, G = W'W = Lg Lg'), because c in null(W')
-        moves no control and would only fit the finite differences' rounding; with N - 1 < n
-        over every c, with W' = Q R (thin QR) and g = R c. Either way, with P = S'W~ (or
-        S'R^{-1}) and B = Lg (or Q), Delta v = eps B g and
+        is minimised over c in the range of W: with N - 1 >= n, c = W~ g with W = W~ R1
+        (thin QR, W~ orthonormal), because c in null(W') moves no control and would only fit
+        the finite differences' rounding; with N - 1 < n over every c, with W' = Q R (thin
+        QR) and g = R c. Either way, with P = S'W~ (or S'R^{-1}) and B = R1' (or Q),
+        Delta v = eps B g and
 
             (P'P + eps^2 B'B) g = -P'e_0 - eps B'v,
 
@@ -366,6 +368,8 @@ class EnKS:
         eps = self.perturbation
         e0 = Em[:, 0].astype(np.float64)
         Wm = Wext[1:].astype(np.float64, copy=False)
+        # (float64 only: Wext has the measurements' dtype, and a float32 product E Wext
+        # would cancel e_0 across the members)
         if (N - 1) * GRAM_RATIO >= n and Em.dtype == np.float64:
             # many more directions than controls: G = W'W is well conditioned (cond ~ 60 at
             # N = 200, n = 122, Marchenko-Pastur), and the normal equations in c = W alpha,
@@ -380,13 +384,11 @@ class EnKS:
             return (eps * (G @ alpha)).reshape(-1, L.shape[0]) @ L.T
         full = N - 1 >= n
         if full:
-            Lg = np.linalg.cholesky(Wm.T @ Wm)
-            Wt = np.linalg.solve(Lg, Wm.T).T  # W Lg^{-T}: orthonormal columns
-            if Em.dtype == np.float64:  # S'W~ = E [-sum_i w~_i; W~]: one product, no (M, N - 1) copy
-                P = Em @ np.concatenate([-Wt.sum(axis=0, keepdims=True), Wt])
-            else:  # float32: subtract before the product, which would cancel e_0 in float32
-                P = (Em[:, 1:] - Em[:, :1]).astype(np.float64) @ Wt
-            B, BtB = Lg, Lg.T @ Lg
+            Wt, R1 = np.linalg.qr(Wm)  # W = W~ R1: W~ (N - 1, n) orthonormal (Householder)
+            # S'W~ = E [-sum_i w~_i; W~]: one product (in float64, which the float64 W~ makes
+            # it for float32 measurements too), no (M, N - 1) copy
+            P = Em @ np.concatenate([-Wt.sum(axis=0, keepdims=True), Wt])
+            B, BtB = R1.T, R1 @ R1.T
         else:
             St = (Em[:, 1:] - Em[:, :1]).astype(np.float64, copy=False)
             B, R = np.linalg.qr(Wm.T)  # (n, N - 1), (N - 1, N - 1)

@@ -13,10 +13,10 @@ from solvers.enks import ensemble_update
 
 
 
-def _enks(**options):
+def _enks(smoother="sequential", **options):
     """Algorithm 1 (smoother="sequential") with its code defaults where tuning chose others
     (`conftest.untuned`); smoother="ienks" has its own tests (test_ienks.py)."""
-    return solvers.make("enks", **{**untuned("enks", smoother="sequential"), "smoother": "sequential", **options})
+    return solvers.make("enks", **{**untuned("enks", smoother=smoother), "smoother": smoother, **options})
 
 def _linear_problem(H=15, u_box=1e3):
     return tracking_problem(H, u_box)
@@ -390,6 +390,8 @@ def test_variants_are_named_and_checked():
                        ("draws", "antithetic"), ("init_spread", 2.0)):
         with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='sequential'"):
             solvers.make("enks", smoother="ienks", **{key: value})
+    with pytest.raises(ValueError, match="return_covariance must be true or false, got 'False'"):
+        solvers.make("enks", smoother="ienks", return_covariance="False")  # the flag rule first
     for key, value in (("perturbation", 0.01), ("cold_passes", 2)):
         with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='ienks'"):
             _enks(**{key: value})

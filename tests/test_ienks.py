@@ -15,7 +15,7 @@ from test_enks import _off_road_start
 
 def _ienks(**options):
     """The iterative smoother with its code defaults where tuning chose others."""
-    return solvers.make("enks", **{**untuned("enks"), "smoother": "ienks", **options})
+    return solvers.make("enks", **{**untuned("enks", smoother="ienks"), "smoother": "ienks", **options})
 
 
 def test_one_iteration_reaches_the_linear_gaussian_optimum_once_the_directions_span():
@@ -227,3 +227,33 @@ def test_no_update_from_what_the_plan_cannot_change(overtake):
         plan = planner.plan(p)
         g = p.constraint_values(plan.states, plan.controls)
         assert g[3:].max() < 0.0, (seed, g[3:].max())
+
+
+@pytest.mark.parametrize("N", [30, 200])  # the subspace and the full-span branch at H = 20 (n = 42)
+def test_float32_plans_like_float64(overtake, N):
+    """Different arithmetic, the same draws: the float32 plan (tuned perturbation, the bundle
+    rounded against the iterate) stays near the float64 one."""
+    problem = overtake.problem_at(40, overtake.x0, horizon=20)
+    p64 = solvers.make("enks", ensemble=N).plan(problem)
+    p32 = solvers.make("enks", ensemble=N, dtype="float32").plan(problem)
+    # measured (a cold start, 5 iterations): cost within 0.3 % at N = 30, 0.01 % at N = 200,
+    # where the plans also agree to 0.022 (in 30 random directions of 42 they need not)
+    assert p32.states.dtype == np.float64 and abs(p32.cost - p64.cost) < 0.005 * p64.cost, (p32.cost, p64.cost)
+    if N == 200:
+        assert np.abs(p32.controls - p64.controls).max() < 0.05
+
+
+def test_float32_differences_are_taken_before_the_product():
+    """Large innovations, small anomalies: S'W formed as E [-sum w; W] in float32 would
+    cancel e_0 across N members; the step from float32 measurements (and float32 directions,
+    as the planner's buffers hold them) must match float64 arithmetic on the same numbers."""
+    rng = np.random.default_rng(3)
+    N, n, M = 60, 20, 60  # many more directions than controls: the Gram branch, float64 only
+    e0 = rng.normal(0, 1e4, M)
+    Em = (e0[:, None] + np.concatenate([np.zeros((M, 1)), rng.normal(0, 1e-2, (M, N - 1))], axis=1)).astype(np.float32)
+    W = np.concatenate([np.zeros((1, n)), rng.standard_normal((N - 1, n))]).astype(np.float32)
+    v, L = rng.standard_normal(n), np.eye(2)
+    planner = _ienks(ensemble=N)
+    step32 = planner._gauss_newton_step(Em, W.copy(), v, L)
+    step64 = planner._gauss_newton_step(Em.astype(np.float64), W.astype(np.float64), v, L)
+    np.testing.assert_allclose(step32, step64, rtol=1e-6, atol=1e-9 * np.abs(step64).max())
