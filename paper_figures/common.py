@@ -77,6 +77,7 @@ def conditions(records: list[dict]) -> str:
     import solvers
 
     alone = all(r["concurrent"] == 1 for r in records)
+
     def tuned(r):
         return solvers.tuned(r["config"]["planner"], r["config"]["planner_options"])
 

@@ -128,7 +128,7 @@ def code_defaults(name: str) -> dict:
 def defaults(name: str) -> dict:
     """The options `make(name)` runs with: the constructor's defaults, tuned ones applied
     (the default variant's; `options_of` for a variant's)."""
-    return dict(_defaults(_resolve(name)), **tuned(name))
+    return options_of(name)
 
 
 def option_names(name: str) -> list[str]:

@@ -10,6 +10,8 @@ update (23), the smoothed mean and covariance (24a-b).
 """
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
 from . import stable_name
@@ -20,6 +22,9 @@ UPDATES = ("perturbed", "sqrt")
 WARM_STARTS = ("paper", "shifted")
 DRAWS = ("independent", "antithetic")
 SMOOTHERS = ("sequential", "ienks")
+# the options only one smoother uses (the other refuses them away from their defaults)
+SMOOTHER_OPTIONS = {"sequential": ("update", "warm_start", "draws", "init_spread", "return_covariance"),
+                    "ienks": ("perturbation", "cold_passes")}
 LINE_SEARCH = np.array([1.0, 0.5, 0.25, 0.1])  # the step lengths smoother="ienks" tries at once
 GRAM_RATIO = 0.7  # N - 1 >= n / GRAM_RATIO directions: smoother="ienks" solves with their Gram matrix
 
@@ -159,19 +164,19 @@ class EnKS:
         # an option the chosen smoother ignores is refused (away from its default), so that two
         # names never run the same planner; `draws="antithetic"` would give the bundle only
         # N/2 independent directions (a singular regression)
-        ignored = {"ienks": (("update", update, "perturbed"), ("warm_start", warm_start, "paper"),
-                             ("draws", draws, "independent"), ("init_spread", init_spread, 1.0),
-                             ("return_covariance", return_covariance, False)),
-                   "sequential": (("perturbation", perturbation, 0.001), ("cold_passes", cold_passes, 5))}
-        for key, value, default in ignored[smoother]:
-            if value != default:
-                other = "sequential" if smoother == "ienks" else "ienks"
-                raise ValueError(f"enks: {key}={value!r} is an option of smoother={other!r}; "
+        given = {"update": update, "warm_start": warm_start, "draws": draws, "init_spread": init_spread,
+                 "return_covariance": return_covariance, "perturbation": perturbation, "cold_passes": cold_passes}
+        other = "sequential" if smoother == "ienks" else "ienks"
+        defaults = inspect.signature(EnKS).parameters
+        for key in SMOOTHER_OPTIONS[other]:
+            default = defaults[key].default
+            if given[key] != default:
+                raise ValueError(f"enks: {key}={given[key]!r} is an option of smoother={other!r}; "
                                  f"smoother={smoother!r} takes only {key}={default!r}")
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.update, self.warm_start, self.draws = int(passes), update, warm_start, draws
-        self.dtype, self.return_covariance = dtype, check_flag("enks", "return_covariance", return_covariance)
+        self.dtype, self.return_covariance = dtype, return_covariance
         self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
         self.smoother, self.perturbation, self.cold_passes = smoother, float(perturbation), int(cold_passes)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
@@ -325,14 +330,12 @@ class EnKS:
                 E[:, 0] = U
                 if dtype is not np.float64:  # adding to U rounded the perturbations: regress on those applied
                     W[:] = (((E[:, 1:] - E[:, :1]).astype(np.float64) @ L_inv_T) / eps).transpose(1, 0, 2)
-                X[0] = problem.x0
-                for t in range(H):
-                    X[t + 1] = model.step(X[t], E[t])  # eq. (17)
+                _rollout(model, problem.x0, E, X)  # eq. (17)
                 e = vs.predict_all(X, E, whitened=True, buffers=buffers)  # (h - y) / std, (H+1, N, m)
                 Em = e.transpose(0, 2, 1).reshape(-1, N)  # (M, N), a view
-                e0 = Em[:, 0].astype(np.float64)
                 v = (U @ L_inv_T).reshape(-1)  # the iterate's whitened controls: ||v||^2 = sum u' Q u
                 if J0 is None:
+                    e0 = Em[:, 0].astype(np.float64)
                     J0 = 0.5 * float(e0 @ e0 + v @ v)
                 step = self._gauss_newton_step(Em, Wext, v, L)
                 U, J0, states, length = self._line_search(problem, vs, model, U, step, J0, states, L_inv_T)
@@ -373,44 +376,36 @@ class EnKS:
         if (N - 1) * GRAM_RATIO >= n and Em.dtype == np.float64:
             # many more directions than controls: G = W'W is well conditioned (cond ~ 60 at
             # N = 200, n = 122, Marchenko-Pastur), and the normal equations in c = W alpha,
-            # (C'C + eps^2 G^2) alpha = -C'e_0 - eps G v with C = S'W, cost one product less
-            # than the orthonormalisation below, at a conditioning squared by G only
+            # P = C = S'W, B = G: (C'C + eps^2 G^2) alpha = -C'e_0 - eps G v, cost one product
+            # less than the orthonormalisation below, at a conditioning squared by G only
             Wext[0] = -Wext[1:].sum(axis=0)
-            C = Em @ Wext  # S'W = E [-sum_i w_i; W]
-            if not np.all(np.isfinite(C)):
-                raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
-            G = Wm.T @ Wm
-            alpha = _spd_solve(C.T @ C + (eps * eps) * (G @ G), -(C.T @ e0) - eps * (G @ v))
-            return (eps * (G @ alpha)).reshape(-1, L.shape[0]) @ L.T
-        full = N - 1 >= n
-        if full:
+            P = Em @ Wext  # S'W = E [-sum_i w_i; W]
+            B = Bt = Wm.T @ Wm  # G, symmetric
+            BtB = B @ B
+        elif N - 1 >= n:
             Wt, R1 = np.linalg.qr(Wm)  # W = W~ R1: W~ (N - 1, n) orthonormal (Householder)
             # S'W~ = E [-sum_i w~_i; W~]: one product (in float64, which the float64 W~ makes
             # it for float32 measurements too), no (M, N - 1) copy
             P = Em @ np.concatenate([-Wt.sum(axis=0, keepdims=True), Wt])
-            B, BtB = R1.T, R1 @ R1.T
+            B, Bt, BtB = R1.T, R1, R1 @ R1.T
         else:
             St = (Em[:, 1:] - Em[:, :1]).astype(np.float64, copy=False)
             B, R = np.linalg.qr(Wm.T)  # (n, N - 1), (N - 1, N - 1)
             P = np.linalg.solve(R.T, St.T).T  # S'R^{-1}
-            BtB = np.eye(N - 1)
+            Bt, BtB = B.T, np.eye(N - 1)
         if not np.all(np.isfinite(P)):
             raise FloatingPointError("enks: the bundle became non-finite (the model or a constraint returned NaN or inf)")
-        g = _spd_solve(P.T @ P + (eps * eps) * BtB, -(P.T @ e0) - eps * (B.T @ v))
+        g = _spd_solve(P.T @ P + (eps * eps) * BtB, -(P.T @ e0) - eps * (Bt @ v))
         dv = eps * (B @ g)
         return dv.reshape(-1, L.shape[0]) @ L.T
 
     def _line_search(self, problem: Problem, vs: VirtualSystem, model, U, step, J0: float, states, L_inv_T):
         """A projected line search in one batched rollout: the best of clip(U + a step) for a
         in LINE_SEARCH by J, if it is below J0. Returns (U, J, its states or `states`, a or 0)."""
-        H1, nx = U.shape[0], problem.nx
-        dtype = vs.dtype
+        H1, nx, dtype = U.shape[0], problem.nx, vs.dtype
         candidates = np.clip(U + LINE_SEARCH[:, None, None] * step, problem.u_min, problem.u_max)
         Ec = candidates.transpose(1, 0, 2).astype(dtype)
-        Xc = np.empty((H1, len(LINE_SEARCH), nx), dtype=dtype)
-        Xc[0] = problem.x0
-        for t in range(H1 - 1):
-            Xc[t + 1] = model.step(Xc[t], Ec[t])
+        Xc = _rollout(model, problem.x0, Ec, np.empty((H1, len(LINE_SEARCH), nx), dtype=dtype))
         ec = vs.predict_all(Xc, Ec, whitened=True).astype(np.float64)
         vc = (candidates @ L_inv_T).reshape(len(LINE_SEARCH), -1)
         Jc = 0.5 * (np.einsum("tkj,tkj->k", ec, ec) + np.einsum("kj,kj->k", vc, vc))
@@ -562,6 +557,15 @@ def _solve(P: np.ndarray, rhs: np.ndarray, members: int) -> np.ndarray:
     if members - 1 >= P.shape[0]:
         return np.linalg.solve(P, rhs)
     return np.linalg.lstsq(P, rhs, rcond=None)[0]
+
+
+def _rollout(model, x0: np.ndarray, U: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """X[t + 1] = f(X[t], U[t]) from X[0] = x0 for a batch of control sequences U (H+1, K, nu),
+    into X (H+1, K, nx); returns X."""
+    X[0] = x0
+    for t in range(len(U) - 1):
+        X[t + 1] = model.step(X[t], U[t])
+    return X
 
 
 def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
