@@ -4,9 +4,11 @@
     problem = scenario.problem_at(k, x)            # a solvers.Problem
 """
 from .bicycle import BicycleModel
+from .errors import ScenarioError
+from .loader import SPLITS, load, variants
 from .nn_model import NNModel
 from .road import Road
-from .scenario import BUILTIN, SPLITS, Scenario, ScenarioError, load, parse, variants
+from .scenario import BUILTIN, Scenario, parse
 
 __all__ = ["BicycleModel", "NNModel", "Road", "Scenario", "ScenarioError", "BUILTIN", "SPLITS", "load", "parse",
            "variants"]

@@ -47,10 +47,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .road import Road
-from .scenario import SCHEMA, Scenario, ScenarioError, parse
 from .constraints import superellipse_axes
+from .errors import ScenarioError
+from .road import Road
+from .scenario import SCHEMA, Scenario, parse
 from .traffic import Traffic
+from .vehicle_catalog import vehicle_parameters  # noqa: F401  (scenarios.commonroad.vehicle_parameters, as before)
 
 FIT_TOL = 0.05        # m: the largest deviation of a lanelet bound from the fitted road
 CHORD_TOL = 1e-4      # m: the largest sagitta of an exported arc's polyline
@@ -69,24 +71,6 @@ def require():
         import shapely  # noqa: F401
     except ImportError:
         raise ScenarioError("CommonRoad support needs the commonroad extra: pip install -e '.[commonroad]'") from None
-
-
-def vehicle_parameters(spec: str, source: str = "<dict>") -> dict:
-    """{"length", "width", "lf", "lr"} (m) of the CommonRoad vehicle named "commonroad:N"
-    (commonroad-vehicle-models: 1 Ford Escort, 2 BMW 320i, 3 VW Vanagon, 4 truck); lf, lr are
-    its parameters a, b (centre of gravity to front and rear axle)."""
-    import importlib
-
-    prefix, _, number = spec.partition(":")
-    if prefix != "commonroad" or number not in ("1", "2", "3", "4"):
-        raise ScenarioError(f"scenario {source}: field vehicle = {spec!r} must be \"commonroad:N\" with N in 1..4")
-    try:
-        module = importlib.import_module(f"vehiclemodels.parameters_vehicle{number}")
-    except ImportError:
-        raise ScenarioError(f"scenario {source}: field vehicle = {spec!r} needs the commonroad extra: "
-                            "pip install -e '.[commonroad]'") from None
-    p = getattr(module, f"parameters_vehicle{number}")()
-    return {"length": float(p.l), "width": float(p.w), "lf": float(p.a), "lr": float(p.b)}
 
 
 # --- export ------------------------------------------------------------------------------------

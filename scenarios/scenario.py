@@ -1,15 +1,16 @@
 """Scenarios: a road, an ego vehicle, obstacle vehicles and the NMPC settings, read from TOML.
 
-`load("overtake")` reads the built-in file `scenarios/data/overtake.toml`; `load(path)`
-reads any file with the same fields. Every field is checked at load time and a bad one
-raises `ScenarioError` naming it. A `Scenario` builds one `solvers.Problem` per step.
+`SCHEMA` says every field, `parse` checks a mapping against it (a bad field raises
+`ScenarioError` naming it) and `read_toml` reads a built-in name (`scenarios/data/<name>.toml`)
+or a TOML file. A `Scenario` builds one `solvers.Problem` per step. Loading by name or path,
+CommonRoad files included, and drawing a family's variants are `scenarios.loader`'s (`load`,
+`variants`), which sits above this module and `scenarios.commonroad`.
 """
 from __future__ import annotations
 
 import copy
 import math
 import tomllib
-import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -20,20 +21,15 @@ from solvers import Problem
 
 from .bicycle import BicycleModel
 from .constraints import CollisionConstraint, RoadBoundaryConstraint, superellipse_axes
+from .errors import ScenarioError
 from .geometry import rectangle_gap
 from .nn_model import NNModel
 from .road import Road
 from .traffic import BEHAVIOURS, PREDICTIONS, Traffic, Vehicle
-
-
-class ScenarioError(ValueError):
-    """A scenario file or value that cannot be used; the message names the field."""
-
+from .vehicle_catalog import vehicle_parameters
 
 BUILTIN = ("overtake", "s_bend", "oncoming", "cut_in", "parked")
 REQUIRED = object()  # a field without a default: a scenario must say it
-SPLITS = {"eval": 0, "tune": 1000}  # variant i of a split draws from its own generator, seeded [SPLITS[split] + i, seed]
-MAX_VARIANTS = 1000  # so the eval seeds 0.. and the tune seeds 1000.. never overlap
 
 def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
     def check(v):
@@ -205,7 +201,6 @@ def parse(raw: dict, source: str = "<dict>") -> dict:
         raise ScenarioError(f"scenario {source}: field obstacles must be an array of tables ([[obstacles]])")
     cfg["obstacles"] = [_fill(o, SCHEMA["obstacles"], f"obstacles[{i}].", source) for i, o in enumerate(obstacles)]
     if cfg["vehicle"]:  # the named car's dimensions replace the ego table's
-        from .commonroad import vehicle_parameters
         cfg["ego"].update(vehicle_parameters(cfg["vehicle"], source))
     for table, fields in [("", cfg)] + [(f"{name}.", cfg[name]) for name in tables if name != "obstacles"]:
         for key, value in fields.items():
@@ -286,47 +281,8 @@ def set_path(config: dict, path: str, value) -> None:
         parent[last] = value
 
 
-def variants(base, count: int, seed: int = 0, split: str = "eval", ranges: dict | None = None,
-             where: str = "family") -> list[tuple[str, dict, str]]:
-    """`count` scenarios drawn from the randomized family of `base` (a `Scenario` or a
-    built-in name / path): each field named in `ranges` (default: the file's
-    ``[family].ranges``, dotted paths such as "obstacles.0.s" = [low, high]) uniform in its
-    range (integers uniform over low..high), every draw validated again like a file.
-
-    The split between tuning and evaluation is explicit: variant i of `split` draws from
-    its own generator, ``numpy.random.default_rng([SPLITS[split] + i, seed, crc32(name)])``, i.e. eval
-    variants use variant seeds 0..999 and tune variants 1000..1999, so the two never share
-    a stream, whatever `count` and `seed` are. Returns [(name, config, source)], the name
-    "<base>~<split>.<seed>.<i>".
-    """
-    if split not in SPLITS:
-        raise ValueError(f"variants: split must be one of {', '.join(map(repr, SPLITS))}, got {split!r}")
-    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_VARIANTS:
-        raise ValueError(f"variants: count must be an integer in [1, {MAX_VARIANTS}], got {count!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"variants: seed must be an integer >= 0, got {seed!r}")
-    if not isinstance(base, Scenario):
-        base = load(base)
-    ranges = base.config["family"]["ranges"] if ranges is None else ranges
-    out = []
-    for i in range(count):
-        rng = np.random.default_rng([SPLITS[split] + i, seed, zlib.crc32(base.name.encode())])
-        config = copy.deepcopy(base.config)
-        for path in sorted(ranges):
-            low, high = ranges[path]
-            try:
-                old = get_path(config, path)
-            except KeyError:
-                raise ScenarioError(f"scenario {base.source}: field {where}.ranges: {path!r} names no scenario field") from None
-            integer = isinstance(old, int) and not isinstance(old, bool)
-            set_path(config, path, int(rng.integers(int(low), int(high) + 1)) if integer else float(rng.uniform(low, high)))
-        name = f"{base.name}~{split}.{seed}.{i}"
-        config["name"] = name
-        out.append((name, parse(config, f"{base.source} ({where} {split} #{i})"), base.source))
-    return out
-
-
-def _read(name_or_path) -> tuple[dict, str]:
+def read_toml(name_or_path) -> tuple[dict, str]:
+    """The raw mapping and the source path of a built-in scenario (`BUILTIN`) or a TOML file."""
     if isinstance(name_or_path, str) and name_or_path in BUILTIN:
         path = Path(str(resources.files("scenarios") / "data" / f"{name_or_path}.toml"))
     else:
@@ -341,16 +297,6 @@ def _read(name_or_path) -> tuple[dict, str]:
         raise ScenarioError(f"scenario {path}: not valid TOML ({exc})") from None
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"scenario {path}: not valid TOML ({exc})") from None
-
-
-def load(name_or_path) -> "Scenario":
-    """A built-in scenario by name (`BUILTIN`), a TOML file or a CommonRoad .xml file
-    (`scenarios.commonroad`); bad fields raise `ScenarioError`."""
-    if str(name_or_path).lower().endswith(".xml"):
-        from .commonroad import load_commonroad
-        return load_commonroad(name_or_path)
-    raw, source = _read(name_or_path)
-    return Scenario(parse(raw, source), source)
 
 
 def _planning_model(cfg: dict, source: str, plant: BicycleModel):

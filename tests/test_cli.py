@@ -70,7 +70,7 @@ def test_train_model_never_overwrites_the_shipped_weights(tmp_path):
 
 def test_every_run_is_pinned_to_the_thread_count(tmp_path):
     out = tmp_path / "out.json"
-    code = ("import sys, json, torch; from threadpoolctl import threadpool_info; from enkmp.cli import main; "
+    code = ("import sys, json, torch; from threadpoolctl import threadpool_info; from enkmp_cli import main; "
             "main(sys.argv[1:]); print(json.dumps([torch.get_num_threads()] + "
             "[p['num_threads'] for p in threadpool_info()]))")
     for threads in ("1", "2"):
@@ -80,3 +80,17 @@ def test_every_run_is_pinned_to_the_thread_count(tmp_path):
         assert r.returncode == 0, r.stderr
         counts = json.loads(r.stdout.strip().splitlines()[-1])
         assert set(counts) == {int(threads)}, counts
+
+
+def test_every_entry_point_is_the_same_command_line():
+    """`python -m enkmp`, `python -m enkmp_cli` and the console script (enkmp_cli:main) share one parser."""
+    from pathlib import Path
+
+    script = Path(sys.executable).with_name("enkmp")  # the console script, where this environment installed it
+    commands = [[sys.executable, "-m", "enkmp"], [sys.executable, "-m", "enkmp_cli"]] + [[str(script)]] * script.is_file()
+    for command in commands:
+        r = subprocess.run([*command, "--help"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "train-model" in r.stdout, (command, r.stderr)
+        r = subprocess.run([*command, "run", "--planner", "nope", "--steps", "1"], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 2 and "nope" in r.stderr.strip().splitlines()[-1], (command, r.stderr)

@@ -14,7 +14,7 @@ pytest.importorskip("vehiclemodels", reason="needs the commonroad extra: pip ins
 import scenarios  # noqa: E402
 import solvers  # noqa: E402
 from enkmp import closed_loop, metrics  # noqa: E402
-from enkmp.cli import main  # noqa: E402
+from enkmp_cli import main  # noqa: E402
 from enkmp.verify import footprint_excess, verify_episode  # noqa: E402
 from scenarios import commonroad as crio  # noqa: E402
 

@@ -126,7 +126,7 @@ def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
 
 
 def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
-    from enkmp.cli import main
+    from enkmp_cli import main
 
     assert main(["compare", "--suite", "--families", "nope", "--db", str(tmp_path / "r.db")]) == 2
     err = capsys.readouterr().err

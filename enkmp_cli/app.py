@@ -1,60 +1,19 @@
-"""The `enkmp` command line. Exit 0 on success, 2 on bad input (one line on stderr), nothing written then."""
+"""The `enkmp` command line. Exit 0 on success, 2 on bad input (one line on stderr), nothing written then.
+
+The commands run, sweep, tune, compare, figures and train-model, the parser and `main`;
+`compare --suite` is `enkmp_cli.suite`'s, export-commonroad and verify `enkmp_cli.commonroad`'s.
+"""
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from enkmp.atomic import write_json_atomic
 
-from .atomic import write_json_atomic  # noqa: F401  (re-exported: the CLI's JSON outputs)
-
-
-class UsageError(Exception):
-    """Bad input from the user: reported in one line, exit code 2."""
-
-
-class RunFailed(Exception):
-    """A run that a table or figure needs failed (an error row): reported in one line, exit code 1."""
-
-
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{value} must be >= {low}")
-        return value
-    return parse
-
-
-_positive_int, _nonneg_int = _int_at_least(1), _int_at_least(0)
-
-
-def _option(text: str) -> tuple[str, object]:
-    """KEY=VALUE, the value read as JSON when it parses (numbers, true/false), else as text."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
-def _writable_target(path: str, flag: str = "--json") -> None:
-    parent = Path(path).resolve().parent
-    if Path(path).is_dir():
-        raise UsageError(f"{flag}: {path} is a directory")
-    existing = parent
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK):
-        raise UsageError(f"{flag}: cannot write to {parent}")
+from . import commonroad, suite
+from .common import (RunFailed, UsageError, comma_ints, comma_names, key_value, nonneg_int, positive_int,
+                     writable_target)
 
 
 def _summary_text(summary: dict) -> str:
@@ -84,7 +43,7 @@ def cmd_run(args) -> int:
     from enkmp import closed_loop, metrics
 
     if args.json:
-        _writable_target(args.json)
+        writable_target(args.json)
     options = dict(args.option)
     if args.ensemble is not None:
         options["ensemble"] = args.ensemble
@@ -112,7 +71,7 @@ def cmd_train_model(args) -> int:
     if Path(args.out).resolve() == default_weights_path().resolve():
         raise UsageError(f"--out {args.out}: that is the shipped weights file; write elsewhere and name the file "
                          "in a scenario's model field")
-    _writable_target(args.out, "--out")
+    writable_target(args.out, "--out")
     model = train(path=args.out, seed=args.seed, samples=args.samples, epochs=args.epochs,
                   log=None if args.quiet else print)
     report = accuracy(model)
@@ -125,8 +84,8 @@ def cmd_train_model(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .store import ResultsStore, StoreError
-    from .sweep import SweepError, load_sweep, pending, run_sweep, summary_table
+    from enkmp.store import ResultsStore, StoreError
+    from enkmp.sweep import SweepError, load_sweep, pending, run_sweep, summary_table
 
     try:
         specs = load_sweep(args.file, threads=args.threads)
@@ -165,10 +124,10 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from .tune import TuneError, tune, tuned_path, write_record
+    from enkmp.tune import TuneError, tune, tuned_path, write_record
 
     out = args.out or tuned_path(args.planner)
-    _writable_target(str(out), "--out")
+    writable_target(str(out), "--out")
     try:
         record = tune(args.planner, trials=args.trials, variants=args.variants, steps=args.steps,
                       horizons=args.horizons, ensemble=args.ensemble, seed=args.seed, progress=not args.quiet)
@@ -185,28 +144,14 @@ def cmd_tune(args) -> int:
     return 0
 
 
-def _names(text: str) -> list[str]:
-    return [t for t in text.replace(" ", "").split(",") if t]
-
-
-def _ints(text: str) -> list[int]:
-    try:
-        values = [int(t) for t in _names(text)]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must list integers >= 1")
-    return values
-
-
 def _figures(args, names, **grid) -> list:
     import importlib
     import inspect
 
     import paper_figures
 
-    from .store import ResultsStore, StoreError
-    from .sweep import SweepError
+    from enkmp.store import ResultsStore, StoreError
+    from enkmp.sweep import SweepError
 
     unknown = [n for n in names if n not in paper_figures.FIGURES]
     if unknown:
@@ -233,9 +178,8 @@ def _figures(args, names, **grid) -> list:
 def cmd_compare(args) -> int:
     import solvers
 
-    if args.suite:  # enkmp compare --suite: the scenario suite (enkmp/cli_suite.py)
-        from .cli_suite import cmd_compare_suite
-        return cmd_compare_suite(args)
+    if args.suite:  # enkmp compare --suite: the scenario suite (enkmp_cli/suite.py)
+        return suite.cmd_compare_suite(args)
 
     if args.planners is None:  # the paper's two first, the reference (ipopt) on top
         paper = [p for p in ("ipopt", "enks") if p in solvers.available()]
@@ -264,7 +208,7 @@ def cmd_figures(args) -> int:
 
 
 def _add_threads(command) -> None:
-    command.add_argument("--threads", type=_positive_int, default=None,
+    command.add_argument("--threads", type=positive_int, default=None,
                          help="BLAS/torch threads per run (default: 1; a sweep: its file's, else 1)")
 
 
@@ -275,11 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run one planner in closed loop on one scenario")
     run.add_argument("--scenario", default="overtake", help="built-in name or TOML file (default: overtake)")
     run.add_argument("--planner", default="random_shooting", help="registry name (see solvers.available())")
-    run.add_argument("--horizon", type=_positive_int, default=None, help="H (default: the scenario's)")
-    run.add_argument("--ensemble", type=_positive_int, default=None, help="N samples / particles / ensemble members")
-    run.add_argument("--steps", type=_positive_int, default=None, help="episode length (default: the scenario's)")
-    run.add_argument("--seed", type=_nonneg_int, default=0)
-    run.add_argument("--option", "-o", type=_option, action="append", default=[], metavar="KEY=VALUE",
+    run.add_argument("--horizon", type=positive_int, default=None, help="H (default: the scenario's)")
+    run.add_argument("--ensemble", type=positive_int, default=None, help="N samples / particles / ensemble members")
+    run.add_argument("--steps", type=positive_int, default=None, help="episode length (default: the scenario's)")
+    run.add_argument("--seed", type=nonneg_int, default=0)
+    run.add_argument("--option", "-o", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                      help="any other planner option, repeatable (e.g. -o penalty=1e5)")
     run.add_argument("--time-limit", type=float, default=None, help="seconds; a slower plan counts as failed")
     run.add_argument("--json", default=None, help="write the summary as JSON here")
@@ -290,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="run a grid of scenarios x planners x H x N x seeds into the results store")
     sw.add_argument("file", help="sweep file (TOML)")
     sw.add_argument("--db", default="results.db", help="results store (default: results.db)")
-    sw.add_argument("--workers", type=_positive_int, default=2, help="local processes (default: 2)")
+    sw.add_argument("--workers", type=positive_int, default=2, help="local processes (default: 2)")
     sw.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run on this Dask scheduler instead")
     sw.add_argument("--status", action="store_true", help="say how many runs are done, run nothing")
     sw.add_argument("--summary", action="store_true", help="print the per-planner summary, run nothing")
@@ -299,40 +243,39 @@ def build_parser() -> argparse.ArgumentParser:
     sw.set_defaults(func=cmd_sweep)
 
     cmp = sub.add_parser("compare", help="the paper's comparison on overtake: Table I and the figures")
-    cmp.add_argument("--steps", type=_positive_int, default=500, help="episode length (default: 500, the paper's)")
-    cmp.add_argument("--horizons", type=_ints, default=[40, 60], help="comma-separated H (default: 40,60)")
-    cmp.add_argument("--ensembles", type=_ints, default=[50, 100, 200], help="comma-separated N (default: 50,100,200)")
-    cmp.add_argument("--planners", type=_names, default=None,
+    cmp.add_argument("--steps", type=positive_int, default=500, help="episode length (default: 500, the paper's)")
+    cmp.add_argument("--horizons", type=comma_ints, default=[40, 60], help="comma-separated H (default: 40,60)")
+    cmp.add_argument("--ensembles", type=comma_ints, default=[50, 100, 200], help="comma-separated N (default: 50,100,200)")
+    cmp.add_argument("--planners", type=comma_names, default=None,
                      help="comma-separated planners (default: every registered one)")
     cmp.add_argument("--db", default="results.db", help="results store (default: results.db)")
     cmp.add_argument("--out", default="out/compare", help="folder for the table and figures (default: out/compare)")
-    cmp.add_argument("--workers", type=_positive_int, default=1,
+    cmp.add_argument("--workers", type=positive_int, default=1,
                      help="local processes for missing runs (default 1: parallel runs share cores and skew the times)")
     cmp.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_threads(cmp)
     cmp.set_defaults(func=cmd_compare)
-    from .cli_suite import add_suite_options
-    add_suite_options(cmp)  # --suite, --variants, --seeds, --families (enkmp/cli_suite.py)
+    suite.add_suite_options(cmp)  # --suite, --variants, --seeds, --families (enkmp_cli/suite.py)
 
     fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
     fig.add_argument("names", nargs="*", help="which (default: all): table1, fig1_trajectories, fig2_controls, "
                                               "fig3_cost, pareto, uncertainty")
-    fig.add_argument("--steps", type=_positive_int, default=500, help="episode length of the runs to draw")
+    fig.add_argument("--steps", type=positive_int, default=500, help="episode length of the runs to draw")
     fig.add_argument("--db", default="results.db")
     fig.add_argument("--out", default="out/figures")
-    fig.add_argument("--workers", type=_positive_int, default=1)
+    fig.add_argument("--workers", type=positive_int, default=1)
     fig.add_argument("--quiet", action="store_true")
     _add_threads(fig)
     fig.set_defaults(func=cmd_figures)
 
     tu = sub.add_parser("tune", help="tune a planner's options with Optuna on the training scenarios (needs [tune])")
     tu.add_argument("planner", help="registry name")
-    tu.add_argument("--trials", type=_positive_int, default=30, help="trials (default 30; a grid for ipopt)")
-    tu.add_argument("--variants", type=_positive_int, default=4, help="training variants per trial (default 4)")
-    tu.add_argument("--steps", type=_positive_int, default=200, help="steps per episode (default 200)")
-    tu.add_argument("--horizons", type=_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
-    tu.add_argument("--ensemble", type=_positive_int, default=100, help="N for every sampling planner (default 100)")
-    tu.add_argument("--seed", type=_nonneg_int, default=0, help="the sampler's seed")
+    tu.add_argument("--trials", type=positive_int, default=30, help="trials (default 30; a grid for ipopt)")
+    tu.add_argument("--variants", type=positive_int, default=4, help="training variants per trial (default 4)")
+    tu.add_argument("--steps", type=positive_int, default=200, help="steps per episode (default 200)")
+    tu.add_argument("--horizons", type=comma_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
+    tu.add_argument("--ensemble", type=positive_int, default=100, help="N for every sampling planner (default 100)")
+    tu.add_argument("--seed", type=nonneg_int, default=0, help="the sampler's seed")
     tu.add_argument("--out", default=None, help="record to write (default: solvers/tuned/<planner>.json, "
                                                 "which solvers.make reads)")
     tu.add_argument("--quiet", action="store_true")
@@ -340,16 +283,15 @@ def build_parser() -> argparse.ArgumentParser:
     tu.set_defaults(func=cmd_tune)
 
     tm = sub.add_parser("train-model", help="retrain the NN vehicle model from a seed")
-    tm.add_argument("--seed", type=_nonneg_int, default=0)
-    tm.add_argument("--samples", type=_positive_int, default=200_000)
-    tm.add_argument("--epochs", type=_positive_int, default=60)
+    tm.add_argument("--seed", type=nonneg_int, default=0)
+    tm.add_argument("--samples", type=positive_int, default=200_000)
+    tm.add_argument("--epochs", type=positive_int, default=60)
     tm.add_argument("--out", required=True, help="weights file to write (never the one shipped in the package: "
                                                  "a scenario names it in its model field)")
     tm.add_argument("--quiet", action="store_true")
     tm.set_defaults(func=cmd_train_model)
 
-    from .cli_commonroad import add_commands  # export-commonroad, verify (the commonroad extra)
-    add_commands(sub)
+    commonroad.add_commands(sub)  # export-commonroad, verify (the commonroad extra)
     return parser
 
 
@@ -359,7 +301,7 @@ def main(argv=None) -> int:
     if getattr(args, "time_limit", None) is not None and not args.time_limit > 0:
         parser.exit(2, f"enkmp: error: --time-limit: {args.time_limit} must be > 0\n")
     if hasattr(args, "threads"):  # before any planner runs: every entry point pins the same thread count
-        from .threads import DEFAULT_THREADS, pin
+        from enkmp.threads import DEFAULT_THREADS, pin
 
         pin(args.threads or DEFAULT_THREADS)
     try:

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .common import UsageError, positive_int, writable_target
+
 
 def _usage(exc) -> Exception:
-    from .cli import UsageError
-
     return UsageError(str(exc))
 
 
@@ -23,7 +23,7 @@ def _solution_path(out: str) -> Path:
 
 
 def _open_store(db: str):
-    from .store import ResultsStore, StoreError
+    from enkmp.store import ResultsStore, StoreError
 
     if not Path(db).is_file():
         raise _usage(f"--db: no results store {db}")
@@ -64,9 +64,7 @@ def cmd_export_commonroad(args) -> int:
     import scenarios
     from scenarios.commonroad import write_commonroad, write_sidecar, write_solution
 
-    from .cli import _writable_target
-
-    _writable_target(args.out, "OUT")
+    writable_target(args.out, "OUT")
     try:
         scenario = scenarios.load(args.scenario)
     except ValueError as exc:
@@ -75,7 +73,7 @@ def cmd_export_commonroad(args) -> int:
     steps = args.steps
     if args.run:
         solution = Path(args.solution) if args.solution else _solution_path(args.out)
-        _writable_target(str(solution), "--solution")
+        writable_target(str(solution), "--solution")
         with _open_store(args.db) as store:
             record = _run_record(store, args.run)
             _scenario_of_run(record, scenario)
@@ -104,7 +102,7 @@ def cmd_export_commonroad(args) -> int:
 def cmd_verify(args) -> int:
     import scenarios
 
-    from .verify import verify_episode
+    from enkmp.verify import verify_episode
 
     if not args.all and not args.run:
         raise _usage("verify: name runs with --run KEY (repeatable) or check every run with --all")
@@ -147,12 +145,10 @@ def cmd_verify(args) -> int:
 
 def add_commands(sub) -> None:
     """Register `export-commonroad` and `verify` on the `enkmp` subparsers."""
-    from .cli import _positive_int
-
     ex = sub.add_parser("export-commonroad", help="write a scenario (and a stored run's trajectory) as CommonRoad XML")
     ex.add_argument("scenario", help="built-in name, TOML or CommonRoad file")
     ex.add_argument("out", help="CommonRoad scenario file to write (.xml)")
-    ex.add_argument("--steps", type=_positive_int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
+    ex.add_argument("--steps", type=positive_int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
     ex.add_argument("--db", default="results.db", help="results store of --run (default: results.db)")
     ex.add_argument("--run", default=None, metavar="KEY", help="also write this stored run's ego trajectory as a solution")
     ex.add_argument("--solution", default=None, help="solution file (default: OUT with .solution before the suffix)")

@@ -1,4 +1,4 @@
-"""`enkmp compare --suite`: every planner on evaluation variants of every scenario family.
+"""`enkmp compare --suite` (enkmp_cli.suite): every planner on evaluation variants of every scenario family.
 
 Wired into `enkmp compare` by `add_suite_options` (its options) and `cmd_compare_suite`
 (the command). The options `compare` shares with Table I keep their Table I defaults for
@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .suite import DEFAULT_SEEDS, DEFAULT_STEPS, DEFAULT_VARIANTS
+from enkmp.suite import DEFAULT_SEEDS, DEFAULT_STEPS, DEFAULT_VARIANTS
+
+from .common import UsageError, positive_int
 
 
 class _DefaultInt(int):
@@ -21,24 +23,14 @@ class _DefaultList(list):
     """A list that is the parser's default, not the user's choice."""
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
-
-
 def add_suite_options(parser: argparse.ArgumentParser) -> None:
     """Add --suite, --variants, --seeds and --families to the `compare` parser."""
     parser.add_argument("--suite", action="store_true",
                         help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
                              "every family; prints success, paired cost ratio, time and driving metrics")
-    parser.add_argument("--variants", type=_positive, default=DEFAULT_VARIANTS,
+    parser.add_argument("--variants", type=positive_int, default=DEFAULT_VARIANTS,
                         help=f"with --suite: evaluation variants per family (default {DEFAULT_VARIANTS})")
-    parser.add_argument("--seeds", type=_positive, default=DEFAULT_SEEDS,
+    parser.add_argument("--seeds", type=positive_int, default=DEFAULT_SEEDS,
                         help=f"with --suite: seeds per variant (default {DEFAULT_SEEDS})")
     parser.add_argument("--families", default=None,
                         help="with --suite: comma-separated suite entries (default: all; see enkmp.suite.SUITE)")
@@ -52,9 +44,8 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
 def cmd_compare_suite(args) -> int:
     import solvers
 
-    from . import suite
-    from .cli import UsageError
-    from .store import ResultsStore, StoreError
+    from enkmp import suite
+    from enkmp.store import ResultsStore, StoreError
 
     planners = (solvers.available() if args.planners is None or isinstance(args.planners, _DefaultList)
                 else list(args.planners))
