@@ -33,8 +33,8 @@ def warm_step_problem(planner, horizon: int, scenario_name: str = "overtake"):
     """(scenario, problem, previous plan): the step after the mid-episode one, warm started
     from `planner`'s own plan of the mid-episode problem (shifted), as in closed loop. What
     the planning-step benchmarks time: a warm-started planner spends 499 of 500 steps of an
-    episode there, and a cold start (no warm start; `smoother="ienks"` then iterates
-    `cold_passes` times) once."""
+    episode there, and a cold start (no warm start: `ieks` then iterates up to
+    `cold_passes` times, `sqp_rti` to convergence) once."""
     sc, problem = mid_episode_problem(horizon, scenario_name)
     if hasattr(planner, "prepare"):
         planner.prepare(problem)

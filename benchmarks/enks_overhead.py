@@ -6,7 +6,7 @@ top (measurements, gains, updates, the line search, the final rollout). The step
 the warm one (`benchmarks.common.warm_step_problem`): the step after the mid-episode one,
 from the planner's own previous plan, as in closed loop. Run:
 
-    python -m benchmarks.enks_overhead [--repeat 30] [--dtype float64] [--options update=sqrt,passes=2]
+    python -m benchmarks.enks_overhead [--repeat 30] [--dtype float64] [--options passes=2]
 
 Target (issue 11): ratio <= 1.25 at N = 200, H = 60 in float64. Times are medians.
 """
@@ -49,7 +49,7 @@ def floor(model, x0, N: int, H: int, rng):
 
 
 def parse_options(text: str) -> dict:
-    """"update=sqrt,passes=2,perturbation=0.01" -> {"update": "sqrt", "passes": 2, "perturbation": 0.01}
+    """"passes=2,beta=5.0" -> {"passes": 2, "beta": 5.0}
     (integers, then floats, where they parse)."""
     options = {}
     for item in filter(None, text.split(",")):
@@ -73,7 +73,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=30)
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--options", default="", help="further enks options, e.g. update=sqrt,passes=2")
+    parser.add_argument("--options", default="", help="further enks options, e.g. passes=2")
     args = parser.parse_args(argv)
     pin(1)  # one BLAS/torch thread, as every enkmp run
     options = parse_options(args.options)

@@ -2,26 +2,20 @@
 
 The parts are the step's calls into the pieces it is made of, each wrapped in a timer
 (benchmark-side only: `solvers/` is not changed). A part's time excludes the timed parts it
-calls, but the line search's model passes count as line search, not as the floor's:
+calls:
 
 - set-up:        building the virtual system (barrier constants, observations) per step;
-- draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20;
-                 for smoother="ienks" the bundle: its directions and the perturbed controls);
+- draws:         the Gaussian draws (control prior w_t, eq. 17, and perturbations v_t, eq. 20);
 - model passes:  the NN model's H forward passes on N members (eq. 17) - the floor;
 - measurements:  the measurement map h(z) for every t (reference rows and barriers, eq. 10-11);
-- gains:         the per-step gain solves (innovations, anomalies, P_t^{-1} A_t', eq. 21-23),
-                 or smoother="ienks"'s Gauss-Newton step: "horizon", the regression and its k x k
-                 solve; "stepwise", the per-step regressions, the difference quotients (their
-                 measurement call counts as measurements) and the banded KKT solve;
-- line search:   smoother="ienks"'s batched rollout of the step lengths and their objective
-                 (its measurement call counts as measurements);
+- gains:         the per-step gain solves (innovations, anomalies, P_t^{-1} A_t', eq. 21-23);
 - rollout:       the final plan's rollout and cost under the model (`Plan.from_controls`);
 - updates, rest: the ensemble updates Z += D_t (G_t Z), the backward accumulation of the
                  smoothed means, clipping and bookkeeping (the step minus the parts above).
 
 Run:
 
-    python -m benchmarks.enks_profile [--repeat 30] [--dtype float64] [--options smoother=sequential]
+    python -m benchmarks.enks_profile [--repeat 30] [--dtype float64] [--options passes=2]
 
 Each part's time is its mean over the faster half of `--repeat` warm steps (the step after
 the mid-episode overtake state, the step `benchmarks.enks_overhead` times), so the parts add
@@ -43,7 +37,7 @@ from benchmarks.common import warm_step_problem
 from benchmarks.enks_overhead import paired_medians, parse_options
 from enkmp.threads import pin
 
-PARTS = ("set-up", "draws", "model passes", "measurements", "gains", "line search", "rollout")
+PARTS = ("set-up", "draws", "model passes", "measurements", "gains", "rollout")
 
 
 class _Timed:
@@ -53,7 +47,6 @@ class _Timed:
     def __init__(self):
         self.seconds = defaultdict(float)
         self._inner = []  # per open timed call: the seconds spent in timed calls inside it
-        self.in_line_search = False
 
     def wrap(self, part, fn):
         seconds, inner = self.seconds, self._inner
@@ -72,14 +65,12 @@ class _Timed:
 
 
 class _TimedModel:
-    """The planner's model with its `step` timed: as "model passes" (the floor's work), or
-    as "line search" while the planner's `_line_search` runs (its candidates' rollout);
+    """The planner's model with its `step` timed as "model passes" (the floor's work);
     everything else passes through."""
 
     def __init__(self, model, timer):
-        full, few = timer.wrap("model passes", model.step), timer.wrap("line search", model.step)
         self._model = model
-        self.step = lambda x, u: (few if timer.in_line_search else full)(x, u)
+        self.step = timer.wrap("model passes", model.step)
 
     def __getattr__(self, name):
         return getattr(self._model, name)
@@ -97,19 +88,9 @@ def instrument(planner, timer):
         predict_all = timer.wrap("measurements", VS.predict_all)
 
     model_of = planner._model
-    wrapped = {"_normal": "draws", "_perturb": "draws", "_gain": "gains", "_gauss_newton_step": "gains",
-               "_stepwise_step": "gains", "_line_search": "line search"}
+    wrapped = {"_normal": "draws", "_gain": "gains"}
     for name, part in wrapped.items():
         setattr(planner, name, timer.wrap(part, getattr(planner, name)))
-    line_search = planner._line_search
-
-    def flagged(*args, **kwargs):
-        timer.in_line_search = True
-        try:
-            return line_search(*args, **kwargs)
-        finally:
-            timer.in_line_search = False
-    planner._line_search = flagged
     planner._model = lambda model: _TimedModel(model_of(model), timer)
     solvers.enks.VirtualSystem = TimedVirtualSystem
     plan_cls.from_controls = classmethod(timer.wrap("rollout", original_from_controls.__func__))
@@ -167,7 +148,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=30)
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--options", default="", help="further enks options, e.g. update=sqrt,passes=2")
+    parser.add_argument("--options", default="", help="further enks options, e.g. passes=2,fixed_draws=true")
     parser.add_argument("--sizes", default="200x60,200x40", help="NxH pairs, comma-separated")
     args = parser.parse_args(argv)
     pin(1)  # one BLAS/torch thread, as every enkmp run

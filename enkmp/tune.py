@@ -58,10 +58,9 @@ class Param:
 # The documented search spaces. EnKS and the particle planner share the barrier's (beta,
 # r_eta); alpha is left at 1 since only alpha * sqrt(r_eta) enters their likelihood.
 SPACES = {
-    # the default smoother's ("ienks"); Algorithm 1's (smoother="sequential") had init_spread
-    # [0.2, 5] log instead of perturbation (its record: solvers/tuned/enks_sequential.json)
     "enks": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
-             "perturbation": Param(1e-4, 1e-1, log=True)},
+             "init_spread": Param(0.2, 5.0, log=True)},
+    "ieks": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True)},
     "particle": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
                  "kernel_width": Param(0.01, 0.3, log=True)},
     "mppi": {"temperature": Param(0.01, 10.0, log=True), "noise": Param(0.005, 0.2, log=True),
@@ -72,8 +71,9 @@ SPACES = {
 
 
 # Options that select a planner variant with settings of its own: a record is tuned for the
-# variant its search ran and says so (``fixed_options``), see `solvers.tuned`.
-VARIANT_KEYS = {"enks": ("smoother", "linearisation")}
+# variant its search ran and says so (``fixed_options``), see `solvers.tuned`. None today: a
+# variant that changes what a method is becomes a planner of its own (`ieks`).
+VARIANT_KEYS: dict[str, tuple[str, ...]] = {}
 
 
 class TuneError(ValueError):

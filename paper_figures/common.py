@@ -8,21 +8,20 @@ import numpy as np
 
 PAPER_ENSEMBLES = (50, 100, 200)
 PAPER_HORIZONS = (40, 60)
+# the table's order: the gradient planners (Ipopt, the paper's baseline, then the real-time
+# iterations: SQP on hard constraints, the Gauss-Newton smoother on soft barriers), the
+# paper's EnKS, then the sampling planners
+LEADING_PLANNERS = ("ipopt", "sqp_rti", "ieks", "enks")
+
+
 def _extra_planners() -> tuple:
     import solvers
 
-    return tuple(p for p in solvers.available() if p not in ("ipopt", "enks"))
+    return tuple(p for p in solvers.available() if p not in LEADING_PLANNERS)
 
 
-EXTRA_PLANNERS = _extra_planners()  # every registered planner beyond the paper's two
+EXTRA_PLANNERS = _extra_planners()  # every registered planner beyond those
 EV_COLOUR, OV_COLOURS = "tab:blue", ("tab:green", "tab:red", "tab:purple", "tab:brown")
-
-
-def algorithm_1() -> dict:
-    """The options that select the paper's Algorithm 1 (``smoother="sequential"``); `solvers.make`
-    fills in its own tuned settings (``solvers/tuned/enks_sequential.json``, tuned under the
-    same protocol as every planner while it was `enks`'s default)."""
-    return {"smoother": "sequential"}
 
 
 def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int = 0, scenario: str = "overtake",
@@ -59,11 +58,9 @@ def label(record: dict) -> str:
     """The paper's names: "Optimization" for Ipopt, "EnKS (N = 200)", and ours beside them."""
     planner, N = record["config"]["planner"], record["ensemble"]
     names = {"ipopt": "Optimization (Ipopt)", "enks": "EnKS", "particle": "Particle", "mppi": "MPPI",
-             "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)"}
+             "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)",
+             "ieks": "IEKS (Gauss-Newton smoother)"}
     name = names.get(planner, planner)
-    if planner == "enks":  # the two smoothers (solvers.enks)
-        smoother = record["config"]["planner_options"].get("smoother")
-        name = {"sequential": "EnKS, Algorithm 1", "ienks": "EnKS, iterative"}.get(smoother, name)
     return name if N is None else f"{name} (N = {N})"
 
 

@@ -4,9 +4,9 @@ their change relative to the gradient solver, for H in {40, 60} and N in {50, 10
 What differs: the gradient solver is our Ipopt (CasADi, exact Hessian), not MATLAB's MPC
 toolbox, so it does not fail at H = 60 and its row there has numbers; the weights, road and
 traffic are ours (see the README), so compare ratios, not absolute costs; our extra planners
-(particle, MPPI, random shooting, SQP-RTI) are extra rows; "EnKS" is `enks`'s default
-(the iterative smoother, tuned), "EnKS, Algorithm 1" the paper's algorithm with its own
-tuned settings (`paper_figures.common.algorithm_1`). Written as Markdown and LaTeX.
+(SQP-RTI, the Gauss-Newton smoother IEKS on the paper's virtual system, MPPI, particle,
+random shooting) are extra rows; "EnKS" is `enks`, the paper's Algorithm 1 with its tuned
+settings. Written as Markdown and LaTeX.
 """
 from __future__ import annotations
 
@@ -14,22 +14,17 @@ from pathlib import Path
 
 import solvers
 
-from paper_figures.common import (EXTRA_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, algorithm_1, conditions, ensure,
-                                  label, parser, spec)
+from paper_figures.common import (EXTRA_PLANNERS, LEADING_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, conditions,
+                                  ensure, label, parser, spec)
 
 
-def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=("ipopt", "enks") + EXTRA_PLANNERS,
-          paper_enks: bool = True):
-    """Every row's run: each planner at each H (and N), and with `paper_enks` Algorithm 1
-    beside the default EnKS."""
-    rows = [(p, {}) for p in planners]
-    if paper_enks and "enks" in planners:
-        rows.insert(planners.index("enks") + 1, ("enks", algorithm_1()))
+def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=LEADING_PLANNERS + EXTRA_PLANNERS):
+    """Every row's run: each planner at each H, and at each N if it takes one."""
     out = []
     for H in horizons:
-        for planner, options in rows:
+        for planner in planners:
             for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                out.append(spec(planner, H, N, steps, options=options))
+                out.append(spec(planner, H, N, steps))
     return out
 
 

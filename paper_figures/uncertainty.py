@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from paper_figures.common import EV_COLOUR, OV_COLOURS, algorithm_1, ensure, pyplot, save, scenario_of, spec, run_main
+from paper_figures.common import EV_COLOUR, OV_COLOURS, ensure, pyplot, save, scenario_of, spec, run_main
 from paper_figures.fig1_trajectories import draw_road
 
 
@@ -21,14 +21,14 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     import solvers
 
     plt = pyplot()
-    record = ensure(store, [spec("enks", horizon, ensemble, steps, options=algorithm_1())], workers, progress)[0]
+    record = ensure(store, [spec("enks", horizon, ensemble, steps)], workers, progress)[0]
     series = store.series(record["key"])
     sc = scenario_of(record)
     gaps = series["obstacle_gap"].min(axis=1)
     k = int(np.argmin(gaps[:-1])) if step is None else int(step)  # the closest approach, by default
     x = series["states"][k]
     problem = sc.problem_at(k, x, horizon)
-    plan = solvers.make("enks", ensemble=ensemble, return_covariance=True, seed=k, **algorithm_1()).plan(problem)
+    plan = solvers.make("enks", ensemble=ensemble, return_covariance=True, seed=k).plan(problem)
     P = plan.info["covariance"]
     block = problem.nx + problem.nu
     mean = plan.info["smoothed_states"]

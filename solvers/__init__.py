@@ -30,6 +30,7 @@ __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depend
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
     "enks": "solvers.enks:EnKS",
+    "ieks": "solvers.ieks:IEKS",
     "ipopt": "solvers.ipopt:Ipopt",
     "mppi": "solvers.mppi:MPPI",
     "particle": "solvers.particle:ParticlePlanner",

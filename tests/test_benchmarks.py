@@ -37,7 +37,9 @@ def test_plan_step_benchmarks_run(bench):
         assert w.problem.warm_start is not None and not np.allclose(w.problem.x0, b.problem.x0)
         np.testing.assert_array_equal(w.problem.warm_start[:-1], w.previous.controls[1:])
         # ... and the planner takes the warm path: its last solve has this problem's structure
-        assert w.planner._last is not None and w.planner._last[0] == structure_key(w.problem)
+        # (a planner that keeps no solve between plans, ieks, takes it from the warm start alone)
+        if hasattr(w.planner, "_last"):
+            assert w.planner._last is not None and w.planner._last[0] == structure_key(w.problem)
         w.time_plan_step(planner, "40")
 
 
@@ -70,8 +72,8 @@ def test_enks_vs_mppi_script_runs(capsys):
     assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02, abs=0.01)  # both printed to 2 decimals
 
 
-@pytest.mark.parametrize("smoother", ["ienks", "sequential"])
-def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was(smoother):
+@pytest.mark.parametrize("options", [{}, {"passes": 2}], ids=["algorithm1", "passes=2"])
+def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was(options):
     import numpy as np
 
     import solvers
@@ -79,23 +81,20 @@ def test_enks_profile_sees_every_part_and_leaves_the_planner_as_it_was(smoother)
     from benchmarks import enks_profile
     from benchmarks.common import mid_episode_problem
 
-    p = enks_profile.profile(20, 10, repeat=2, options={"smoother": smoother})
+    p = enks_profile.profile(20, 10, repeat=2, options=options)
     parts = (*enks_profile.PARTS, "updates, rest")
     # every wrapped call is reached (a renamed method would show as a silent 0), and the
     # parts timed directly stay inside the step
-    used = [part for part in enks_profile.PARTS if smoother == "ienks" or part != "line search"]
-    assert all(p[part] > 0 for part in used), p
+    assert all(p[part] > 0 for part in enks_profile.PARTS), p
     assert p["updates, rest"] > 0 and set(parts) < set(p)
-    if smoother == "sequential":
-        assert p["line search"] == 0
     _, problem = mid_episode_problem(10)
-    timed, plain = (solvers.make("enks", ensemble=20, smoother=smoother) for _ in range(2))
+    timed, plain = (solvers.make("enks", ensemble=20, **options) for _ in range(2))
     timed.reset(3), plain.reset(3)
     undo = enks_profile.instrument(timed, enks_profile._Timed())
     first = timed.plan(problem).controls
     undo()
     assert solvers.enks.VirtualSystem is solvers.virtual_system.VirtualSystem
-    assert not {"_gain", "_line_search", "_model"} & set(timed.__dict__)
+    assert not {"_gain", "_normal", "_model"} & set(timed.__dict__)
     assert solvers.base.Plan.from_controls.__func__.__name__ == "from_controls"
     np.testing.assert_array_equal(first, plain.plan(problem).controls)  # timers change no number
     np.testing.assert_array_equal(timed.plan(problem).controls, plain.plan(problem).controls)

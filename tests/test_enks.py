@@ -13,10 +13,8 @@ from solvers.enks import ensemble_update
 
 
 
-def _enks(smoother="sequential", **options):
-    """Algorithm 1 (smoother="sequential") with its code defaults where tuning chose others
-    (`conftest.untuned`); smoother="ienks" has its own tests (test_ienks.py)."""
-    options = {"smoother": smoother, **options}
+def _enks(**options):
+    """Algorithm 1 with its code defaults where tuning chose others (`conftest.untuned`)."""
     return solvers.make("enks", **{**untuned("enks", **options), **options})
 
 
@@ -123,7 +121,7 @@ def test_closed_loop_overtake(N, H, overtake):
     # the algorithm with its code defaults (the paper's barrier), not whatever tuning chose
     from solvers.enks import EnKS
 
-    ep = enkmp.closed_loop(overtake, EnKS(ensemble=N, smoother="sequential"), steps=120, horizon=H, seed=0)
+    ep = enkmp.closed_loop(overtake, EnKS(ensemble=N), steps=120, horizon=H, seed=0)
     m = enkmp.metrics.summarize(ep)
     assert m["collisions"] == 0 and m["margin_violations"] == 0, m
     # The harness rejects a plan whose prediction violates a constraint anywhere in the horizon.
@@ -138,9 +136,8 @@ def test_closed_loop_overtake(N, H, overtake):
     assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]  # it has passed the first vehicle
 
 
-@pytest.mark.parametrize("smoother", ["sequential", "ienks"])
-def test_closed_loop_is_deterministic_for_a_seed(overtake, smoother):
-    a, b, c = (enkmp.closed_loop(overtake, _enks(ensemble=50, smoother=smoother), steps=30, seed=seed)
+def test_closed_loop_is_deterministic_for_a_seed(overtake):
+    a, b, c = (enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=seed)
                for seed in (4, 4, 5))
     np.testing.assert_array_equal(a.states, b.states)
     assert not np.array_equal(a.controls, c.controls)
@@ -254,7 +251,7 @@ def test_no_update_from_what_the_plan_cannot_change(overtake):
             assert float(p.violation(plan.states, plan.controls)) < 0.05
 
 
-VARIANTS = [{"passes": 3}, {"update": "sqrt"}, {"draws": "antithetic"}, {"update": "sqrt", "passes": 3}]
+VARIANTS = [{"passes": 3}, {"fixed_draws": True}]
 
 
 @pytest.mark.parametrize("options", VARIANTS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
@@ -286,19 +283,10 @@ def test_fixed_draws_repeat_the_random_numbers_at_every_step(overtake):
     assert not np.allclose(fixed.plan(p).controls, first)  # the seed still decides them
 
 
-def test_antithetic_draws_come_in_pairs():
-    planner = _enks(ensemble=7, draws="antithetic")
-    z = planner._normal((3, 7, 2))
-    np.testing.assert_array_equal(z[:, :3], -z[:, 4:7])
-    even = _enks(ensemble=8, draws="antithetic")._normal((3, 8, 2))
-    np.testing.assert_allclose(even.sum(axis=1), 0.0, atol=1e-12)
-
-
-@pytest.mark.parametrize("options", [{"update": "sqrt"}, {"passes": 2}, {"update": "sqrt", "passes": 2}],
-                         ids=["sqrt", "passes=2", "sqrt,passes=2"])
+@pytest.mark.parametrize("options", [{}, {"passes": 2}], ids=["algorithm1", "passes=2"])
 def test_the_ensemble_space_form_equals_the_literal_update(overtake, options):
     """`_smooth_fast` (N x N transforms, backward accumulation) against `_smooth_full` (every block
-    updated literally; `sqrt_update` forms T = (I + S S')^(-1/2) by an N x N eigendecomposition)."""
+    updated literally)."""
     problem = overtake.problem_at(0, overtake.x0, horizon=10)
     fast = _enks(ensemble=60, **options).plan(problem)
     full = _enks(ensemble=60, return_covariance=True, **options).plan(problem)
@@ -306,97 +294,21 @@ def test_the_ensemble_space_form_equals_the_literal_update(overtake, options):
     np.testing.assert_allclose(full.info["u0_spread"], fast.info["u0_spread"], rtol=1e-8)
 
 
-def test_sqrt_update_matches_the_kalman_update():
-    """With a linear measurement the square-root update gives the Kalman mean and covariance
-    of the prior ensemble's own sample statistics exactly (no perturbation noise)."""
-    from solvers.enks import sqrt_update
-
-    rng = np.random.default_rng(0)
-    N, Hm, std, y = 30, np.array([[1.0, 0.0, 1.0], [0.0, 2.0, 0.0]]), np.array([0.5, 0.7]), np.array([2.0, -3.0])
-    Z = rng.standard_normal((N, 3)) @ np.array([[1.0, 0, 0], [0.5, 0.8, 0], [-0.3, 0.2, 0.6]]).T
-    P, mean = np.cov(Z, rowvar=False), Z.mean(axis=0)
-    K = P @ Hm.T @ np.linalg.inv(Hm @ P @ Hm.T + np.diag(std ** 2))
-    sqrt_update(Z, Z @ Hm.T, y, std)
-    np.testing.assert_allclose(Z.mean(axis=0), mean + K @ (y - Hm @ mean), atol=1e-12)
-    np.testing.assert_allclose(np.cov(Z, rowvar=False), P - K @ Hm @ P, atol=1e-12)
-
-
-ITERATED = [  # (options, the iteration count's name, N, seeds, at most this far above Ipopt's cost with 5 iterations)
-    ({"update": "sqrt"}, "passes", 100, 10, None),  # ES-MDA
-    ({"smoother": "ienks", "beta": 50.0}, "cold_passes", 50, 5, 0.01),  # Gauss-Newton from a cold start
-]
-
-
-@pytest.mark.parametrize("options, count, N, seeds, near", ITERATED, ids=["es-mda", "ienks"])
-def test_iterated_smoothing_comes_closer_to_the_ipopt_optimum(overtake, options, count, N, seeds, near):
-    """A nonlinear problem (the NN car, the barriers) whose optimum Ipopt finds: five
-    iterations (ES-MDA passes, or Gauss-Newton iterations) end nearer it in cost than one at
-    the same N, averaged over seeds; the Gauss-Newton ones within 1 % of it (the barrier is
-    soft, so a little below Ipopt's hard-constrained cost is possible)."""
-    p = overtake.problem_at(0, overtake.x0, horizon=15)
-    best = solvers.make("ipopt").plan(p)
-    assert best.status == "ok"
-
-    def mean_cost(iterations):
-        costs = []
-        for seed in range(seeds):
-            planner = _enks(ensemble=N, **options, **{count: iterations})
-            planner.reset(seed)
-            costs.append(planner.plan(p).cost)
-        return float(np.mean(costs))
-
-    one, five = mean_cost(1), mean_cost(5)
-    assert five < one, (best.cost, one, five)
-    if near is None:
-        assert best.cost <= five, (best.cost, five)
-    else:
-        assert abs(five - best.cost) < near * best.cost, (best.cost, one, five)
-
-
-def test_shifted_warm_start_uses_every_block(overtake):
-    planner = _enks(ensemble=50, warm_start="shifted")
-    p0 = overtake.problem_at(0, overtake.x0, horizon=10)
-    plan = planner.plan(p0)
-    E = planner._previous_all
-    assert E.shape == (11, 50, 2)
-    np.testing.assert_allclose(E.mean(axis=1), plan.info["raw_controls"], atol=1e-9)
-    p1 = overtake.problem_at(1, overtake.plant_step(overtake.x0, plan.u), horizon=10, warm_start=solvers.shift(plan.controls))
-    W = np.zeros((11, 50, 2))
-    U = planner._prior_controls(p1, W.copy())
-    np.testing.assert_allclose(U[:10] - U[:10].mean(axis=1, keepdims=True), E[1:] - E[1:].mean(axis=1, keepdims=True),
-                               atol=1e-12)
-    np.testing.assert_allclose(U.mean(axis=1), p1.warm_start, atol=1e-12)
-    # without a previous ensemble (or with the paper's warm start) only u_0 is warm-started
-    paper = _enks(ensemble=50)
-    paper.plan(p0)
-    np.testing.assert_array_equal(paper._prior_controls(p1, W.copy())[1:], 0.0)
-
-
 def test_variants_are_named_and_checked():
     assert solvers.make("enks", ensemble=50).name == "enks[ensemble=50]"  # the tuned defaults go unnamed
-    name = solvers.make("enks", ensemble=50, passes=3, update="sqrt", warm_start="shifted", draws="antithetic",
-                        smoother="sequential").name
-    assert name == "enks[ensemble=50,draws=antithetic,passes=3,smoother=sequential,update=sqrt,warm_start=shifted]"
+    assert solvers.make("enks", ensemble=50, passes=3).name == "enks[ensemble=50,passes=3]"
     assert solvers.make("enks", ensemble=50, fixed_draws=True).name == "enks[ensemble=50,fixed_draws=True]"
     for key in ("fixed_draws", "bound_barrier", "return_covariance"):
         with pytest.raises(ValueError, match=f"{key} must be true or false, got 'False'"):
             _enks(**{key: "False"})  # a string would read as True
-    for key, value in (("passes", 0), ("update", "exact"), ("warm_start", "none"), ("draws", "sobol"),
-                       ("smoother", "4dvar")):
+    for key, value in (("passes", 0), ("dtype", "float16"), ("init_spread", 0.0)):
         with pytest.raises(ValueError, match=key):
             _enks(**{key: value})
-    for key, value in (("perturbation", 0.0), ("cold_passes", 0)):
-        with pytest.raises(ValueError, match=key):
-            _enks(smoother="ienks", **{key: value})
-    for key, value in (("update", "sqrt"), ("warm_start", "shifted"), ("return_covariance", True),
-                       ("draws", "antithetic"), ("init_spread", 2.0)):
-        with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='sequential'"):
-            solvers.make("enks", smoother="ienks", **{key: value})
-    with pytest.raises(ValueError, match="return_covariance must be true or false, got 'False'"):
-        solvers.make("enks", smoother="ienks", return_covariance="False")  # the flag rule first
-    for key, value in (("perturbation", 0.01), ("cold_passes", 2)):
-        with pytest.raises(ValueError, match=f"{key}=.* is an option of smoother='ienks'"):
-            _enks(**{key: value})
+    # the options of the variants the data showed losing everywhere, and of the Gauss-Newton
+    # smoother (now `ieks`), are gone
+    for key in ("smoother", "update", "warm_start", "draws", "linearisation", "perturbation", "cold_passes"):
+        with pytest.raises(ValueError, match=f"unknown option {key!r}"):
+            solvers.make("enks", **{key: None})
 
 
 class DtypeWatch:
@@ -435,33 +347,12 @@ def test_float32_is_float32_all_the_way(overtake, monkeypatch):
         seen.update((xu.dtype, out.dtype))
         return out
     monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict", watched_predict)
-    original_all = solvers.virtual_system.VirtualSystem.predict_all
-    differences = {}  # float64 calls per configuration: linearisation="stepwise"'s differences at the iterate
-
-    def watched_predict_all(self, x, u, *args, **kwargs):
-        out = original_all(self, x, u, *args, **kwargs)
-        dtypes = {x.dtype, u.dtype, out.dtype, np.dtype(self.dtype)}
-        if dtypes == {np.dtype(np.float64)}:
-            differences.setdefault(current[0], set()).add(x.shape[1])
-        else:
-            seen.update(dtypes)
-        return out
-    monkeypatch.setattr(solvers.virtual_system.VirtualSystem, "predict_all", watched_predict_all)
-    # smoother="ienks": the model passes, constraints and measurement map; its k x k solves
-    # are float64 on purpose, and so is the stepwise linearisation's difference quotient of
-    # the measurement map at the iterate (2 (nx + nu) + 1 points, whatever N: in float32 a
-    # relative step of 1e-6 would be below the rounding)
-    current = [None]
-    for options in ({"update": "perturbed"}, {"update": "sqrt"}, {"smoother": "ienks"},
-                    {"smoother": "ienks", "linearisation": "horizon"}):
-        current[0] = str(options)
+    for options in ({}, {"passes": 2}):
         planner = _enks(ensemble=50, dtype="float32", **options)
         planner._models[id(problem.model)] = (problem.model, types.SimpleNamespace(step=step))
         plan = planner.plan(problem)
         assert np.all(np.isfinite(plan.controls))
     f32 = {np.dtype(np.float32)}
     assert seen == f32 and step.seen == f32, (seen, step.seen)
-    k = problem.nx + problem.nu
-    assert differences == {str({"smoother": "ienks"}): {2 * k + 1}}, differences  # the stepwise run's only
-    for c, w in zip(problem.constraints, watches):  # float32 in, float32 out (float64 only for the differences)
+    for c, w in zip(problem.constraints, watches):  # float32 in, float32 out
         assert np.dtype(np.float32) in w.seen and not w.promoted, (type(c).__name__, w.seen, w.promoted[:1])

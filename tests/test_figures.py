@@ -33,17 +33,17 @@ def test_every_figure_writes_png_and_pdf(name, store, tmp_path):
 
 
 def test_table1_numbers_are_the_stores(store, tmp_path):
-    paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks", "random_shooting"), **GRID)
+    paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "ieks", "enks", "random_shooting"),
+                        **GRID)
     text = paths[0].read_text()
     records = {r["planner"]: r for r in store.runs(steps=5, horizon=10)}
-    ipopt, enks = records["ipopt"], records["enks[ensemble=20]"]
-    row = next(line for line in text.splitlines() if "| EnKS, iterative (N = 20)" in line).split("|")
+    ipopt, enks, ieks = records["ipopt"], records["enks[ensemble=20]"], records["ieks"]
+    row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
     assert row[3].strip() == f"{enks['total_cost']:,.1f}" and row[4].strip() == f"{enks['mean_solve_time_s']:.4f}"
     assert row[5].strip() == f"{100 * (enks['total_cost'] / ipopt['total_cost'] - 1):+.1f}"
-    # the paper's Algorithm 1 beside it, with its own tuned options
-    paper = next(r for r in store.runs(steps=5, horizon=10) if "smoother=sequential" in r["planner"])
-    row = next(line for line in text.splitlines() if "| EnKS, Algorithm 1 (N = 20)" in line).split("|")
-    assert row[3].strip() == f"{paper['total_cost']:,.1f}" and paper["total_cost"] != enks["total_cost"]
+    # the Gauss-Newton smoother: one row, no N
+    rows = [line for line in text.splitlines() if "| IEKS (Gauss-Newton smoother)" in line]
+    assert len(rows) == 1 and rows[0].split("|")[3].strip() == f"{ieks['total_cost']:,.1f}"
     assert "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
@@ -53,7 +53,7 @@ def test_cli_compare_and_figures(tmp_path):
                         "20", "--planners", "ipopt,enks", "--db", str(db), "--out", str(out), "--quiet"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert "| 10 | EnKS, iterative (N = 20) |" in r.stdout and "| 10 | EnKS, Algorithm 1 (N = 20) |" in r.stdout
+    assert "| 10 | EnKS (N = 20) |" in r.stdout and "iterative" not in r.stdout
     for name in ("table1.md", "fig1_trajectories.png", "fig2_controls.pdf", "fig3_cost.png", "pareto.png", "uncertainty.pdf"):
         assert (out / name).stat().st_size > 0, name
     r = subprocess.run([sys.executable, "-m", "enkmp", "figures", "nope", "--db", str(db)], capture_output=True, text=True)

@@ -74,8 +74,8 @@ def test_same_seed_same_plan_other_seed_other_plan(name, linear_problem):
 
 
 def test_every_registered_planner_that_draws_takes_a_seed():
-    # a planner without randomness (ipopt) is the only kind allowed to take no seed
-    assert set(PLANNERS) - set(SEEDED) <= {"ipopt", "sqp_rti"}
+    # a planner without randomness (ipopt, the real-time iterations) is the only kind allowed to take no seed
+    assert set(PLANNERS) - set(SEEDED) <= {"ipopt", "sqp_rti", "ieks"}
 
 
 @pytest.mark.parametrize("name", PLANNERS)

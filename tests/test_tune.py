@@ -75,13 +75,13 @@ def test_make_reads_tuned_defaults(tmp_path, monkeypatch):
         # a variant's own record: the options that select it get its tuned settings, in the
         # planner, its name and the store's key alike
         variant = {"planner": "enks", "options": {"beta": 3.0, "init_spread": 0.5},
-                   "fixed_options": {"smoother": "sequential"}}
-        (tmp_path / "enks_sequential.json").write_text(json.dumps(variant))
+                   "fixed_options": {"passes": 2}}
+        (tmp_path / "enks_mda.json").write_text(json.dumps(variant))
         _clear_tuned_caches()
-        paper = solvers.make("enks", ensemble=50, smoother="sequential")
+        paper = solvers.make("enks", ensemble=50, passes=2)
         assert (paper.beta, paper.init_spread, paper.r_eta) == (3.0, 0.5, 0.01)  # r_eta: the code default
-        assert paper.name == "enks[ensemble=50,smoother=sequential]"
-        key = solvers.options_of("enks", smoother="sequential")
+        assert paper.name == "enks[ensemble=50,passes=2]"
+        key = solvers.options_of("enks", passes=2)
         assert (key["beta"], key["init_spread"], key["r_eta"]) == (3.0, 0.5, 0.01)
         assert solvers.make("enks", ensemble=50).beta == 7.5  # the default variant keeps enks.json
         (tmp_path / "enks.json").write_text("{not json")
