@@ -2,7 +2,8 @@
 
 The results store keys every run on these (`enkmp.sweep.RunSpec.config`), so a run is
 reused only when everything that could change its numbers is the same: a retrained
-weights file, an edited planner or a new library version gives a new key.
+weights file, an edited planner, a new library version, another CPU model, BLAS build or
+Python gives a new key.
 """
 from __future__ import annotations
 
@@ -58,15 +59,37 @@ def library_versions() -> dict[str, str]:
 @functools.lru_cache(maxsize=1)
 def machine() -> str:
     """One line naming the machine a timing came from: CPU model, core count, OS."""
+    return f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what `platform` says."""
     model = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.lower().startswith(("model name", "cpu model")):
-                model = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+    return model
+
+
+@functools.lru_cache(maxsize=1)
+def platform_key() -> dict:
+    """What of the machine can change a run's numbers, not only its times: the CPU model
+    (MPPI's seed-0 cost differed between an Intel Xeon and an AMD EPYC with the same code
+    and libraries: vectorised kernels differ), the BLAS/LAPACK builds numpy and scipy were
+    built against (their runtime kernel follows from the CPU) and the Python version."""
+    import numpy as np
+    import scipy
+
+    def blas(config):
+        deps = config.get("Build Dependencies", {})
+        return {part: f"{deps.get(part, {}).get('name', '?')} {deps.get(part, {}).get('version', '?')}"
+                for part in ("blas", "lapack")}
+
+    return {"cpu": cpu_model(), "python": f"{platform.python_implementation()} {platform.python_version()}",
+            "numpy": blas(np.show_config(mode="dicts")), "scipy": blas(scipy.show_config(mode="dicts"))}
 
 
 def canonical_options(values: dict, defaults: dict) -> dict:

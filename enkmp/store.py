@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "enkmp-results"
-SCHEMA = "2"
+SCHEMA = "3"  # 3: timing conditions (CPU time, load) and warm/cold step times; a schema-2 file is upgraded
 METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     "total_cost": "REAL", "mean_solve_time_s": "REAL", "median_solve_time_s": "REAL", "p95_solve_time_s": "REAL",
     "max_solve_time_s": "REAL", "min_obstacle_distance_m": "REAL", "collisions": "INTEGER",
@@ -29,13 +29,26 @@ METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     # the driving metrics (enkmp.metrics.driving_metrics): present when the run's scenario was given
     "progress_m": "REAL", "progress_ratio": "REAL", "min_ttc_s": "REAL", "max_abs_lon_jerk": "REAL",
     "max_abs_lat_accel": "REAL", "uncomfortable_steps": "INTEGER",
+    # schema 3: the steps apart (enkmp.metrics.summarize) and how the run was timed (enkmp.sweep.execute)
+    "cold_steps": "INTEGER", "cold_solve_time_s": "REAL", "warm_median_solve_time_s": "REAL",
+    "warm_p95_solve_time_s": "REAL", "wall_time_s": "REAL", "cpu_time_s": "REAL", "load_before": "REAL",
+    "load_after": "REAL",
 }
+LOAD_ALONE = 1.2  # the 1-minute load average at or below which a run with one worker counts as timed alone
 SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
           "obstacle_gap", "road_excess", "failed", "status", "fallback")
 
 
 class StoreError(ValueError):
     """A file that is not an enkmp results store, or one that cannot be read."""
+
+
+def timed_alone(record: dict) -> bool:
+    """Whether a stored run's times were taken alone: no other run of its sweep beside it
+    (``concurrent`` 1) and the machine's 1-minute load average at or below `LOAD_ALONE`
+    before and after it (other work on the machine counts too, not only the sweep's)."""
+    loads = (record.get("load_before"), record.get("load_after"))
+    return record.get("concurrent") == 1 and all(v is not None and v <= LOAD_ALONE for v in loads)
 
 
 def run_key(config: dict) -> str:
@@ -91,7 +104,14 @@ class ResultsStore:
         meta = dict(self._db.execute("SELECT key, value FROM meta"))
         if meta.get("format") != FORMAT:
             raise StoreError(f"results store {self.path}: format {meta.get('format')!r} is not {FORMAT!r}")
-        if meta.get("schema") != SCHEMA:
+        if meta.get("schema") == "2":  # schema 3 only adds columns: add them (NULL for the old rows)
+            present = {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}
+            with self._db:
+                for name, kind in METRICS.items():
+                    if name not in present:
+                        self._db.execute(f"ALTER TABLE runs ADD COLUMN {name} {kind}")
+                self._db.execute("UPDATE meta SET value = ? WHERE key = 'schema'", (SCHEMA,))
+        elif meta.get("schema") != SCHEMA:
             raise StoreError(f"results store {self.path}: schema {meta.get('schema')!r}, this enkmp reads {SCHEMA!r}")
 
     def _create(self) -> None:

@@ -80,27 +80,35 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_median_interval(values, seed: int = 0, resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
-    """Percentile-bootstrap interval of the median of `values` (n,): `resamples` resamples of
-    size n drawn with replacement by ``numpy.random.default_rng(seed).integers(0, n, (resamples, n))``,
-    the (1 - level)/2 and (1 + level)/2 quantiles of their medians."""
+def bootstrap_interval(values, statistic=np.median, seed: int = 0, resamples: int = 2000,
+                       level: float = 0.95) -> tuple[float, float]:
+    """Percentile-bootstrap interval of `statistic` (a reduction along axis 1, np.median or
+    np.mean) of `values` (n,): `resamples` resamples of size n drawn with replacement by
+    ``numpy.random.default_rng(seed).integers(0, n, (resamples, n))``, the (1 - level)/2 and
+    (1 + level)/2 quantiles of their statistics."""
     values = np.asarray(values, dtype=float)
     if values.ndim != 1 or len(values) == 0:
-        raise ValueError(f"bootstrap_median_interval: values must be a non-empty 1-D array, got shape {values.shape}")
+        raise ValueError(f"bootstrap interval: values must be a non-empty 1-D array, got shape {values.shape}")
     rng = np.random.default_rng(seed)
-    medians = np.median(values[rng.integers(0, len(values), (resamples, len(values)))], axis=1)
-    lo, hi = np.quantile(medians, [(1 - level) / 2, (1 + level) / 2])
+    stats = statistic(values[rng.integers(0, len(values), (resamples, len(values)))], axis=1)
+    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
+
+
+def bootstrap_median_interval(values, seed: int = 0, resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+    """`bootstrap_interval` of the median."""
+    return bootstrap_interval(values, np.median, seed, resamples, level)
 
 
 def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | None]:
     """For each run (a dict with planner, horizon, variant, seed, total_cost), its cost over the
-    cost of the `reference` planner's run at the same horizon, variant and seed (None if that
-    run is missing)."""
+    cost of the `reference` planner's run at the same horizon, variant and seed, or its seed-0
+    run where it ran only that one (a deterministic reference: one run for every seed); None
+    if that run is missing."""
     ref = {(r["horizon"], r["variant"], r["seed"]): r["total_cost"] for r in runs if r["planner"] == reference}
     out = []
     for r in runs:
-        c = ref.get((r["horizon"], r["variant"], r["seed"]))
+        c = ref.get((r["horizon"], r["variant"], r["seed"]), ref.get((r["horizon"], r["variant"], 0)))
         out.append(None if c is None or c <= 0 else r["total_cost"] / c)
     return out
 
@@ -156,7 +164,8 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tupl
 
 def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
                 horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS) -> list[SuiteRun]:
-    """One `SuiteRun` per planner x H x N (for planners that take an ensemble) x variant x seed."""
+    """One `SuiteRun` per planner x H x N (for planners that take an ensemble) x variant x seed
+    (seed 0 alone for a deterministic planner: `solvers.stochastic`)."""
     import solvers
 
     from .sweep import RunSpec
@@ -166,7 +175,7 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
         for planner in planners:
             for H in horizons:
                 for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                    for seed in range(seeds):
+                    for seed in range(seeds if solvers.stochastic(planner) else 1):  # deterministic: once
                         runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner,
                                                                   dict(SUITE_OPTIONS.get(planner, {})), int(H),
                                                                   None if N is None else int(N), seed, steps)))

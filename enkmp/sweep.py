@@ -58,15 +58,15 @@ class RunSpec:
 
         The scenario's contents and the digest of the NN weights it uses; the planner and
         every option it runs with (defaults, tuned ones included, filled in); H, N, seed,
-        steps, threads; the digest of enkmp's own source and the versions of the numerical
-        libraries (`enkmp.provenance`). How many runs shared the machine is not part of
+        steps, threads; the digest of enkmp's own source, the versions of the numerical
+        libraries and the platform (CPU model, BLAS builds, Python: `enkmp.provenance`). How many runs shared the machine is not part of
         the key: it is stored beside the row (see `ResultsStore.put`).
         """
         import solvers
         from scenarios.nn_model import weights_path
 
         from . import __version__
-        from .provenance import canonical_options, code_digest, file_digest, library_versions
+        from .provenance import canonical_options, code_digest, file_digest, library_versions, platform_key
 
         weights = weights_path(self.scenario.get("model", "nn"), self.source)
         if weights is None:
@@ -75,14 +75,14 @@ class RunSpec:
             model = file_digest(weights)
         else:
             model = f"missing: {weights}"
-        options = solvers.options_of(self.planner, **self.make_options)
+        options = solvers.key_options(self.planner, solvers.options_of(self.planner, **self.make_options))
         return {"scenario_name": self.scenario_name, "scenario": self.scenario, "model_weights": model,
                 "planner": self.planner, "planner_options": canonical_options(options, solvers.defaults(self.planner)),
                 "horizon": int(self.horizon),
                 "ensemble": None if "ensemble" not in self.make_options else int(self.make_options["ensemble"]),
                 "seed": int(self.seed), "steps": int(self.steps if self.steps is not None else self.scenario["steps"]),
                 "threads": int(self.threads), "code": code_digest(), "libraries": library_versions(),
-                "version": __version__}
+                "platform": platform_key(), "version": __version__}
 
     @property
     def key(self) -> str:
@@ -92,6 +92,9 @@ class RunSpec:
 def execute(spec: RunSpec):
     """Run one spec: (config, summary, episode), or (config, None, "<why>") when the run
     raised. Runs in a worker process or on a Dask worker, pinned to ``spec.threads``."""
+    import os
+    import time
+
     from .provenance import machine
     from .threads import pin
 
@@ -110,9 +113,13 @@ def execute(spec: RunSpec):
         else:
             scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
         planner = solvers.make(spec.planner, **spec.make_options)
+        load_before, cpu, wall = os.getloadavg()[0], time.process_time(), time.perf_counter()
         episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
+        cpu, wall, load_after = time.process_time() - cpu, time.perf_counter() - wall, os.getloadavg()[0]
         summary = summarize(episode, scenario)
-        summary["machine"] = machine()
+        # how it was timed, beside its times: a table trusts them only when the machine was idle
+        summary.update(machine=machine(), wall_time_s=wall, cpu_time_s=cpu, load_before=load_before,
+                       load_after=load_after)
     except Exception as exc:  # noqa: BLE001 - one failing run is a recorded error row, never a dead sweep
         try:
             config = spec.config()
@@ -230,11 +237,14 @@ def load_sweep(path: str | Path, threads: int | None = None) -> list[RunSpec]:
 # --- running ---------------------------------------------------------------------------------
 def pending(specs: list[RunSpec], store: ResultsStore, alone: bool = False) -> list[RunSpec]:
     """The specs `store` does not hold yet; with `alone`, also those whose stored timing
-    was taken with other runs sharing the machine (to be rerun alone and replaced)."""
+    was not taken alone (`enkmp.store.timed_alone`: other runs or other work shared the
+    machine), to be rerun alone and replaced."""
+    from .store import timed_alone
+
     done = store.keys()
     shared = set()
     if alone:
-        shared = {r["key"] for r in store.runs() if r["concurrent"] is None or r["concurrent"] > 1}
+        shared = {r["key"] for r in store.runs() if not timed_alone(r)}
     return [s for s in specs if s.key not in done or s.key in shared]
 
 

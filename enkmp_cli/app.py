@@ -181,15 +181,19 @@ def cmd_compare(args) -> int:
     if args.suite:  # enkmp compare --suite: the scenario suite (enkmp_cli/suite.py)
         return suite.cmd_compare_suite(args)
 
-    if args.planners is None:  # the paper's two first, the reference (ipopt) on top
-        paper = [p for p in ("ipopt", "enks") if p in solvers.available()]
+    if args.planners is None:  # the table's order: the reference (ipopt) on top
+        from paper_figures.common import LEADING_PLANNERS
+
+        paper = [p for p in LEADING_PLANNERS if p in solvers.available()]
         args.planners = paper + [p for p in solvers.available() if p not in paper]
     for name in args.planners:
         if name not in solvers.available():
             raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")
     grid = dict(horizons=tuple(args.horizons), ensembles=tuple(args.ensembles), planners=tuple(args.planners))
     figure_grid = dict(horizons=grid["horizons"], ensembles=grid["ensembles"], horizon=grid["horizons"][0])
-    written = _figures(args, ["table1"], **grid)
+    # every stochastic planner over seeds 0..S-1 (the deterministic ones once); the times shown
+    # are seed 0's, timed alone
+    written = _figures(args, ["table1"], seeds=tuple(range(args.seeds)), **grid)
     print(Path(written[0]).read_text())
     if "ipopt" in args.planners and "enks" in args.planners:
         written += _figures(args, ["fig1_trajectories", "fig2_controls", "fig3_cost", "uncertainty"],

@@ -31,7 +31,8 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", type=positive_int, default=DEFAULT_VARIANTS,
                         help=f"with --suite: evaluation variants per family (default {DEFAULT_VARIANTS})")
     parser.add_argument("--seeds", type=positive_int, default=DEFAULT_SEEDS,
-                        help=f"with --suite: seeds per variant (default {DEFAULT_SEEDS})")
+                        help=f"seeds 0..S-1 for every stochastic planner (deterministic ones run once): per cell of "
+                             f"Table I, per variant with --suite (default {DEFAULT_SEEDS})")
     parser.add_argument("--families", default=None,
                         help="with --suite: comma-separated suite entries (default: all; see enkmp.suite.SUITE)")
     for action in parser._actions:  # mark the shared defaults, see the module docstring

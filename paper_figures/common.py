@@ -36,16 +36,15 @@ def spec(planner: str, horizon: int, ensemble: int | None, steps: int, seed: int
                    ensemble if solvers.takes(planner, "ensemble") else None, int(seed), int(steps))
 
 
-def ensure(store, specs, workers: int = 1, progress: bool = True) -> list[dict]:
+def ensure(store, specs, workers: int = 1, progress: bool = True, timed=None) -> list[dict]:
     """The store's records for `specs`, in order, running (and storing) the missing ones
-    first. A figure shows timings, so every run timed beside other runs (``--workers`` > 1
-    here or in a sweep) is rerun alone and replaced before it is drawn."""
-    from enkmp.sweep import run_sweep
-
-    from enkmp.sweep import SweepError
+    first (on `workers` processes). The runs whose times are shown (`timed`, default every
+    spec) are then rerun alone and replaced where they were not timed alone (other runs
+    beside them, or the machine's load above `enkmp.store.LOAD_ALONE`)."""
+    from enkmp.sweep import SweepError, run_sweep
 
     run_sweep(specs, store, workers=workers, progress=progress)
-    run_sweep(specs, store, workers=1, progress=progress, alone=True)
+    run_sweep(list(specs if timed is None else timed), store, workers=1, progress=progress, alone=True)
     by_key = {r["key"]: r for r in store.runs(errors=True)}
     failed = [by_key[s.key] for s in specs if by_key[s.key]["error"] is not None]
     if failed:
@@ -64,16 +63,20 @@ def label(record: dict) -> str:
     return name if N is None else f"{name} (N = {N})"
 
 
-def conditions(records: list[dict]) -> str:
+def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
     """One line saying how the runs behind a table were made: steps, seeds, settings,
-    threads, dtype, machine, code, and that every time was taken alone."""
+    threads, dtype, machine, code, and whether every time shown (`timed`, default every
+    record) was taken alone."""
     def one(values, what):
         values = sorted({str(v) for v in values})
         return values[0] if len(values) == 1 else f"mixed {what}: " + ", ".join(values)
 
     import solvers
 
-    alone = all(r["concurrent"] == 1 for r in records)
+    from enkmp.store import LOAD_ALONE, timed_alone
+
+    timed = records if timed is None else timed
+    shared = sum(not timed_alone(r) for r in timed)
 
     def tuned(r):
         return solvers.tuned(r["config"]["planner"], r["config"]["planner_options"])
@@ -82,12 +85,25 @@ def conditions(records: list[dict]) -> str:
                       if not tuned(r) or any(r["config"]["planner_options"].get(k) != v for k, v in tuned(r).items())})
     settings = "tuned settings (solvers/tuned)" + (f", except {', '.join(untuned)}" if untuned else "")
     dtypes = (r["config"]["planner_options"].get("dtype", "float64") for r in records)
+    if shared:
+        timing = f"{shared} OF {len(timed)} TIMED RUNS NOT TIMED ALONE (other runs, or load average > {LOAD_ALONE:g})"
+    else:
+        timing = f"times from runs timed alone (one worker, load average <= {LOAD_ALONE:g})"
+    if timed is not records:
+        timing += f", seed {one((r['seed'] for r in timed), 'seeds')}"
     return (f"{one((r['steps'] for r in records), 'steps')} steps of {one((r['scenario'] for r in records), 'scenarios')}, "
-            f"seed {one((r['seed'] for r in records), 'seeds')}; {settings}; "
+            f"seeds {_seeds(records)}; {settings}; "
             f"{one((r['threads'] for r in records), 'threads')} thread(s) per run; {one(dtypes, 'dtypes')}; "
-            f"{'every run timed alone' if alone else 'SOME RUNS TIMED BESIDE OTHERS'}; "
-            f"machine: {one((r['machine'] for r in records), 'machines')}; "
+            f"{timing}; machine: {one((r['machine'] for r in records), 'machines')}; "
             f"code sha256 {one((r['config']['code'][:12] for r in records), 'code')}")
+
+
+def _seeds(records: list[dict]) -> str:
+    """The seeds behind a table: "0" or "0-9" (a range) or "0, 3, 7"."""
+    seeds = sorted({int(r["seed"]) for r in records})
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ", ".join(map(str, seeds))
 
 
 def scenario_of(record: dict):

@@ -12,36 +12,71 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 import solvers
+from enkmp.suite import bootstrap_interval
 
 from paper_figures.common import (EXTRA_PLANNERS, LEADING_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, conditions,
                                   ensure, label, parser, spec)
 
 
-def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=LEADING_PLANNERS + EXTRA_PLANNERS):
-    """Every row's run: each planner at each H, and at each N if it takes one."""
+def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=LEADING_PLANNERS + EXTRA_PLANNERS,
+          seeds=(0,)):
+    """Every row's runs: each planner at each H (and N, if it takes one), over every seed
+    in `seeds` if its plans depend on the seed (`solvers.stochastic`), else once (seed 0)."""
     out = []
     for H in horizons:
         for planner in planners:
             for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                out.append(spec(planner, H, N, steps))
+                for seed in (seeds if solvers.stochastic(planner) else seeds[:1]):
+                    out.append(spec(planner, H, N, steps, seed=seed))
     return out
 
 
-def rows(records: list[dict]) -> list[dict]:
-    """One row per run: the store's metrics, and the change against the Ipopt run at that H."""
-    base = {r["horizon"]: r for r in records if r["config"]["planner"] == "ipopt" and r["failures"] == 0}
-    table, made = [], conditions(records) if records else ""
+def _interval(values, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi): the mean over seeds and its 95 % percentile-bootstrap interval (lo = hi
+    = the mean for one value)."""
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), float(values.mean()), float(values.mean())
+    lo, hi = bootstrap_interval(values, np.mean, seed=seed)
+    return float(values.mean()), lo, hi
+
+
+def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
+    """One row per planner x H x N: over its seeds, the mean and 95 % bootstrap interval of the
+    total cost, of the paired cost change against Ipopt at that H (per seed; Ipopt is
+    deterministic, so each seed is paired with its one run) and of the rejected plans
+    (failures); collisions and margin violations summed over the seeds. Times come from
+    `timed` (the seed-0 runs, timed alone; default: every record's first seed): the mean step
+    (the paper's figure), the median and 95th percentile of the warm steps and the cold step."""
+    groups: dict = {}
     for r in records:
-        ref = base.get(r["horizon"])
-        is_ref = ref is not None and r["key"] == ref["key"]
+        groups.setdefault((r["horizon"], r["planner"]), []).append(r)
+    timing = {(r["horizon"], r["planner"]): r for r in (timed if timed is not None else [])}
+    base = {H: rs[0] for (H, planner), rs in groups.items() if rs[0]["config"]["planner"] == "ipopt"}
+    table, made = [], conditions(records, timed) if records else ""
+    for (H, planner), rs in groups.items():
+        rs = sorted(rs, key=lambda r: r["seed"])
+        ref = base.get(H)
+        t = timing.get((H, planner), rs[0])
+        t_ref = None if ref is None else timing.get((H, ref["planner"]), ref)
+        is_ref = ref is not None and planner == ref["planner"]
+        change = None
+        if ref is not None and not is_ref and ref["total_cost"] > 0:
+            change = _interval([100 * (r["total_cost"] / ref["total_cost"] - 1) for r in rs])
         table.append({
-            "horizon": r["horizon"], "method": label(r), "total_cost": r["total_cost"],
-            "time_s": r["mean_solve_time_s"], "failures": r["failures"], "collisions": r["collisions"],
-            "margin_violations": r["margin_violations"], "conditions": made,
-            "du_a": r["mean_abs_du_0"], "du_delta": r["mean_abs_du_1"],
-            "cost_change": None if ref is None or is_ref else 100 * (r["total_cost"] / ref["total_cost"] - 1),
-            "time_change": None if ref is None or is_ref else 100 * (r["mean_solve_time_s"] / ref["mean_solve_time_s"] - 1),
+            "horizon": H, "method": label(rs[0]), "seeds": len(rs), "stochastic": solvers.stochastic(rs[0]["config"]["planner"]),
+            "total_cost": _interval([r["total_cost"] for r in rs]), "cost_change": change,
+            "failures": _interval([r["failures"] for r in rs]),
+            "collisions": sum(r["collisions"] for r in rs), "margin_violations": sum(r["margin_violations"] for r in rs),
+            "time_s": t["mean_solve_time_s"], "warm_median_s": t.get("warm_median_solve_time_s"),
+            "warm_p95_s": t.get("warm_p95_solve_time_s"), "cold_s": t.get("cold_solve_time_s"),
+            "time_change": None if t_ref is None or is_ref else 100 * (t["mean_solve_time_s"] / t_ref["mean_solve_time_s"] - 1),
+            "du_a": float(np.mean([r["mean_abs_du_0"] for r in rs])),
+            "du_delta": float(np.mean([r["mean_abs_du_1"] for r in rs])),
+            "conditions": made,
         })
     return table
 
@@ -50,14 +85,33 @@ def _pct(value):
     return "---" if value is None else f"{value:+.1f}"
 
 
+def _cell(stat, spec: str = ",.1f", signed: bool = False) -> str:
+    """'mean [lo, hi]', or the value alone when the interval is a point (one seed)."""
+    if stat is None:
+        return "---"
+    mean, lo, hi = stat
+    fmt = ("+" if signed else "") + spec
+    if lo == hi:
+        return format(mean, fmt)
+    return f"{format(mean, fmt)} [{format(lo, fmt)}, {format(hi, fmt)}]"
+
+
+def _ms(value) -> str:
+    return "---" if value is None else f"{1e3 * value:.1f}"
+
+
 def markdown(table: list[dict]) -> str:
-    lines = ["| H | Method | Total cost | Average computation time (s) | Relative cost change (%) | "
-             "Relative computation time change (%) | Collisions | Margin violations | Failures | Mean abs. change a / delta |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| H | Method | Seeds | Total cost | Relative cost change (%) | Rejected plans | Collisions | "
+             "Margin violations | Mean step (s) | Relative time change (%) | Warm step median / p95 (ms) | "
+             "Cold step (ms) | Mean abs. change a / delta |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
-        lines.append(f"| {r['horizon']} | {r['method']} | {r['total_cost']:,.1f} | {r['time_s']:.4f} | "
-                     f"{_pct(r['cost_change'])} | {_pct(r['time_change'])} | {r['collisions']} | "
-                     f"{r['margin_violations']} | {r['failures']} | {r['du_a']:.3f} / {r['du_delta']:.4f} |")
+        seeds = str(r["seeds"]) if r["stochastic"] else "1 (deterministic)"
+        lines.append(f"| {r['horizon']} | {r['method']} | {seeds} | {_cell(r['total_cost'])} | "
+                     f"{_cell(r['cost_change'], '.1f', signed=True)} | {_cell(r['failures'], '.1f')} | "
+                     f"{r['collisions']} | {r['margin_violations']} | {r['time_s']:.4f} | {_pct(r['time_change'])} | "
+                     f"{_ms(r['warm_median_s'])} / {_ms(r['warm_p95_s'])} | {_ms(r['cold_s'])} | "
+                     f"{r['du_a']:.3f} / {r['du_delta']:.4f} |")
     if table:
         lines += ["", f"_{table[0]['conditions']}_"]
     return "\n".join(lines) + "\n"
@@ -72,14 +126,21 @@ def latex(table: list[dict]) -> str:
         if previous is not None and r["horizon"] != previous:
             lines.append(r"\cmidrule(l){1-6}")
         previous = r["horizon"]
-        lines.append(f"{r['horizon']} & {r['method']} & {r['total_cost']:,.1f} & {r['time_s']:.4f} & "
-                     f"{_pct(r['cost_change'])} & {_pct(r['time_change'])} \\\\")
+        change = None if r["cost_change"] is None else r["cost_change"][0]
+        lines.append(f"{r['horizon']} & {r['method']} & {r['total_cost'][0]:,.1f} & {r['time_s']:.4f} & "
+                     f"{_pct(change)} & {_pct(r['time_change'])} \\\\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
 
 
-def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, **grid) -> list[Path]:
-    table = rows(ensure(store, specs(steps, **grid), workers, progress))
+def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, seeds=(0,), **grid) -> list[Path]:
+    """Run what is missing (every seed with `workers`; the seed-0 runs, whose times the table
+    shows, rerun alone where they were not timed alone) and write table1.md and table1.tex."""
+    every = specs(steps, seeds=tuple(seeds), **grid)
+    timed = [s for s in every if s.seed == seeds[0]]
+    records = ensure(store, every, workers, progress, timed=timed)
+    by_key = {r["key"]: r for r in records}
+    table = rows(records, [by_key[s.key] for s in timed])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table1.md").write_text(markdown(table))

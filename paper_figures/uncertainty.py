@@ -28,7 +28,9 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     k = int(np.argmin(gaps[:-1])) if step is None else int(step)  # the closest approach, by default
     x = series["states"][k]
     problem = sc.problem_at(k, x, horizon)
-    plan = solvers.make("enks", ensemble=ensemble, return_covariance=True, seed=k).plan(problem)
+    planner = solvers.make("enks", ensemble=ensemble, return_covariance=True)
+    planner.reset(k)
+    plan = planner.plan(problem)
     P = plan.info["covariance"]
     block = problem.nx + problem.nu
     mean = plan.info["smoothed_states"]

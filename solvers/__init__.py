@@ -25,7 +25,7 @@ from pathlib import Path
 from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
-           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "defaults", "code_defaults", "tuned"]
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -130,6 +130,22 @@ def defaults(name: str) -> dict:
     """The options `make(name)` runs with: the constructor's defaults, tuned ones applied
     (the default variant's; `options_of` for a variant's)."""
     return options_of(name)
+
+
+def stochastic(name: str) -> bool:
+    """Whether planner `name`'s plans depend on the seed of ``reset`` (its class says so with
+    ``stochastic``; a class that does not say is taken as stochastic, so it is run over
+    seeds). A deterministic planner (ipopt, sqp_rti, ieks) runs once for every seed."""
+    return bool(getattr(_resolve(name), "stochastic", True))
+
+
+def key_options(name: str, options: dict) -> dict:
+    """`options` (every option, as `options_of` gives them) in the one spelling a results
+    store keys on: the planner class's ``key_options`` where it has one (equal values spelled
+    two ways made one; an option that cannot change the result, such as a log switch,
+    dropped), else `options` unchanged."""
+    canonical = getattr(_resolve(name), "key_options", None)
+    return dict(options) if canonical is None else canonical(dict(options))
 
 
 def option_names(name: str) -> list[str]:

@@ -80,12 +80,14 @@ class EnKS:
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
-    seed:              seeds the generator until `reset` reseeds it.
+    The generator is seeded by `reset(seed)` (the closed loop's run seed), never by an option.
     """
+
+    stochastic = True  # plans depend on the seed of `reset`
 
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, fixed_draws: bool = False,
-                 dtype: str = "float64", return_covariance: bool = False, seed: int = 0):
+                 dtype: str = "float64", return_covariance: bool = False):
         check_integer("enks", "ensemble", ensemble, 2)
         check_integer("enks", "passes", passes, 1)
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
@@ -101,7 +103,7 @@ class EnKS:
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, fixed_draws=self.fixed_draws, dtype=self.dtype)
         self._models = {}
-        self.reset(seed)
+        self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._seed = seed

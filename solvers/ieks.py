@@ -63,6 +63,8 @@ class IEKS:
                    float32's resolution at positions of 100 m (6e-8 relative).
     """
 
+    stochastic = False  # no random numbers: one run stands for every seed
+
     def __init__(self, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01, bound_barrier: bool = False,
                  passes: int = 1, cold_passes: int = 20, dtype: str = "float64"):
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta)):

@@ -31,11 +31,12 @@ class MPPI:
     penalty:     weight on constraint violation in the running cost.
     dtype:       "float64" (default, as every enkmp planner: equal arithmetic for all) or
                  "float32" (the library's usual; faster).
-    seed:        seeds the generator until `reset` reseeds it.
     """
 
+    stochastic = True  # plans depend on the seed of `reset`
+
     def __init__(self, ensemble: int = 200, temperature: float = 1.0, noise=0.03, penalty: float = 1e4,
-                 dtype: str = "float64", seed: int = 0):
+                 dtype: str = "float64"):
         check_integer("mppi", "ensemble", ensemble, 1)
         check_number("mppi", "temperature", temperature)
         check_number("mppi", "penalty", penalty, strict=False)
@@ -48,7 +49,16 @@ class MPPI:
         self.penalty, self.dtype = float(penalty), dtype
         self.name = stable_name("mppi", MPPI, ("ensemble",), ensemble=self.ensemble, temperature=self.temperature,
                                 noise=self.noise, penalty=self.penalty, dtype=self.dtype)
-        self.reset(seed)
+        self.reset(0)
+
+    @staticmethod
+    def key_options(options: dict) -> dict:
+        """One spelling for a results key: a noise given per input with one value for
+        every input is that value (it runs the same)."""
+        noise = options.get("noise")
+        if isinstance(noise, (list, tuple, np.ndarray)) and len(noise) and np.all(np.asarray(noise) == noise[0]):
+            options["noise"] = float(noise[0])
+        return options
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)

@@ -63,12 +63,13 @@ class ParticlePlanner:
     alpha, beta, r_eta: the softplus barrier and its noise, as for `enks` (beta = 5 here:
                         not tuned yet; `enks` was, to 20).
     bound_barrier:      include the control bounds as barrier measurements.
-    seed:               seeds the generator until `reset` reseeds it.
     """
+
+    stochastic = True  # plans depend on the seed of `reset`
 
     def __init__(self, ensemble: int = 200, resample_threshold: float = 0.5, smoother: str = "ffbs",
                  trajectories: int | None = None, kernel_width: float = 0.05, alpha: float = 1.0, beta: float = 5.0,
-                 r_eta: float = 0.01, bound_barrier: bool = True, seed: int = 0):
+                 r_eta: float = 0.01, bound_barrier: bool = True):
         check_integer("particle", "ensemble", ensemble, 2)
         if not (isinstance(resample_threshold, (int, float)) and 0.0 <= resample_threshold <= 1.0):
             raise ValueError(f"particle: resample_threshold must be in [0, 1], got {resample_threshold!r}")
@@ -87,7 +88,7 @@ class ParticlePlanner:
                                 trajectories=None if trajectories is None else self.trajectories,
                                 kernel_width=self.kernel_width, alpha=self.alpha, beta=self.beta, r_eta=self.r_eta,
                                 bound_barrier=self.bound_barrier)
-        self.reset(seed)
+        self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)

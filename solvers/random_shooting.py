@@ -20,15 +20,16 @@ class RandomShooting:
 
     ensemble: N, the number of random sequences (>= 1).
     penalty:  weight on the largest constraint violation (cost units per unit of g).
-    seed:     seeds the generator until `reset` reseeds it.
     """
 
-    def __init__(self, ensemble: int = 200, penalty: float = 1e6, seed: int = 0):
+    stochastic = True  # plans depend on the seed of `reset`
+
+    def __init__(self, ensemble: int = 200, penalty: float = 1e6):
         self.ensemble = check_integer("random_shooting", "ensemble", ensemble, 1)
         self.penalty = check_number("random_shooting", "penalty", penalty, strict=False)
         self.name = stable_name("random_shooting", RandomShooting, ("ensemble",), ensemble=self.ensemble,
                                 penalty=self.penalty)
-        self.reset(seed)
+        self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)

@@ -45,6 +45,8 @@ def test_bad_options(tmp_path):
     _assert_rejected(enkmp("run", "--planner", "nope", "--json", str(out)), out, "nope")
     _assert_rejected(enkmp("run", "-o", "penalty=-1", "--steps", "2", "--json", str(out)), out, "penalty")
     _assert_rejected(enkmp("run", "-o", "colour=red", "--steps", "2", "--json", str(out)), out, "colour")
+    # the run's --seed seeds the planner (reset); a seed option would change nothing, so there is none
+    _assert_rejected(enkmp("run", "-o", "seed=7", "--steps", "2", "--json", str(out)), out, "seed")
     _assert_rejected(enkmp("run", "--scenario", "nowhere", "--json", str(out)), out, "nowhere")
     _assert_rejected(enkmp("run", "--time-limit", "0", "--json", str(out)), out, "--time-limit")
 

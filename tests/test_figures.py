@@ -33,18 +33,32 @@ def test_every_figure_writes_png_and_pdf(name, store, tmp_path):
 
 
 def test_table1_numbers_are_the_stores(store, tmp_path):
+    """Two seeds: a stochastic planner's cells are the mean over its seeds and a 95 %
+    bootstrap interval, its cost change is paired per seed with Ipopt's one run; a
+    deterministic planner runs once; the times are the seed-0 run's."""
+    import numpy as np
+
+    from enkmp.suite import bootstrap_interval
+
     paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "ieks", "enks", "random_shooting"),
-                        **GRID)
+                        seeds=(0, 1), **GRID)
     text = paths[0].read_text()
-    records = {r["planner"]: r for r in store.runs(steps=5, horizon=10)}
-    ipopt, enks, ieks = records["ipopt"], records["enks[ensemble=20]"], records["ieks"]
+    runs = store.runs(steps=5, horizon=10)
+    ipopt = next(r for r in runs if r["planner"] == "ipopt")
+    enks = sorted((r for r in runs if r["planner"] == "enks[ensemble=20]"), key=lambda r: r["seed"])
+    assert [r["seed"] for r in enks] == [0, 1] and sum(r["planner"] == "ieks" for r in runs) == 1
     row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
-    assert row[3].strip() == f"{enks['total_cost']:,.1f}" and row[4].strip() == f"{enks['mean_solve_time_s']:.4f}"
-    assert row[5].strip() == f"{100 * (enks['total_cost'] / ipopt['total_cost'] - 1):+.1f}"
-    # the Gauss-Newton smoother: one row, no N
+    costs = [r["total_cost"] for r in enks]
+    lo, hi = bootstrap_interval(costs, np.mean)
+    assert row[3].strip() == "2" and row[4].strip() == f"{np.mean(costs):,.1f} [{lo:,.1f}, {hi:,.1f}]"
+    change = [100 * (c / ipopt["total_cost"] - 1) for c in costs]
+    assert row[5].strip().startswith(f"{np.mean(change):+.1f} [")
+    assert row[9].strip() == f"{enks[0]['mean_solve_time_s']:.4f}"  # seed 0's time
     rows = [line for line in text.splitlines() if "| IEKS (Gauss-Newton smoother)" in line]
-    assert len(rows) == 1 and rows[0].split("|")[3].strip() == f"{ieks['total_cost']:,.1f}"
-    assert "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
+    assert len(rows) == 1 and rows[0].split("|")[3].strip() == "1 (deterministic)"
+    ieks = next(r for r in runs if r["planner"] == "ieks")
+    assert rows[0].split("|")[4].strip() == f"{ieks['total_cost']:,.1f}"
+    assert "seeds 0, 1" in text and "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
 def test_cli_compare_and_figures(tmp_path):

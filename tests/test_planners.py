@@ -8,7 +8,8 @@ import solvers
 from conftest import FeatureBound, tracking_problem, untuned
 
 PLANNERS = solvers.available()
-SEEDED = [name for name in PLANNERS if solvers.takes(name, "seed")]
+SEEDED = [name for name in PLANNERS if solvers.stochastic(name)]
+DETERMINISTIC = [name for name in PLANNERS if not solvers.stochastic(name)]
 
 
 def _make(name):
@@ -73,9 +74,18 @@ def test_same_seed_same_plan_other_seed_other_plan(name, linear_problem):
     assert not np.array_equal(plan, c.plan(linear_problem).controls)
 
 
-def test_every_registered_planner_that_draws_takes_a_seed():
-    # a planner without randomness (ipopt, the real-time iterations) is the only kind allowed to take no seed
-    assert set(PLANNERS) - set(SEEDED) <= {"ipopt", "sqp_rti", "ieks"}
+def test_the_deterministic_planners_are_those_without_random_numbers():
+    assert set(DETERMINISTIC) == {"ipopt", "sqp_rti", "ieks"}
+    for name in PLANNERS:  # the run's seed goes to `reset`; no planner takes it as an option
+        assert not solvers.takes(name, "seed"), name
+
+
+@pytest.mark.parametrize("name", DETERMINISTIC)
+def test_a_deterministic_planner_gives_one_plan_for_every_seed(name, linear_problem):
+    a, b = _make(name), _make(name)
+    a.reset(3)
+    b.reset(4)
+    np.testing.assert_array_equal(a.plan(linear_problem).controls, b.plan(linear_problem).controls)
 
 
 @pytest.mark.parametrize("name", PLANNERS)

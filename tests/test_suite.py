@@ -58,9 +58,13 @@ def test_paired_ratios_pair_the_same_variant_seed_and_horizon():
             dict(planner="ipopt", horizon=40, variant="b", seed=0, total_cost=200.0),
             dict(planner="enks", horizon=40, variant="a", seed=0, total_cost=110.0),
             dict(planner="enks", horizon=40, variant="b", seed=0, total_cost=210.0),
-            dict(planner="enks", horizon=40, variant="b", seed=1, total_cost=210.0),   # no ipopt run for seed 1
-            dict(planner="enks", horizon=60, variant="a", seed=0, total_cost=110.0)]   # nor at H = 60
-    assert paired_ratios(runs) == [1.0, 1.0, 1.1, 1.05, None, None]
+            # ipopt is deterministic: it ran seed 0 only, and that run stands for every seed
+            dict(planner="enks", horizon=40, variant="b", seed=1, total_cost=220.0),
+            dict(planner="ipopt", horizon=40, variant="c", seed=3, total_cost=50.0),
+            dict(planner="enks", horizon=40, variant="c", seed=3, total_cost=60.0),   # the same seed's where it ran
+            dict(planner="enks", horizon=40, variant="c", seed=4, total_cost=60.0),   # no seed 4, no seed 0 run
+            dict(planner="enks", horizon=60, variant="a", seed=0, total_cost=110.0)]   # no ipopt run at H = 60
+    assert paired_ratios(runs) == [1.0, 1.0, 1.1, 1.05, 1.1, 1.0, 1.2, None, None]
 
 
 def test_group_statistics():

@@ -206,7 +206,29 @@ def test_the_key_names_the_weights_the_code_and_the_libraries(tmp_path, monkeypa
     monkeypatch.setattr(provenance, "library_versions", lambda: dict(real, numpy="0.0"))
     older = base.key
     monkeypatch.undo()
-    assert len({base.key, edited, older}) == 3
+    # another CPU model, BLAS build or Python (MPPI's numbers differed between an Intel and an AMD CPU)
+    platform = provenance.platform_key()
+    assert platform["cpu"] == provenance.cpu_model() and "blas" in platform["numpy"]
+    others = []
+    for field, value in (("cpu", "another CPU"), ("python", "CPython 0.0"), ("numpy", {"blas": "mkl 1"})):
+        monkeypatch.setattr(provenance, "platform_key", lambda: dict(platform, **{field: value}))
+        others.append(base.key)
+        monkeypatch.undo()
+    assert len({base.key, edited, older, *others}) == 6
+
+
+def test_equal_values_spelled_two_ways_give_one_key():
+    """MPPI's noise as one number or the same number per input runs the same: one key; a
+    different value per input is another run."""
+    from enkmp.sweep import RunSpec
+
+    def spec(noise):
+        import scenarios
+
+        sc = scenarios.load("overtake")
+        return RunSpec(sc.name, sc.config, sc.source, "mppi", {"noise": noise}, 15, 20, 0, 5)
+    assert spec(0.03).key == spec([0.03, 0.03]).key == spec((0.03, 0.03)).key
+    assert spec([0.03, 0.05]).key != spec(0.03).key
 
 
 def test_code_digest_follows_the_source(tmp_path, monkeypatch):
@@ -247,7 +269,8 @@ def test_a_failing_run_is_an_error_row_and_the_sweep_goes_on(tmp_path, capsys):
         assert run_sweep([bad, good], store, workers=1, progress=False) == 0  # not retried on resume
 
 
-def test_timings_taken_beside_other_runs_are_rerun_alone(tmp_path):
+def test_timings_taken_beside_other_runs_are_rerun_alone(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.5, 0.5, 0.5))  # an idle machine (in this process's runs)
     a = _overtake_spec(planner="random_shooting", ensemble=10, steps=3)
     b = _overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=1)
     with ResultsStore(tmp_path / "r.db") as store:
@@ -261,6 +284,32 @@ def test_timings_taken_beside_other_runs_are_rerun_alone(tmp_path):
         with pytest.raises(SweepError, match="alone"):
             run_sweep([_overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=2)], store, workers=2,
                       progress=False, alone=True)
+
+
+def test_a_run_timed_under_load_is_not_shown_as_timed_alone(tmp_path, monkeypatch):
+    """One worker, but the machine busy with other work (load average 3 on 2 cores): the row
+    records its load, CPU and wall time; it is rerun by `alone`, and a table built from it
+    says it was not timed alone."""
+    from enkmp.store import timed_alone
+    from paper_figures.common import conditions
+
+    spec = _overtake_spec(planner="ieks", ensemble=None, steps=4)
+    loads = iter([(3.0, 3.0, 3.0), (3.1, 3.0, 3.0)])
+    monkeypatch.setattr(os, "getloadavg", lambda: next(loads))
+    with ResultsStore(tmp_path / "r.db") as store:
+        assert run_sweep([spec], store, workers=1, progress=False) == 1
+        (row,) = store.runs()
+        assert (row["concurrent"], row["load_before"], row["load_after"]) == (1, 3.0, 3.1)
+        assert 0 < row["cpu_time_s"] and 0 < row["wall_time_s"]
+        # cold: the first step and each after a fallback to the brake (no warm start there)
+        fallback = list(store.series(row["key"])["fallback"])
+        assert row["cold_steps"] == 1 + fallback[:-1].count("brake")
+        assert row["warm_median_solve_time_s"] <= row["max_solve_time_s"]
+        assert not timed_alone(row) and "1 OF 1 TIMED RUNS NOT TIMED ALONE" in conditions([row])
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.9, 0.9, 0.9))
+        assert run_sweep([spec], store, workers=1, progress=False, alone=True) == 1  # rerun on an idle machine
+        (row,) = store.runs()
+        assert timed_alone(row) and "times from runs timed alone" in conditions([row])
 
 
 def test_the_key_covers_every_effective_option():
