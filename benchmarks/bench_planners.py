@@ -56,7 +56,7 @@ class SamplingPlanStep:
 
 
 class GradientPlanStep:
-    """One solve of each planner without an ensemble (ipopt, sqp_rti) from the same state,
+    """One solve of each planner without an ensemble (ipopt, sqp_rti, ieks) from the same state,
     cold (no warm start), its NLP/QP built in setup."""
 
     params = (GRADIENT, HORIZONS)

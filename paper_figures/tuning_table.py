@@ -2,8 +2,8 @@
 
     python -m paper_figures.tuning_table [--dir solvers/tuned]
 
-One row per record (a record's ``fixed_options``, such as ``smoother = sequential`` for
-Algorithm 1's, named beside the planner): the space, the budget, the code defaults' score (trial 0, which
+One row per record (a variant record's ``fixed_options``, such as ``passes = 2``, named
+beside the planner): the space, the budget, the code defaults' score (trial 0, which
 `enkmp tune` always enqueues) and the chosen settings' score, with the unsafe steps
 (collision, margin violation, off-road state or failure) summed over the episodes.
 """

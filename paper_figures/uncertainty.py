@@ -2,11 +2,9 @@
 trajectory's uncertainty (the paper's remark after eq. 22: the covariances the default path
 skips), drawn as a two-standard-deviation tube in position and bands on the controls.
 
-Not in the paper. The covariances are the sequential smoother's (the paper's Algorithm 1,
-``smoother="sequential"``; the default iterative smoother is a Gauss-Newton method and
-forms none), so the step is taken from the stored Algorithm 1 run (N = 200, H = 40 by
-default, its tuned settings): its state there is re-planned with ``return_covariance=True``
-(the same planner, seeded).
+Not in the paper. The covariances are those of `enks` (the paper's Algorithm 1), taken at
+one step of the stored run (N = 200, H = 40 by default, its tuned settings): its state there
+is re-planned with ``return_covariance=True`` (the same planner, seeded).
 """
 from __future__ import annotations
 

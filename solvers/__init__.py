@@ -94,10 +94,10 @@ def _variant_files(name: str) -> tuple:
 
 def tuned(name: str, options: dict | None = None) -> dict:
     """The tuned options of planner `name` for a configuration that sets `options`: those of
-    the record whose ``fixed_options`` (the variant its search ran, e.g. ``smoother``) the
+    the record whose ``fixed_options`` (the variant its search ran, e.g. ``passes=2``) the
     configuration has, its code defaults filled in: a variant record
-    ``solvers/tuned/<name>_<variant>.json`` first (``enks_sequential.json`` for
-    ``smoother="sequential"``), then ``solvers/tuned/<name>.json``; {} if none matches. So
+    ``solvers/tuned/<name>_<variant>.json`` first, then ``solvers/tuned/<name>.json``; {} if
+    none matches. So
     a variant runs with the settings tuned for it, never with another variant's (and a
     record stops applying if the code's default variant changes under it)."""
     if name not in _REGISTRY:

@@ -38,7 +38,7 @@ class IEKS:
 
     1. Jacobians: [A_t B_t] of the model and the measurement map's, by central differences
        at the iterate in the nx + nu coordinates of [x_t; u_t] (step FD_STEP max(1, |z|)),
-       all steps in one batched call of each (H (2k + 1) and (H+1)(2k + 1) points, k = nx + nu).
+       all steps in one batched call of each (H 2k and (H+1)(2k + 1) points, k = nx + nu).
     2. Active set: the components at (or within a vanishing eps of) a bound whose gradient
        (`lq.gradient`, the adjoint recursion) points out of the box are held and moved onto
        the bound (`_active`); the Gauss-Newton step of the others is the banded KKT solve

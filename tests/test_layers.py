@@ -1,4 +1,4 @@
-"""The layers of DESIGN.md: dependencies point down only; the command line sits on top.
+"""The layers of shared/DESIGN.md: dependencies point down only; the command line sits on top.
 
     enkmp_cli                   the command line: may import every layer below it
     paper_figures, benchmarks   draw / time what the harness runs
