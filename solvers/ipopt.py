@@ -5,7 +5,14 @@ with the real-time-iteration planner `solvers.sqp_rti`.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 
@@ -13,7 +20,10 @@ from . import stable_name
 from .base import Plan, Problem, check_flag, check_integer, check_number, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+WARM_MATCH = 1e-9  # a warm start within this of the last plan shifted continues it (`Shooting.continues`)
 CACHE_SIZE = 8  # NLPs kept per planner; only constraints without casadi_param make more than one per problem
+BUILDS = ("sx", "mx", "codegen")  # how the model's stage enters the NLP (`Ipopt`'s ``build``)
+CODEGEN_FLAGS = ("-O2", "-shared", "-fPIC")  # -O1 ran 2.2x slower than -O2 (no vectorisation); -O3 gained nothing
 
 
 def is_parametric(constraint) -> bool:
@@ -64,7 +74,7 @@ class BuildCache:
 
 class Shooting:
     """The direct multiple-shooting layout (Bock and Plitt, 1984) of one problem structure
-    and its CasADi SX stage functions, built once.
+    and its CasADi stage functions, built once.
 
     Decision vector w = [vec(X) (nx, H+1); vec(U) (nu, H+1)], column-major (one column per
     step), i.e. ``[states.ravel(); controls.ravel()]`` for states (H+1, nx), controls (H+1, nu).
@@ -74,9 +84,15 @@ class Shooting:
         dynamics rows f(X_t, U_t) - X_{t+1}, t = 0..H-1     (nx H)
         constraint c  vec(G_c), G_c[:, t] = g_c(X_t, U_t)   (ng_c (H+1)) for each c
 
-    step:        Function (nx, 1), (nu, 1) -> (nx, 1), the model's ``casadi_step``.
+    step:        Function (nx, 1), (nu, 1) -> (nx, 1), the model's ``casadi_step``, built from
+                 SX symbols (`build` "sx": every matrix product unrolled into scalar
+                 operations) or from MX symbols ("mx": the products kept as matrix operations).
     step_jac:    (with `jacobians`) Function mapped over H stages, in MX:
                  X (nx, H), U (nu, H) -> f (nx, H), [A_t B_t] stacked (nx, H (nx+nu)).
+    step_hess:   (with `hessians`) Function mapped over H stages, in MX: X (nx, H), U (nu, H),
+                 M (nx, H) -> d^2 (m_t' f(x_t, u_t)) / d(x_t, u_t)^2 stacked (nx+nu, H (nx+nu)).
+    constraint_hessians: (with `hessians`) per constraint, Function X, U, Theta, L (ng_c, H+1)
+                 -> d^2 (l_t' g_c,t) / d(x_t, u_t)^2 stacked (nx+nu, (H+1)(nx+nu)).
     constraints: per constraint, Function X (nx, H+1), U (nu, H+1), Theta (p_c, H+1) ->
                  G_c (ng_c, H+1) [and, with `jacobians`, dG_c/d(x_t, u_t) stacked
                  (ng_c, (H+1)(nx+nu))]. A parametric constraint is one mapped SX function of
@@ -84,16 +100,22 @@ class Shooting:
                  ``casadi(x, u, t)`` at each t (p_c = 0), so its data is baked in.
     """
 
-    def __init__(self, problem: Problem, jacobians: bool = False):
+    def __init__(self, problem: Problem, jacobians: bool = False, build: str = "sx", hessians: bool = False):
         import casadi as ca
 
+        if build not in ("sx", "mx"):
+            raise ValueError(f"Shooting: build must be 'sx' or 'mx', got {build!r}")
         H, nx, nu = problem.horizon, problem.nx, problem.nu
         self.H, self.nx, self.nu = H, nx, nu
         xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         z = ca.vertcat(xs, us)
         outputs = (lambda g: [g, ca.jacobian(g, z)]) if jacobians else (lambda g: [g])
-        fx = problem.model.casadi_step(xs, us)
-        self.step = ca.Function("f", [xs, us], [fx])
+        if build == "sx":
+            fx = problem.model.casadi_step(xs, us)
+            self.step = ca.Function("f", [xs, us], [fx])
+        else:
+            xm, um = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+            self.step = ca.Function("f", [xm, um], [problem.model.casadi_step(xm, um)])
         if jacobians:
             # One stage's Jacobian in MX, mapped over the horizon: MX keeps a network's layers as
             # matrix products, where SX unrolls them into scalar operations (with the 2 x 128 NN,
@@ -102,11 +124,22 @@ class Shooting:
             xm, um = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
             fm = problem.model.casadi_step(xm, um)
             self.step_jac = ca.Function("fJ", [xm, um], [fm, ca.jacobian(fm, ca.vertcat(xm, um))]).map(H)
+        if hessians:  # the stage's curvature weighted by multipliers mu (nx), as step_jac in MX
+            xm, um, mu = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("mu", nx)
+            zm = ca.vertcat(xm, um)
+            self.step_hess = ca.Function("fH", [xm, um, mu],
+                                         [ca.hessian(ca.dot(mu, problem.model.casadi_step(xm, um)), zm)[0]]).map(H)
+            self.constraint_hessians = []
         self.constraints, self.param_sizes, self.constraint_sizes = [], [], []
         for i, c in enumerate(problem.constraints):
+            lam = ca.SX.sym("lam", c.ng) if hessians else None
+            curvature = lambda g: [ca.hessian(ca.dot(lam, g), z)[0]]  # noqa: E731
             if is_parametric(c):
                 th = ca.SX.sym("theta", c.param_size)
                 fun = ca.Function(f"g{i}", [xs, us, th], outputs(c.casadi_param(xs, us, th))).map(H + 1)
+                if hessians:
+                    self.constraint_hessians.append(ca.Function(f"gH{i}", [xs, us, th, lam],
+                                                                curvature(c.casadi_param(xs, us, th))).map(H + 1))
                 size = c.param_size
             else:
                 X, U = ca.SX.sym("X", nx, H + 1), ca.SX.sym("U", nu, H + 1)
@@ -114,6 +147,12 @@ class Shooting:
                           for t in range(H + 1)]
                 fun = ca.Function(f"g{i}", [X, U, ca.SX.sym("theta", 0, H + 1)],
                                   [ca.horzcat(*[s[k] for s in stages]) for k in range(len(stages[0]))])
+                if hessians:
+                    Lam = ca.SX.sym("Lam", c.ng, H + 1)
+                    blocks = [ca.Function(f"gH{i}_{t}", [xs, us, lam], curvature(c.casadi(xs, us, t)))(
+                        X[:, t], U[:, t], Lam[:, t]) for t in range(H + 1)]
+                    self.constraint_hessians.append(ca.Function(f"gH{i}", [X, U, ca.SX.sym("theta", 0, H + 1), Lam],
+                                                                [ca.horzcat(*blocks)]))
                 size = 0
             if fun.size_out(0) != (c.ng, H + 1):
                 raise ValueError(f"Problem.constraints[{i}]: {type(c).__name__}.casadi gives {fun.size_out(0)[0]} "
@@ -167,6 +206,19 @@ class Shooting:
         controls = np.clip(controls, problem.u_min, problem.u_max)
         return problem.rollout(controls), controls
 
+    @staticmethod
+    def continues(problem: Problem, controls: np.ndarray | None) -> bool:
+        """Whether `problem` continues the plan `controls` (H+1, nu) of the last solve: its
+        warm start is that plan (clipped to the bounds) shifted, as the closed loop passes
+        it when the plan was applied. After a fallback it passes the previous applied plan
+        shifted (or none, after the brake): a planner then starts from what was applied,
+        not from its own rejected solution and its multipliers."""
+        if controls is None or problem.warm_start is None:
+            return False
+        expected = shift(np.clip(controls, problem.u_min, problem.u_max))
+        return expected.shape == problem.warm_start.shape and np.allclose(problem.warm_start, expected, rtol=0,
+                                                                          atol=WARM_MATCH)
+
     def shift_duals(self, lam_g: np.ndarray, problem: Problem) -> np.ndarray:
         """The multipliers of the constraint rows of the last solve, moved one step earlier
         for the next problem.
@@ -197,6 +249,61 @@ class Shooting:
         return shift(lam_u.reshape(self.H + 1, self.nu)).ravel()
 
 
+def cache_dir() -> Path:
+    """Where compiled code is kept between runs: ``$ENKMP_CACHE``, else
+    ``$XDG_CACHE_HOME/enkmp``, else ``~/.cache/enkmp``."""
+    if os.environ.get("ENKMP_CACHE"):
+        return Path(os.environ["ENKMP_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "enkmp"
+
+
+def compiled_nlp(solver) -> Path | None:
+    """The NLP functions of CasADi `solver` (the NLP ``nlp`` itself, and its objective,
+    constraints and their derivatives: ``nlp_f``, ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``,
+    ``nlp_hess_l``) as C from CasADi's code generator, compiled by the system C compiler
+    (``$CC``, else gcc; `CODEGEN_FLAGS`) into a shared library that ``nlpsol`` loads by its
+    path.
+
+    The library is kept in ``cache_dir()/ipopt`` under the sha256 of the source, the
+    compiler's path, version and flags, so a machine compiles each NLP structure once
+    (~3 s at H = 40 for the NN model's MX graph), and two processes that compile at once
+    each rename a whole file into place. None, with a warning, where there is no compiler
+    or the compile fails."""
+    import casadi as ca
+
+    compiler = shutil.which(os.environ.get("CC") or "gcc")
+    if compiler is None:
+        warnings.warn(f"ipopt: build='codegen' found no C compiler ({os.environ.get('CC') or 'gcc'}); "
+                      "using build='mx'", RuntimeWarning, stacklevel=4)
+        return None
+    generator = ca.CodeGenerator("enkmp_nlp.c")
+    generator.add(solver.oracle())  # "nlp": what nlpsol loads the library by
+    for name in solver.get_function():
+        generator.add(solver.get_function(name))
+    source = generator.dump()
+    try:
+        version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
+        key = hashlib.sha256("\0".join([compiler, version, *CODEGEN_FLAGS, source]).encode()).hexdigest()
+        target = cache_dir() / "ipopt" / f"nlp_{key[:32]}.so"
+        if target.is_file():
+            return target
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
+            c_file, library = Path(tmp) / "nlp.c", Path(tmp) / "nlp.so"
+            c_file.write_text(source)
+            subprocess.run([compiler, *CODEGEN_FLAGS, str(c_file), "-o", str(library)], check=True,
+                           capture_output=True, text=True, timeout=900)
+            os.replace(library, target)
+        return target
+    except subprocess.CalledProcessError as exc:
+        why = f"{compiler} failed: {(exc.stderr or '').strip()[-500:]}"
+    except (OSError, subprocess.SubprocessError) as exc:
+        why = f"{type(exc).__name__}: {exc}"
+    warnings.warn(f"ipopt: build='codegen' could not compile the NLP ({why}); using build='mx'", RuntimeWarning,
+                  stacklevel=4)
+    return None
+
+
 class _NLP:
     """The multiple-shooting NLP of one problem structure, built once; everything that
     changes between solves is a parameter:
@@ -206,13 +313,14 @@ class _NLP:
              u_min <= u_t <= u_max
 
     w and the rows as in `Shooting`; parameters p = [x0; vec(ref); vec(R); vec(Q);
-    vec(Theta_1); ...].
+    vec(Theta_1); ...]. `build` as `Ipopt`'s; ``self.build`` is the one made ("mx" where
+    "codegen" could not compile).
     """
 
-    def __init__(self, problem: Problem, opts: dict, warm_opts: dict | None = None):
+    def __init__(self, problem: Problem, opts: dict, warm_opts: dict | None = None, build: str = "sx"):
         import casadi as ca
 
-        self.shooting = sh = Shooting(problem)
+        self.shooting = sh = Shooting(problem, build="sx" if build == "sx" else "mx")
         H, nx, nu = sh.H, sh.nx, sh.nu
         X, U = ca.MX.sym("X", nx, H + 1), ca.MX.sym("U", nu, H + 1)
         x0, ref = ca.MX.sym("x0", nx), ca.MX.sym("ref", nx, H + 1)
@@ -227,6 +335,14 @@ class _NLP:
             params.append(ca.vec(theta))
         nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
+        self.build = build
+        if build == "codegen":  # the same functions, compiled: both solver objects load one library
+            library = compiled_nlp(self.solver)
+            if library is None:
+                self.build = "mx"
+            else:
+                nlp = str(library)
+                self.solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
         # Ipopt's warm_start_init_point is fixed per solver object; started from zero
         # multipliers (a cold start) it took 52 iterations where the plain start took 19
         self.warm_solver = ca.nlpsol("ipopt_warm", "ipopt", nlp, warm_opts) if warm_opts is not None else None
@@ -259,8 +375,10 @@ class Ipopt:
     a new NLP build (~0.5 s with the NN model; the last few are cached by identity).
 
     Each solve starts from the previous solution shifted by one step (x_0 the measured
-    state; `Shooting.initial_guess`) when the problem carries a warm start, otherwise from
-    the problem's warm start (or zero controls) rolled out through the model. With
+    state; `Shooting.initial_guess`) when the problem's warm start is that solution's plan
+    shifted (`Shooting.continues`: the plan was applied), otherwise from the problem's warm
+    start (the plan that was applied instead, or zero controls after the brake) rolled out
+    through the model. With
     ``dual_warm_start`` (the default) the multipliers are shifted too
     (`Shooting.shift_duals`) and Ipopt starts from them (warm_start_init_point, barely
     pushed off the bounds); a cold start uses Ipopt's own initialisation. Over 150 steps of
@@ -280,11 +398,25 @@ class Ipopt:
     mu_strategy:   Ipopt's barrier-parameter update, "adaptive" or "monotone".
     dual_warm_start: warm-start the multipliers too (see above); False: the primal point only.
     verbose:       print Ipopt's iteration log.
+    build:         how the model's stage enters the NLP, for the same NLP and the same
+                   exact Hessian (default "codegen", the fastest: `benchmarks.ipopt_build`):
+                   "sx", its ``casadi_step`` on SX symbols (the 2 x 128 NN
+                   unrolled into ~53,000 scalar operations a stage, and its derivatives
+                   likewise); "mx", on MX symbols, the matrix products kept as matrix
+                   operations, mapped over the horizon (serially) in the same MX NLP
+                   (constraints stay SX); "codegen", the "mx" NLP's functions generated as
+                   C and compiled once per machine in `prepare` (`compiled_nlp`; "mx" with a
+                   warning where no C compiler works). At H = 40 on `overtake`'s warm step:
+                   ~0.42 s with "sx", ~0.12 s with "mx", ~0.10 s with "codegen", the same
+                   iterates to ~1e-10; the build itself ~0.5 s, ~0.06 s and ~3.5 s (0.2 s
+                   once compiled).
     """
+
+    stochastic = False  # no random numbers: one run stands for every seed
 
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
                  linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = True,
-                 verbose: bool = False):
+                 verbose: bool = False, build: str = "codegen"):
         check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
             check_number("ipopt", key, value)
@@ -294,19 +426,36 @@ class Ipopt:
             raise ValueError(f"ipopt: linear_solver must be a string, got {linear_solver!r}")
         if mu_strategy not in ("adaptive", "monotone"):
             raise ValueError(f"ipopt: mu_strategy must be 'adaptive' or 'monotone', got {mu_strategy!r}")
+        if not isinstance(build, str) or build not in BUILDS:
+            raise ValueError(f"ipopt: build must be one of {', '.join(map(repr, BUILDS))}, got {build!r}")
         self.max_iter, self.max_cpu_time, self.tol = int(max_iter), float(max_cpu_time), float(tol)
         self.hessian, self.linear_solver, self.verbose = hessian, linear_solver, check_flag("ipopt", "verbose", verbose)
-        self.mu_strategy = mu_strategy
+        self.mu_strategy, self.build = mu_strategy, build
         self.dual_warm_start = check_flag("ipopt", "dual_warm_start", dual_warm_start)
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
-                                dual_warm_start=self.dual_warm_start)
+                                dual_warm_start=self.dual_warm_start, build=self.build)
         self._nlps = BuildCache(lambda problem: _NLP(problem, self._options(False),
-                                                     self._options(True) if self.dual_warm_start else None))
+                                                     self._options(True) if self.dual_warm_start else None,
+                                                     self._build_for(problem)))
         self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._last = None  # (structure key, states, controls, lam_x, lam_g) of the previous solve
+
+    @staticmethod
+    def key_options(options: dict) -> dict:
+        """A results key without ``verbose``: Ipopt's log changes no number."""
+        options.pop("verbose", None)
+        return options
+
+    def _build_for(self, problem: Problem) -> str:
+        """The build for `problem`'s NLP: "codegen" compiles (seconds) once per structure, so
+        a problem with a constraint that is not parametric, whose every new object is a new
+        NLP built inside the timed `plan`, gets "mx" instead."""
+        if self.build == "codegen" and not all(is_parametric(c) for c in problem.constraints):
+            return "mx"
+        return self.build
 
     def _options(self, warm: bool) -> dict:
         """Ipopt's options; `warm`: for a start from shifted multipliers."""
@@ -337,7 +486,7 @@ class Ipopt:
         """The initial point of the solve of `problem`: x0, and with ``dual_warm_start``
         lam_x0 and lam_g0 (the previous solve's, shifted)."""
         sh = nlp.shooting
-        warm = self._last is not None and self._last[0] == key and problem.warm_start is not None
+        warm = self._last is not None and self._last[0] == key and sh.continues(problem, self._last[2])
         states, controls = sh.initial_guess(problem, self._last[1:3] if warm else None)
         args = {"x0": sh.pack(states, controls)}
         if warm and self.dual_warm_start:

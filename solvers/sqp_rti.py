@@ -8,6 +8,7 @@ from .base import Plan, Problem, check_flag, check_integer, check_number
 from .ipopt import BuildCache, Shooting
 
 OK = ("solved", "solved inaccurate")
+EIGEN_FLOOR = 1e-8  # the smallest eigenvalue a stage block of the cold start's Hessian keeps
 
 
 class _Pattern:
@@ -49,12 +50,17 @@ class _QP:
     exact Hessian; the Gauss-Newton step leaves out the constraints' curvature. The
     pattern (dense stage blocks) is fixed, so between solves only values change
     (OSQP ``update``); rows: those of `Shooting`, then the control bounds (nu (H+1)).
+
+    A second OSQP instance (`solve` with ``blocks``, set up with `cold_settings`) takes the
+    same rows with P = blockdiag(P_0, .., P_H) of dense stage blocks on (x_t, u_t): the
+    Hessian of the Lagrangian, the constraints' curvature weighted by their multipliers
+    included (`exact_hessian`), for the cold start's SQP.
     """
 
-    def __init__(self, problem: Problem, settings: dict):
+    def __init__(self, problem: Problem, settings: dict, cold_settings: dict | None = None):
         import osqp
 
-        self.shooting = sh = Shooting(problem, jacobians=True)
+        self.shooting = sh = Shooting(problem, jacobians=True, hessians=cold_settings is not None)
         H, nx, nu = sh.H, sh.nx, sh.nu
         nz, n_x, t = nx + nu, nx * (H + 1), np.arange(H + 1)
         self.n = n_x + nu * (H + 1)
@@ -86,6 +92,16 @@ class _QP:
         data = self.linearise(problem, *sh.initial_guess(problem))
         self.solver.setup(self.P.matrix(data["Px"]), data["q"], self.A.matrix(data["Ax"]), data["l"], data["u"],
                           **settings)
+        self.exact = None
+        if cold_settings is not None:
+            iz = np.triu_indices(nz)
+            self.P_full = _Pattern([zcol[:, iz[0]].ravel()], [zcol[:, iz[1]].ravel()], (self.n, self.n))
+            self._triu_full = iz
+            self.exact = osqp.OSQP()
+            gauss_newton = np.zeros((H + 1, nz, nz))
+            gauss_newton[:, :nx, :nx], gauss_newton[:, nx:, nx:] = 2 * problem.state_weight, 2 * problem.input_weight
+            self.exact.setup(self.P_full.matrix(gauss_newton[:, iz[0], iz[1]].ravel()), data["q"],
+                             self.A.matrix(data["Ax"]), data["l"], data["u"], **cold_settings)
 
     def linearise(self, problem: Problem, states: np.ndarray, controls: np.ndarray, constrained: bool = True) -> dict:
         """The QP's values at w_bar = (states (H+1, nx), controls (H+1, nu)), in triplet
@@ -115,12 +131,43 @@ class _QP:
             "u": np.concatenate([gap, g_upper, (problem.u_max - controls).ravel()]),
         }
 
-    def solve(self, data: dict, y0: np.ndarray):
-        """Update the values, warm-start (dw = 0, multipliers y0) and solve: OSQP's result."""
-        self.solver.update(Px=self.P.data(data["Px"]), Ax=self.A.data(data["Ax"]), q=data["q"], l=data["l"],
-                           u=data["u"])
-        self.solver.warm_start(x=np.zeros(self.n), y=y0)
-        return self.solver.solve(raise_error=False)
+    def exact_hessian(self, problem: Problem, states: np.ndarray, controls: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(H+1, nx+nu, nx+nu) the stage blocks of the Lagrangian's Hessian at w_bar =
+        (states, controls) with the QP multipliers `y` (OSQP's, whose Lagrangian is
+        J + y' c(w) for the rows c: the dynamics rows f(x_t, u_t) - x_{t+1}, the constraint
+        rows g_c,t): 2 blockdiag(R, Q) + sum_i mu_t,i d^2 f_i + sum_j lam_t,j d^2 g_j, each
+        block projected onto the positive semi-definite cone (its negative eigenvalues
+        raised to EIGEN_FLOOR, as acados' "PROJECT" regularisation), since OSQP takes a
+        convex QP only."""
+        sh = self.shooting
+        H, nx, nu = sh.H, sh.nx, sh.nu
+        nz = nx + nu
+        X, U = states.T, controls.T
+        blocks = np.zeros((H + 1, nz, nz))
+        blocks[:, :nx, :nx] += 2 * problem.state_weight
+        blocks[:, nx:, nx:] += 2 * problem.input_weight
+        mu = y[nx:sh.n_eq].reshape(H, nx).T
+        blocks[:H] += np.array(sh.step_hess(X[:, :H], U[:, :H], mu)).reshape(nz, H, nz).transpose(1, 0, 2)
+        start = sh.n_eq
+        for fun, theta, ng in zip(sh.constraint_hessians, sh.theta(problem), sh.constraint_sizes):
+            lam = y[start:start + ng * (H + 1)].reshape(H + 1, ng).T
+            blocks += np.array(fun(X, U, theta, lam)).reshape(nz, H + 1, nz).transpose(1, 0, 2)
+            start += ng * (H + 1)
+        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
+        w, V = np.linalg.eigh(blocks)
+        return np.einsum("tij,tj,tkj->tik", V, np.maximum(w, EIGEN_FLOOR), V)
+
+    def solve(self, data: dict, y0: np.ndarray, blocks: np.ndarray | None = None):
+        """Update the values, warm-start (dw = 0, multipliers y0) and solve: OSQP's result.
+        With `blocks` (`exact_hessian`), the QP with that P, by the second instance."""
+        if blocks is None:
+            solver, Px = self.solver, self.P.data(data["Px"])
+        else:
+            iz = self._triu_full
+            solver, Px = self.exact, self.P_full.data(blocks[:, iz[0], iz[1]].ravel())
+        solver.update(Px=Px, Ax=self.A.data(data["Ax"]), q=data["q"], l=data["l"], u=data["u"])
+        solver.warm_start(x=np.zeros(self.n), y=y0)
+        return solver.solve(raise_error=False)
 
     def shift_duals(self, y: np.ndarray, problem: Problem) -> np.ndarray:
         """The QP's multipliers moved one step earlier (`Shooting.shift_duals`, whose sign
@@ -143,47 +190,88 @@ class SQPRTI:
     the previous QP's multipliers shifted, and the full step is taken. The CasADi functions
     and the QP's fixed sparsity pattern are built in `prepare` (untimed; parametric
     constraints once per structure, others per constraint object as in `solvers.ipopt`);
-    `plan` only evaluates, updates values and solves. The first step, or one without a warm
-    start, linearises around ``problem.warm_start`` (or zero controls) rolled out, and first
-    takes ``cold_iter`` steps with the constraints left out, towards the reference: on
-    `overtake` at H = 60 the zero-control rollout runs through the slow vehicles, where the
-    collision constraint's gradient vanishes and the linearised QP is infeasible.
+    `plan` only evaluates, updates values and solves.
 
-    Status "ok" when OSQP reports "solved" or "solved inaccurate" (its tolerances met only
-    at its relaxed level within qp_max_iter: the step of a real-time iteration is an
-    approximation by design, and the plan is judged by its own prediction); otherwise
-    OSQP's status, and the plan is the linearisation point's controls.
+    A cold start (the first step; a problem without a warm start, as the closed loop gives
+    after braking; a plan of this planner's that was not "ok"; or a warm start that is not
+    this planner's last plan shifted, as after the closed loop rejected an "ok" plan whose
+    prediction violated the constraints and applied its previous plan instead) starts the
+    real-time iteration from a converged solve, as acados users do: it linearises around
+    ``problem.warm_start`` (or zero controls) rolled out, first takes ``cold_iter`` steps
+    with the constraints left out, towards the reference (on `overtake` at H = 60 the
+    zero-control rollout runs through the slow vehicles, where the collision constraint's
+    gradient vanishes and the linearised QP is infeasible), then SQP iterations with the
+    exact Hessian of the Lagrangian (the NN's and the constraints' curvature weighted by
+    the last QP's multipliers, each stage block projected onto the positive semi-definite
+    cone: `_QP.exact_hessian`) and full steps, until the step's largest entry is below
+    ``cold_tol`` or after ``cold_max_iter`` of them, with OSQP's iteration limit
+    ``cold_qp_max_iter`` and, with ``cold_polish``, its polishing. The warm steps stay one
+    Gauss-Newton QP each. On the first step of each built-in scenario at H = 40 and 60,
+    Gauss-Newton iterations stalled (steps of 0.2-0.5 after 30 iterations on `overtake`,
+    `s_bend` and `parked`, growing on `oncoming`: they leave out the NN's curvature times
+    multipliers of ~90), where the exact Hessian met 1e-6 in 3-11 iterations without a line
+    search, at Ipopt's optimum (~1e-7 in the controls; on `s_bend` at H = 60 at a better one,
+    cost 151.8, than Ipopt's cold start found, 3937.7). Before, the cold start was
+    `cold_iter` free steps and one Gauss-Newton QP at ``qp_max_iter``: on `cut_in` at H = 40
+    an "ok" plan rejected at step 34 led to a brake at step 38, and from there every cold QP
+    failed (primal infeasible or at its limit): 115 failures, 110 steps off the road in 150.
 
-    max_iter:    SQP iterations per planning step (1: the real-time iteration; more
+    Status "ok" when the QP that gave the plan's point reports "solved" or "solved
+    inaccurate" (its tolerances met only at its relaxed level: the step of a real-time
+    iteration is an approximation by design, and the plan is judged by its own prediction);
+    a later QP of the same step that fails ends the iterations there and keeps the point so
+    far (mid-episode cold starts met exact-Hessian QPs near convergence where OSQP's dual
+    residual stalled at its limit). If no constrained QP of the step is solved, the status
+    is OSQP's and the plan is the linearisation point's controls. The plan's info: OSQP's
+    ``qp_status`` of the last QP, ``qp_iterations``, ``sqp_iterations`` (constraint-free
+    steps included), ``cold_start`` and, on a cold start, ``cold_step`` (the last step's
+    largest entry).
+
+    max_iter:    SQP iterations per warm planning step (1: the real-time iteration; more
                  converge to a local optimum of the NLP, like Ipopt's).
     tol:         with max_iter > 1, stop once the step's largest entry is below tol.
     eps_abs, eps_rel: OSQP's absolute and relative tolerances.
-    qp_max_iter: OSQP's ADMM iteration limit.
+    qp_max_iter: OSQP's ADMM iteration limit on a warm step.
     warm_start:  start OSQP from the shifted multipliers of the previous QP (else zeros).
-    cold_iter:   constraint-free SQP steps before the first one on a cold start (see above).
+    cold_iter:   constraint-free SQP steps first on a cold start (see above).
+    cold_max_iter: the cold start's exact-Hessian SQP iterations, at most.
+    cold_tol:    the cold start stops once the step's largest entry is below cold_tol.
+    cold_qp_max_iter: OSQP's ADMM iteration limit in the cold start's QPs (the first steps
+                 of the built-in scenarios took up to 17,525, on `parked` at H = 40).
+    cold_polish: OSQP's solution polishing in the cold start's QPs (an accurate step, so
+                 that the iterations can meet cold_tol).
     """
 
+    stochastic = False  # no random numbers: one run stands for every seed
+
     def __init__(self, max_iter: int = 1, tol: float = 1e-8, eps_abs: float = 1e-5, eps_rel: float = 1e-5,
-                 qp_max_iter: int = 4000, warm_start: bool = True, cold_iter: int = 3):
+                 qp_max_iter: int = 4000, warm_start: bool = True, cold_iter: int = 3, cold_max_iter: int = 30,
+                 cold_tol: float = 1e-6, cold_qp_max_iter: int = 20000, cold_polish: bool = True):
         self.max_iter = check_integer("sqp_rti", "max_iter", max_iter, 1)
         self.qp_max_iter = check_integer("sqp_rti", "qp_max_iter", qp_max_iter, 1)
         self.cold_iter = check_integer("sqp_rti", "cold_iter", cold_iter, 0)
+        self.cold_max_iter = check_integer("sqp_rti", "cold_max_iter", cold_max_iter, 1)
+        self.cold_qp_max_iter = check_integer("sqp_rti", "cold_qp_max_iter", cold_qp_max_iter, 1)
         self.tol = check_number("sqp_rti", "tol", tol, strict=False)
+        self.cold_tol = check_number("sqp_rti", "cold_tol", cold_tol, strict=False)
         self.eps_abs = check_number("sqp_rti", "eps_abs", eps_abs)
         self.eps_rel = check_number("sqp_rti", "eps_rel", eps_rel)
         self.warm_start = check_flag("sqp_rti", "warm_start", warm_start)
+        self.cold_polish = check_flag("sqp_rti", "cold_polish", cold_polish)
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
                                 eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
-                                cold_iter=self.cold_iter)
-        self._qps = BuildCache(lambda problem: _QP(problem, self._settings()))
+                                cold_iter=self.cold_iter, cold_max_iter=self.cold_max_iter, cold_tol=self.cold_tol,
+                                cold_qp_max_iter=self.cold_qp_max_iter, cold_polish=self.cold_polish)
+        self._qps = BuildCache(lambda problem: _QP(problem, self._settings(), self._settings(cold=True)))
         self.reset(0)
 
     def reset(self, seed: int) -> None:
         self._last = None  # (structure key, states, controls, y) of the previous plan
 
-    def _settings(self) -> dict:
-        return {"eps_abs": self.eps_abs, "eps_rel": self.eps_rel, "max_iter": self.qp_max_iter, "verbose": False,
-                "warm_starting": True, "polishing": False}
+    def _settings(self, cold: bool = False) -> dict:
+        return {"eps_abs": self.eps_abs, "eps_rel": self.eps_rel,
+                "max_iter": self.cold_qp_max_iter if cold else self.qp_max_iter, "verbose": False,
+                "warm_starting": True, "polishing": cold and self.cold_polish}
 
     def _qp(self, problem: Problem):
         return self._qps.get(problem)
@@ -192,35 +280,60 @@ class SQPRTI:
         """Build (untimed, once) the CasADi functions and the QP for this problem's structure."""
         self._qp(problem)
 
+    @staticmethod
+    def key_options(options: dict) -> dict:
+        """A results key without ``tol`` when ``max_iter`` is 1: a warm step then takes its one
+        iteration whatever the tolerance (the cold start has its own ``cold_tol``)."""
+        if options.get("max_iter") == 1:
+            options.pop("tol", None)
+        return options
+
+    def _continues(self, problem: Problem, key) -> bool:
+        """Whether `problem` continues this planner's last plan: the same structure, and a
+        warm start that is that plan shifted (`Shooting.continues`)."""
+        return self._last is not None and self._last[0] == key and Shooting.continues(problem, self._last[2])
+
     def plan(self, problem: Problem) -> Plan:
         key, qp = self._qp(problem)
-        warm = self._last is not None and self._last[0] == key and problem.warm_start is not None
+        warm = self._continues(problem, key)
         point = qp.shooting.initial_guess(problem, self._last[1:3] if warm else None)
         y = qp.shift_duals(self._last[3], problem) if warm and self.warm_start else np.zeros(qp.m)
         counts = {"qp_iterations": 0, "sqp_iterations": 0}
-        if not warm:  # first reach the reference: a linearisation deep inside an obstacle can make the QP infeasible
-            point, y, qp_status = self._iterate(problem, qp, point, y, self.cold_iter, counts, constrained=False)
-        point, y, qp_status = self._iterate(problem, qp, point, y, self.max_iter, counts)
-        status = "ok" if qp_status in OK else qp_status
+        if warm:  # the real-time iteration
+            point, y, status, qp_status, _ = self._iterate(problem, qp, point, y, self.max_iter, self.tol, counts)
+        else:  # first reach the reference: a linearisation deep inside an obstacle can make the QP infeasible
+            point, y, _, _, _ = self._iterate(problem, qp, point, y, self.cold_iter, self.cold_tol, counts,
+                                              constrained=False)
+            point, y, status, qp_status, step = self._iterate(problem, qp, point, y, self.cold_max_iter,
+                                                              self.cold_tol, counts, exact=True)
+            counts["cold_step"] = step
         self._last = (key, *point, y) if status == "ok" else None
         states, controls = point
         return Plan.from_controls(problem, np.clip(controls, problem.u_min, problem.u_max), status=status,
-                                  qp_status=qp_status, shooting_states=states, **counts)
+                                  qp_status=qp_status, shooting_states=states, cold_start=not warm, **counts)
 
-    def _iterate(self, problem: Problem, qp: _QP, point, y, iterations: int, counts: dict, constrained: bool = True):
-        """Up to `iterations` full Gauss-Newton SQP steps from point = (states, controls):
-        -> the last point, its multipliers and the last QP's status."""
+    def _iterate(self, problem: Problem, qp: _QP, point, y, iterations: int, tol: float, counts: dict,
+                 constrained: bool = True, exact: bool = False):
+        """Up to `iterations` full SQP steps from point = (states, controls), Gauss-Newton or
+        (`exact`) with the Lagrangian's Hessian at the current multipliers: -> the last
+        point, its multipliers, "ok" if a QP gave that point (else the failed QP's status),
+        the last QP's status, and the last step's largest entry (NaN if none)."""
         states, controls = point
-        qp_status = "unsolved"
+        status = qp_status = "unsolved"
+        step = float("nan")
         for _ in range(iterations):
-            result = qp.solve(qp.linearise(problem, states, controls, constrained), y)
+            data = qp.linearise(problem, states, controls, constrained)
+            result = qp.solve(data, y, qp.exact_hessian(problem, states, controls, y) if exact else None)
             qp_status = result.info.status
             counts["sqp_iterations"] += 1
             counts["qp_iterations"] += int(result.info.iter)
             if qp_status not in OK:
+                if status != "ok":
+                    status = qp_status
                 break
             dX, dU = qp.shooting.unpack(result.x)
-            states, controls, y = states + dX, controls + dU, result.y
-            if np.abs(result.x).max() < self.tol:
+            states, controls, y, status = states + dX, controls + dU, result.y, "ok"
+            step = float(np.abs(result.x).max())
+            if step < tol:
                 break
-        return (states, controls), y, qp_status
+        return (states, controls), y, status, qp_status, step

@@ -1,5 +1,8 @@
 """The gradient baseline (ipopt) against an exact QP, its failure path, and the MPPI peer."""
 import dataclasses
+import os
+import re
+import shutil
 
 import numpy as np
 import pytest
@@ -94,6 +97,27 @@ def test_ipopt_primal_start_begins_at_the_measured_state():
     np.testing.assert_allclose(controls, solvers.shift(plan.controls), atol=1e-12)
 
 
+def test_ipopt_starts_from_the_applied_plan_after_its_own_was_rejected():
+    """The closed loop applied something else (the previous plan shifted, after rejecting
+    this planner's plan): the next solve starts from that warm start, primal only, not from
+    its own rejected solution and multipliers; when its plan was applied, it continues it."""
+    import dataclasses
+
+    p0 = tracking_problem(H=10, box=1e3, input_weight=0.01)
+    planner = solvers.make("ipopt", tol=1e-10)
+    plan = planner.plan(p0)
+    applied = np.full_like(plan.controls, 0.3)  # what the closed loop applied instead
+    p1 = dataclasses.replace(_next_problem(p0, plan), warm_start=solvers.shift(applied))
+    key, nlp = planner._nlp(p1)
+    start = planner.start(p1, key, nlp)
+    states, controls = nlp.shooting.unpack(start["x0"])
+    assert "lam_g0" not in start
+    np.testing.assert_allclose(controls, p1.warm_start, atol=1e-12)
+    np.testing.assert_allclose(states, p1.rollout(p1.warm_start), atol=1e-12)
+    own = planner.start(_next_problem(p0, plan), key, nlp)
+    assert "lam_g0" in own and np.allclose(nlp.shooting.unpack(own["x0"])[1], solvers.shift(plan.controls))
+
+
 def test_ipopt_non_finite_solution_falls_back_to_the_warm_start_as_given(monkeypatch):
     p0 = tracking_problem(H=10, box=0.5, input_weight=0.01)
     warm = np.linspace(-0.4, 0.4, 11)[:, None]
@@ -163,6 +187,9 @@ def test_ipopt_takes_a_constraint_with_only_a_casadi_form():
         assert plan.status == "ok"
         assert plan.states[:, 0].max() == pytest.approx(cap + slope * plan.states[:, 0].argmax(), abs=1e-6)  # binds
         np.testing.assert_allclose(plan.controls, _capped_qp(p, cap, slope), atol=1e-5)
+    # each such object is a new NLP built inside the timed plan: not compiled (seconds), the MX build
+    assert planner.build == "codegen" and planner._build_for(p) == "mx"
+    assert planner._build_for(p0) == "codegen"
 
 
 class CapFeature(AffineFeatureConstraint):
@@ -254,6 +281,73 @@ def test_option_validation():
     with pytest.raises(ValueError, match="ensemble"):
         solvers.make("ipopt", ensemble=200)
     assert solvers.make("ipopt", hessian="limited-memory").name == "ipopt[hessian=limited-memory]"
+
+
+def _nn_steps(planner, overtake, H=5):
+    """Two planning steps of `overtake` with the NN model at a short horizon: a cold solve
+    and the next, warm (primal and dual) one, as in closed loop."""
+    from benchmarks.common import next_step_problem
+    from scenarios.nn_model import NNModel
+
+    p0 = overtake.problem_at(0, overtake.x0, horizon=H)
+    assert isinstance(p0.model, NNModel)  # NNModel.load(): the 2 x 128 tanh MLP
+    planner.prepare(p0)
+    first = planner.plan(p0)
+    return first, planner.plan(next_step_problem(overtake, p0, first))
+
+
+def _assert_same_plans(plans, reference):
+    for plan, ref in zip(plans, reference):
+        assert plan.status == ref.status == "ok"
+        np.testing.assert_allclose(plan.controls, ref.controls, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(plan.info["shooting_states"], ref.info["shooting_states"], rtol=0, atol=1e-6)
+        assert plan.cost == pytest.approx(ref.cost, rel=1e-6)
+
+
+def test_ipopt_mx_build_solves_the_same_nlp_as_sx(overtake):
+    sx, mx = solvers.make("ipopt", build="sx"), solvers.make("ipopt", build="mx")
+    reference = _nn_steps(sx, overtake)
+    assert reference[1].info["iterations"] < reference[0].info["iterations"]  # the second one is warm
+    _assert_same_plans(_nn_steps(mx, overtake), reference)
+    key, nlp = mx._nlp(overtake.problem_at(0, overtake.x0, horizon=5))
+    assert nlp.build == "mx" and nlp.shooting.step.is_a("MXFunction")
+    assert sx._nlp(overtake.problem_at(0, overtake.x0, horizon=5))[1].shooting.step.is_a("SXFunction")
+
+
+@pytest.mark.skipif(shutil.which(os.environ.get("CC") or "gcc") is None, reason="no C compiler")
+def test_ipopt_codegen_build_compiles_once_and_solves_the_same_nlp(overtake, tmp_path, monkeypatch):
+    import subprocess
+
+    monkeypatch.setenv("ENKMP_CACHE", str(tmp_path))
+    reference = _nn_steps(solvers.make("ipopt"), overtake)
+    planner = solvers.make("ipopt", build="codegen")
+    _assert_same_plans(_nn_steps(planner, overtake), reference)
+    assert planner._nlp(overtake.problem_at(0, overtake.x0, horizon=5))[1].build == "codegen"
+    assert len(list((tmp_path / "ipopt").glob("nlp_*.so"))) == 1
+    compiles = []
+    run = subprocess.run
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: compiles.append(cmd) or run(cmd, **kw))
+    _assert_same_plans(_nn_steps(solvers.make("ipopt", build="codegen"), overtake), reference)  # a new planner
+    assert not [c for c in compiles if "-o" in c]  # loaded from the cache, not compiled again
+
+
+def test_ipopt_codegen_build_without_a_compiler_is_the_mx_build(overtake, tmp_path, monkeypatch):
+    monkeypatch.setenv("ENKMP_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    planner = solvers.make("ipopt", build="codegen")
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        plans = _nn_steps(planner, overtake)
+    assert planner._nlp(overtake.problem_at(0, overtake.x0, horizon=5))[1].build == "mx"
+    _assert_same_plans(plans, _nn_steps(solvers.make("ipopt", build="mx"), overtake))
+
+
+def test_ipopt_build_option():
+    for bad in ("fast", "SX", None, 1):
+        with pytest.raises(ValueError, match=f"build.*{re.escape(repr(bad))}"):
+            solvers.make("ipopt", build=bad)
+    assert solvers.make("ipopt").name == "ipopt" and solvers.make("ipopt").build == "codegen"  # the fastest
+    assert solvers.make("ipopt", build="mx").name == "ipopt[build=mx]"
+    assert solvers.make("ipopt", build="sx").name == "ipopt[build=sx]"
 
 
 def test_every_planner_computes_in_float64_by_default():

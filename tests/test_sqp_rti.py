@@ -23,13 +23,16 @@ def test_one_rti_step_is_the_qp_optimum_from_any_start():
     exact = qp_optimum(p, bounded=True)
     assert np.isclose(exact.max(), 0.5, atol=1e-6)  # the box is active
     rng = np.random.default_rng(0)
-    planner = solvers.make("sqp_rti", **TIGHT)
+    planner = solvers.make("sqp_rti", cold_max_iter=1, **TIGHT)  # the cold start's first QP alone
     starts = [p, dataclasses.replace(p, warm_start=rng.uniform(-0.5, 0.5, (21, 1)))]
     for problem in starts:
         planner.reset(0)
         plan = planner.plan(problem)
-        assert plan.status == "ok" and plan.info["sqp_iterations"] == 1
+        assert plan.status == "ok" and plan.info["sqp_iterations"] == 1 and plan.info["cold_start"]
         np.testing.assert_allclose(plan.controls, exact, atol=1e-4)
+        converged = solvers.make("sqp_rti", **TIGHT).plan(problem)  # the second step finds nothing left to do
+        assert converged.info["sqp_iterations"] == 2 and converged.info["cold_step"] < 1e-6
+        np.testing.assert_allclose(converged.controls, exact, atol=1e-4)
     # from the previous solution of another problem, shifted (the states then miss x0 and
     # the dynamics: the QP closes those gaps in one step)
     planner.reset(0)
@@ -46,7 +49,9 @@ def test_the_shifted_multipliers_warm_start_the_qp():
     p1 = _next_problem(p0, plans[0])
     key, qp = warm._qp(p1)
     y0 = qp.shift_duals(warm._last[3], p1)
-    iterations = [planner.plan(p1).info["qp_iterations"] for planner in (warm, cold)]
+    nexts = [planner.plan(_next_problem(p0, plan)) for planner, plan in zip((warm, cold), plans)]  # each its own
+    assert not any(plan.info["cold_start"] for plan in nexts)
+    iterations = [plan.info["qp_iterations"] for plan in nexts]
     assert iterations[0] < iterations[1], iterations
     # the shifted multipliers are the next QP's own, away from the horizon's tail (as for Ipopt)
     y1, head = warm._last[3], slice(0, 2 * (H // 2))
@@ -89,24 +94,58 @@ def test_sqp_iterations_converge_to_ipopts_solution_on_a_nonlinear_problem():
     ipopt = solvers.make("ipopt", tol=1e-10).plan(p)
     assert ipopt.status == "ok" and ipopt.states[:, 1].max() == pytest.approx(1.0, abs=1e-6)  # it binds
     errors = []
-    for iterations in (1, 4, 40):
-        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-9, **TIGHT).plan(p)
+    for iterations in (1, 4, 40):  # a cold start: its SQP iterations (with the exact Hessian after the first)
+        plan = solvers.make("sqp_rti", cold_max_iter=iterations, cold_tol=1e-9, **TIGHT).plan(p)
         assert plan.status == "ok"
         errors.append(np.abs(plan.controls - ipopt.controls).max())
     assert errors[0] > 0.1 and errors[1] < errors[0] and errors[2] < 1e-4, errors
     assert p.violation(plan.states, plan.controls) < 1e-5
+    # a warm step: max_iter Gauss-Newton iterations from the rough cold plan shifted
+    p1 = _next_problem(p, solvers.make("sqp_rti", cold_max_iter=1, **TIGHT).plan(p))
+    exact = solvers.make("ipopt", tol=1e-10).plan(p1)
+    errors = []
+    for iterations in (1, 40):
+        planner = solvers.make("sqp_rti", max_iter=iterations, tol=1e-9, cold_max_iter=1, **TIGHT)
+        planner.plan(p)
+        plan = planner.plan(p1)
+        assert plan.status == "ok" and not plan.info["cold_start"]
+        errors.append(np.abs(plan.controls - exact.controls).max())
+    assert errors[0] > 1e-2 and errors[1] < 1e-4, errors
 
 
-def test_more_sqp_iterations_approach_ipopt_on_overtake(overtake):
+def test_the_cold_start_converges_to_ipopts_optimum_on_overtake(overtake):
+    # the first step of overtake: the zero-control rollout runs into the slow vehicle, and
+    # one constrained QP after the constraint-free steps is not the NLP's optimum
     p = overtake.problem_at(0, overtake.x0, horizon=20)
-    ipopt = solvers.make("ipopt").plan(p)
+    ipopt = solvers.make("ipopt", tol=1e-10).plan(p)
     assert ipopt.status == "ok"
-    gaps = []
-    for iterations in (1, 3, 15):
-        plan = solvers.make("sqp_rti", max_iter=iterations, tol=1e-7, cold_iter=0).plan(p)
-        assert plan.status == "ok" and p.violation(plan.states, plan.controls) < 1e-3
-        gaps.append(plan.cost - ipopt.cost)
-    assert gaps[0] > gaps[1] > gaps[2] and abs(gaps[2]) < 1e-3 * ipopt.cost, gaps
+    one = solvers.make("sqp_rti", cold_max_iter=1).plan(p)
+    assert one.status == "ok" and np.abs(one.controls - ipopt.controls).max() > 1e-3
+    plan = solvers.make("sqp_rti").plan(p)
+    assert plan.status == "ok" and plan.info["cold_start"] and plan.info["cold_step"] < 1e-6
+    assert plan.info["sqp_iterations"] <= 3 + 10  # cold_iter free steps, then a few exact-Hessian ones
+    np.testing.assert_allclose(plan.controls, ipopt.controls, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(plan.states, ipopt.states, rtol=0, atol=1e-6)
+    assert plan.cost == pytest.approx(ipopt.cost, rel=1e-9)
+    assert p.violation(plan.states, plan.controls) < 1e-9
+
+
+def test_sqp_rti_starts_cold_again_after_a_fallback(overtake):
+    planner = solvers.make("sqp_rti")
+    p0 = overtake.problem_at(0, overtake.x0, horizon=20)
+    first = planner.plan(p0)
+    x1 = overtake.plant_step(p0.x0, first.u)
+    applied = overtake.problem_at(1, x1, horizon=20, warm_start=solvers.shift(first.controls))
+    braked = overtake.problem_at(1, x1, horizon=20)  # the closed loop braked: no warm start
+    previous = overtake.problem_at(1, x1, horizon=20, warm_start=solvers.shift(solvers.shift(first.controls)))
+    state = planner._last
+    assert first.info["cold_start"] and not planner.plan(applied).info["cold_start"]  # the real-time iteration
+    for problem in (braked, previous):  # the plan was rejected and an older one applied instead: not its own
+        planner._last = state
+        plan = planner.plan(problem)
+        assert plan.status == "ok" and plan.info["cold_start"] and plan.info["cold_step"] < 1e-6
+    planner._last = None  # as after a plan that was not "ok"
+    assert planner.plan(applied).info["cold_start"]
 
 
 @pytest.mark.parametrize("H", [40, 60])
@@ -116,7 +155,21 @@ def test_sqp_rti_closed_loop_overtake(H, overtake):
     m = enkmp.metrics.summarize(ep)
     assert m["collisions"] == 0 and m["off_road"] == 0 and m["failures"] == 0, m
     assert set(ep.status) == {"ok"} and all(i["sqp_iterations"] == 1 for i in ep.plan_info[1:])
-    assert 1 < ep.plan_info[0]["sqp_iterations"] <= 4  # the cold start first reaches for the reference
+    assert not any(i["cold_start"] for i in ep.plan_info[1:])
+    cold = ep.plan_info[0]  # the cold start first reaches for the reference, then converges
+    assert cold["cold_start"] and cold["cold_step"] < 1e-6 and 4 < cold["sqp_iterations"] <= 3 + 10
+
+
+def test_sqp_rti_closed_loop_cut_in_does_not_brake_off_the_road():
+    # before the converged cold start: at H = 40 a rejected plan at step 34 led to a brake at
+    # step 38, and from there on every cold QP failed (primal infeasible or at its iteration
+    # limit): 115 failures, 113 brakes, 110 steps off the road over the 150 steps
+    import scenarios
+
+    ep = enkmp.closed_loop(scenarios.load("cut_in"), solvers.make("sqp_rti"), steps=60, horizon=40)
+    m = enkmp.metrics.summarize(ep)
+    assert m["off_road"] == 0 and m["collisions"] == 0 and m["failures"] <= 1, m
+    assert "brake" not in ep.fallback
 
 
 def test_sqp_rti_plans_back_onto_the_road(overtake):
@@ -129,9 +182,12 @@ def test_sqp_rti_plans_back_onto_the_road(overtake):
 
 def test_sqp_rti_options():
     for key, value in (("max_iter", 0), ("qp_max_iter", 1.5), ("eps_abs", 0.0), ("eps_rel", -1.0), ("tol", np.nan),
-                       ("warm_start", "yes"), ("cold_iter", -1)):
+                       ("warm_start", "yes"), ("cold_iter", -1), ("cold_max_iter", 0), ("cold_max_iter", 2.0),
+                       ("cold_tol", -1e-6), ("cold_tol", np.inf), ("cold_qp_max_iter", 0), ("cold_polish", "no")):
         with pytest.raises(ValueError, match=key):
             solvers.make("sqp_rti", **{key: value})
     assert solvers.make("sqp_rti").name == "sqp_rti"
     assert solvers.make("sqp_rti", max_iter=3).name == "sqp_rti[max_iter=3]"
+    assert (solvers.make("sqp_rti", cold_max_iter=5, cold_tol=1e-8, cold_qp_max_iter=9, cold_polish=False).name
+            == "sqp_rti[cold_max_iter=5,cold_polish=False,cold_qp_max_iter=9,cold_tol=1e-08]")
     assert not solvers.takes("sqp_rti", "ensemble")

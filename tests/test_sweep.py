@@ -231,6 +231,20 @@ def test_equal_values_spelled_two_ways_give_one_key():
     assert spec([0.03, 0.05]).key != spec(0.03).key
 
 
+def test_an_option_that_changes_nothing_makes_no_new_key():
+    """Ipopt's log switch, and sqp_rti's warm-step tolerance when a warm step takes one
+    iteration whatever it is, give the run they do not change; where they act, a new key."""
+    import dataclasses
+
+    base = _overtake_spec(planner="ipopt", ensemble=None)
+    assert dataclasses.replace(base, options={"verbose": True}).key == base.key
+    assert dataclasses.replace(base, options={"tol": 1e-4}).key != base.key
+    rti = dataclasses.replace(base, planner="sqp_rti")
+    assert dataclasses.replace(rti, options={"tol": 1e-3}).key == rti.key
+    several = dataclasses.replace(rti, options={"max_iter": 3})
+    assert dataclasses.replace(several, options={"max_iter": 3, "tol": 1e-3}).key != several.key
+
+
 def test_code_digest_follows_the_source(tmp_path, monkeypatch):
     from enkmp import provenance
 
