@@ -119,8 +119,9 @@ def summarize(episode: Episode, scenario=None) -> dict:
 
     total_cost:              sum of the applied stage costs (the paper's Table I figure).
     mean/median/p95/max_solve_time_s: wall-clock time of `plan` per step.
-    cold_steps, cold_solve_time_s: the steps planned without a warm start (the first, and
-                             each one after a fallback to the brake) and their mean time;
+    cold_steps, cold_solve_time_s: the steps planned cold (without a warm start: the first,
+                             and each one after a fallback to the brake; or reported cold
+                             by the planner, ``Plan.info["cold_start"]``) and their mean time;
     warm_median/p95_solve_time_s: the median and 95th percentile over the other steps.
     min_obstacle_distance_m: the smallest footprint-to-footprint distance (None: no obstacles).
     collisions:              states at which some footprints overlap.
@@ -168,11 +169,14 @@ def summarize(episode: Episode, scenario=None) -> dict:
         "fallback_brake": int(sum(f == "brake" for f in episode.fallback)),
         "not_ok": int(sum(s != "ok" for s in episode.status)),
     }
-    # the steps without a warm start (the first, and each after a fallback to the brake) apart:
-    # a cold start costs what a warm one does not (Ipopt's first step took 2.0 s, its median 0.45 s)
+    # the cold steps apart: those without a warm start (the first, and each after a fallback
+    # to the brake) and those the planner itself reports as cold (``cold_start`` in its
+    # info: the gradient planners restart after any fallback); a cold start costs what a warm
+    # one does not (Ipopt's first step took 2.0 s, its median 0.45 s)
     cold = np.zeros(len(t), dtype=bool)
     cold[0] = True
     cold[1:] = [f == "brake" for f in episode.fallback[:-1]]
+    cold |= np.array([bool(info.get("cold_start", False)) for info in episode.plan_info], dtype=bool)[:len(t)]
     warm = t[~cold]
     out.update(cold_steps=int(cold.sum()), cold_solve_time_s=float(np.mean(t[cold])),
                warm_median_solve_time_s=float(np.median(warm)) if warm.size else None,

@@ -103,8 +103,9 @@ def bootstrap_median_interval(values, seed: int = 0, resamples: int = 2000, leve
 def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | None]:
     """For each run (a dict with planner, horizon, variant, seed, total_cost), its cost over the
     cost of the `reference` planner's run at the same horizon, variant and seed, or its seed-0
-    run where it ran only that one (a deterministic reference: one run for every seed); None
-    if that run is missing."""
+    run where it ran only that one (a deterministic reference on a scenario without random
+    disturbances: one run for every seed; on a random scenario it runs every seed, and the
+    pairs are of equal seeds); None if neither run is there."""
     ref = {(r["horizon"], r["variant"], r["seed"]): r["total_cost"] for r in runs if r["planner"] == reference}
     out = []
     for r in runs:
@@ -165,7 +166,9 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tupl
 def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
                 horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS) -> list[SuiteRun]:
     """One `SuiteRun` per planner x H x N (for planners that take an ensemble) x variant x seed
-    (seed 0 alone for a deterministic planner: `solvers.stochastic`)."""
+    (seed 0 alone for a deterministic planner, `solvers.stochastic`, on a scenario without
+    random disturbances, `scenarios.is_random`)."""
+    import scenarios
     import solvers
 
     from .sweep import RunSpec
@@ -175,7 +178,9 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
         for planner in planners:
             for H in horizons:
                 for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                    for seed in range(seeds if solvers.stochastic(planner) else 1):  # deterministic: once
+                    # a deterministic planner once, unless the scenario itself draws from the seed
+                    once = not solvers.stochastic(planner) and not scenarios.is_random(config)
+                    for seed in range(1 if once else seeds):
                         runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner,
                                                                   dict(SUITE_OPTIONS.get(planner, {})), int(H),
                                                                   None if N is None else int(N), seed, steps)))

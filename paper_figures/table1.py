@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+import scenarios
 import solvers
 from enkmp.suite import bootstrap_interval
 
@@ -24,12 +25,15 @@ from paper_figures.common import (EXTRA_PLANNERS, LEADING_PLANNERS, PAPER_ENSEMB
 def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planners=LEADING_PLANNERS + EXTRA_PLANNERS,
           seeds=(0,)):
     """Every row's runs: each planner at each H (and N, if it takes one), over every seed
-    in `seeds` if its plans depend on the seed (`solvers.stochastic`), else once (seed 0)."""
+    in `seeds` if its plans depend on the seed (`solvers.stochastic`) or the scenario draws
+    from it (`scenarios.is_random`), else once (the first seed)."""
     out = []
     for H in horizons:
         for planner in planners:
             for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                for seed in (seeds if solvers.stochastic(planner) else seeds[:1]):
+                run = spec(planner, H, N, steps)
+                once = not solvers.stochastic(planner) and not scenarios.is_random(run.scenario)
+                for seed in (seeds[:1] if once else seeds):
                     out.append(spec(planner, H, N, steps, seed=seed))
     return out
 
@@ -46,8 +50,9 @@ def _interval(values, seed: int = 0) -> tuple[float, float, float]:
 
 def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
     """One row per planner x H x N: over its seeds, the mean and 95 % bootstrap interval of the
-    total cost, of the paired cost change against Ipopt at that H (per seed; Ipopt is
-    deterministic, so each seed is paired with its one run) and of the rejected plans
+    total cost, of the paired cost change against Ipopt at that H (per seed: Ipopt's run of
+    that seed, or its one run where it ran once, being deterministic on a scenario without
+    random disturbances) and of the rejected plans
     (failures); collisions and margin violations summed over the seeds. Times come from
     `timed` (the seed-0 runs, timed alone; default: every record's first seed): the mean step
     (the paper's figure), the median and 95th percentile of the warm steps and the cold step."""
@@ -55,17 +60,23 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
     for r in records:
         groups.setdefault((r["horizon"], r["planner"]), []).append(r)
     timing = {(r["horizon"], r["planner"]): r for r in (timed if timed is not None else [])}
-    base = {H: rs[0] for (H, planner), rs in groups.items() if rs[0]["config"]["planner"] == "ipopt"}
+    base = {H: sorted(rs, key=lambda r: r["seed"]) for (H, planner), rs in groups.items()
+            if rs[0]["config"]["planner"] == "ipopt"}
     table, made = [], conditions(records, timed) if records else ""
     for (H, planner), rs in groups.items():
         rs = sorted(rs, key=lambda r: r["seed"])
-        ref = base.get(H)
+        refs = base.get(H)
+        ref = None if refs is None else refs[0]
         t = timing.get((H, planner), rs[0])
         t_ref = None if ref is None else timing.get((H, ref["planner"]), ref)
         is_ref = ref is not None and planner == ref["planner"]
         change = None
-        if ref is not None and not is_ref and ref["total_cost"] > 0:
-            change = _interval([100 * (r["total_cost"] / ref["total_cost"] - 1) for r in rs])
+        if ref is not None and not is_ref:
+            # paired: Ipopt's run of the same seed, or its one run (deterministic, a seed-free scenario)
+            by_seed = {r["seed"]: r["total_cost"] for r in refs}
+            pairs = [(r["total_cost"], by_seed.get(r["seed"], ref["total_cost"])) for r in rs]
+            if all(c > 0 for _, c in pairs):
+                change = _interval([100 * (c / c_ref - 1) for c, c_ref in pairs])
         table.append({
             "horizon": H, "method": label(rs[0]), "seeds": len(rs), "stochastic": solvers.stochastic(rs[0]["config"]["planner"]),
             "total_cost": _interval([r["total_cost"] for r in rs]), "cost_change": change,

@@ -8,7 +8,7 @@ from .errors import ScenarioError
 from .loader import SPLITS, load, variants
 from .nn_model import NNModel
 from .road import Road
-from .scenario import BUILTIN, Scenario, parse
+from .scenario import BUILTIN, Scenario, is_random, parse
 
-__all__ = ["BicycleModel", "NNModel", "Road", "Scenario", "ScenarioError", "BUILTIN", "SPLITS", "load", "parse",
+__all__ = ["BicycleModel", "NNModel", "Road", "Scenario", "ScenarioError", "BUILTIN", "SPLITS", "load", "parse", "is_random",
            "variants"]

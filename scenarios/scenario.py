@@ -260,6 +260,14 @@ def _cross_checks(cfg: dict, source: str) -> None:
         fail("road.segments", f"{road_length:g} m long", f"must be at least {need:g} m: ego.s + reference_speed * dt * (steps + horizon)")
 
 
+def is_random(config: dict) -> bool:
+    """Whether a validated scenario config draws random numbers in its episodes (plant
+    process noise, seeded by the run's seed through `Scenario.reset`): then a deterministic
+    planner's runs differ between seeds too, and a comparison pairs runs of equal seeds."""
+    noise = config.get("disturbance", {}).get("process_noise_std", [0.0])
+    return any(float(v) > 0 for v in noise)
+
+
 def get_path(config: dict, path: str):
     """The value at a dotted path ("obstacles.0.s", "road.segments.1.1"); KeyError if none."""
     node = config

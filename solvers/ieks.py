@@ -18,6 +18,7 @@ from .virtual_system import VirtualSystem
 FD_STEP = 1e-6  # central differences of the model and the measurement map, relative to max(1, |z|)
 LENGTHS = 0.5 ** np.arange(13)  # the backtracking line search's step lengths, 1 down to 2.4e-4, tried in one batch
 EPS_ACTIVE = 1e-3  # the eps-active set's widest margin, as a fraction of each bound's range (`IEKS._active`)
+CONVERGED = 1e-10  # a cold start stops once an iteration lowers J by less than this fraction of J
 ARMIJO = 1e-4  # sufficient decrease: J(a) <= J(0) + ARMIJO * grad' (U(a) - U)
 
 
@@ -50,7 +51,10 @@ class IEKS:
     The iterate starts at the warm start (the previous plan shifted) and takes `passes`
     iterations, the real-time iteration of Diehl et al. (2005); without a warm start (the
     first step, and after a fallback to the brake) it iterates up to `cold_passes` times
-    from zero controls, until a step changes no control by more than 1e-9 of its range.
+    from zero controls, until a step changes no control by more than 1e-9 of its range, or
+    lowers J by less than CONVERGED of J, or no step length lowers J (``converged`` in the
+    plan's info). Gauss-Newton with large barrier residuals converges linearly: on
+    `overtake`'s first step 20 iterations left a projected gradient of 0.25 (H = 40).
     Deterministic: no ensemble, no random numbers; `reset`'s seed changes nothing.
 
     alpha, beta:   the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 11).
@@ -66,7 +70,7 @@ class IEKS:
     stochastic = False  # no random numbers: one run stands for every seed
 
     def __init__(self, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01, bound_barrier: bool = False,
-                 passes: int = 1, cold_passes: int = 20, dtype: str = "float64"):
+                 passes: int = 1, cold_passes: int = 100, dtype: str = "float64"):
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta)):
             check_number("ieks", key, value)
         self.passes = check_integer("ieks", "passes", passes, 1)
@@ -94,7 +98,7 @@ class IEKS:
                     problem.u_min, problem.u_max)
         X = _rollout(problem.model, problem.x0, U[:, None, :])[:, 0]
         J = _objective(vs, X[:, None], U[:, None], L_inv)[0]
-        lengths, held = [], 0
+        lengths, held, converged = [], 0, False
         tol = 1e-9 * np.maximum(problem.u_max - problem.u_min, 1e-12)
         with np.errstate(all="ignore"):
             for _ in range(self.passes if warm else self.cold_passes):
@@ -106,27 +110,31 @@ class IEKS:
                 dU[fixed] = -grad[fixed] / np.broadcast_to(q, U.shape)[fixed]  # onto the bound (the projection stops it)
                 U_new, X_new, J_new, length = self._line_search(problem, vs, U, X, dU, J, grad, L_inv)
                 lengths.append(length)
-                if length == 0.0:
+                if length == 0.0:  # no length lowers J: a stationary point (to the differences' accuracy)
+                    converged = True
                     break
                 moved = np.abs(U_new - U)
+                decrease = J - J_new
                 U, X, J = U_new, X_new, J_new
-                if not warm and np.all(moved <= tol):
-                    break
+                if np.all(moved <= tol) or decrease <= CONVERGED * abs(J):
+                    converged = True
+                    if not warm:
+                        break
         _require_finite("iterate", U, X, J)
         return Plan.from_controls(problem, U, states=X, objective=J, iterations=len(lengths), step=lengths[-1],
-                                  steps=lengths, held=held)
+                                  steps=lengths, held=held, converged=converged, cold_start=not warm)
 
     @staticmethod
     def _active(problem: Problem, U: np.ndarray, grad: np.ndarray, q: np.ndarray) -> np.ndarray:
         """(H+1, nu) bool, the components held by the step: within eps of a bound with the
         gradient pointing out of the box (Bertsekas 1982's eps-active set, eps =
-        min(EPS_ACTIVE x the bound's range, |U - clip(U - grad / q)|_inf), so that it
+        min(EPS_ACTIVE x the bound's range, max_t |U - clip(U - grad / q)|) per input, so that it
         shrinks to the exact active set as the iterate converges; q the prior precision's
         diagonal scales the gradient step). Without the eps a component a hair inside its
         bound is left free, its Newton step is cut by the projection at any length, and
         the projected step need not descend (it stalled 1 m past the road edge)."""
         lo, hi = problem.u_min, problem.u_max
-        w = np.abs(U - np.clip(U - grad / q, lo, hi)).max()
+        w = np.abs(U - np.clip(U - grad / q, lo, hi)).max(axis=0)  # per input: each in its own unit
         eps = np.minimum(EPS_ACTIVE * (hi - lo), w)
         return ((U <= lo + eps) & (grad > 0)) | ((U >= hi - eps) & (grad < 0))
 

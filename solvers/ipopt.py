@@ -397,6 +397,13 @@ class Ipopt:
     linear_solver: Ipopt's linear solver ("mumps"; "ma27" etc. only where HSL is installed).
     mu_strategy:   Ipopt's barrier-parameter update, "adaptive" or "monotone".
     dual_warm_start: warm-start the multipliers too (see above); False: the primal point only.
+    free_start:    on a cold start (no solution of its own to continue), first solve the NLP
+                   without its inequality constraints (the dynamics and bounds kept) and start
+                   the constrained solve from there, as `sqp_rti`'s constraint-free steps do:
+                   from the zero-control rollout through the traffic, `s_bend` at H = 60
+                   ended in a local optimum of cost 3937.7 after 90 iterations, from the
+                   free solution in 151.8 (the optimum `sqp_rti` and `ieks` find) after 31 + 7;
+                   the other families' first steps reach the same optima either way.
     verbose:       print Ipopt's iteration log.
     build:         how the model's stage enters the NLP, for the same NLP and the same
                    exact Hessian (default "codegen", the fastest: `benchmarks.ipopt_build`):
@@ -416,7 +423,7 @@ class Ipopt:
 
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
                  linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = True,
-                 verbose: bool = False, build: str = "codegen"):
+                 verbose: bool = False, build: str = "codegen", free_start: bool = True):
         check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
             check_number("ipopt", key, value)
@@ -432,9 +439,10 @@ class Ipopt:
         self.hessian, self.linear_solver, self.verbose = hessian, linear_solver, check_flag("ipopt", "verbose", verbose)
         self.mu_strategy, self.build = mu_strategy, build
         self.dual_warm_start = check_flag("ipopt", "dual_warm_start", dual_warm_start)
+        self.free_start = check_flag("ipopt", "free_start", free_start)
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
-                                dual_warm_start=self.dual_warm_start, build=self.build)
+                                dual_warm_start=self.dual_warm_start, build=self.build, free_start=self.free_start)
         self._nlps = BuildCache(lambda problem: _NLP(problem, self._options(False),
                                                      self._options(True) if self.dual_warm_start else None,
                                                      self._build_for(problem)))
@@ -482,11 +490,15 @@ class Ipopt:
         """Build (untimed, once) the NLP for this problem's structure."""
         self._nlp(problem)
 
+    def _continuing(self, problem: Problem, key, sh) -> bool:
+        """Whether this solve continues the last one (its plan was applied: `Shooting.continues`)."""
+        return self._last is not None and self._last[0] == key and sh.continues(problem, self._last[2])
+
     def start(self, problem: Problem, key, nlp: _NLP) -> dict:
         """The initial point of the solve of `problem`: x0, and with ``dual_warm_start``
         lam_x0 and lam_g0 (the previous solve's, shifted)."""
         sh = nlp.shooting
-        warm = self._last is not None and self._last[0] == key and sh.continues(problem, self._last[2])
+        warm = self._continuing(problem, key, sh)
         states, controls = sh.initial_guess(problem, self._last[1:3] if warm else None)
         args = {"x0": sh.pack(states, controls)}
         if warm and self.dual_warm_start:
@@ -501,7 +513,15 @@ class Ipopt:
         sh = nlp.shooting
         start = self.start(problem, key, nlp)
         solver = nlp.warm_solver if "lam_g0" in start else nlp.solver
-        sol = solver(p=nlp.parameters(problem), **nlp.bounds(problem), **start)
+        bounds, free_iterations = nlp.bounds(problem), 0
+        cold = "lam_g0" not in start and not self._continuing(problem, key, sh)
+        if cold and self.free_start and sh.n_ineq:
+            free = dict(bounds, ubg=np.concatenate([bounds["ubg"][:sh.n_eq], np.full(sh.n_ineq, np.inf)]))
+            first = nlp.solver(p=nlp.parameters(problem), **free, **start)
+            free_iterations = int(nlp.solver.stats().get("iter_count", 0))
+            if np.all(np.isfinite(np.array(first["x"]))):
+                start = {"x0": np.array(first["x"]).ravel()}
+        sol = solver(p=nlp.parameters(problem), **bounds, **start)
         stats = solver.stats()
         return_status = stats.get("return_status", "unknown")
         status = "ok" if stats.get("success", False) and return_status in SUCCESS else return_status
@@ -514,4 +534,4 @@ class Ipopt:
         controls = np.clip(controls, problem.u_min, problem.u_max)
         return Plan.from_controls(problem, controls, status=status, iterations=int(stats.get("iter_count", -1)),
                                   ipopt_status=return_status, objective=float(sol["f"]),
-                                  shooting_states=states)
+                                  shooting_states=states, cold_start=cold, free_iterations=free_iterations)

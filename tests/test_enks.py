@@ -136,6 +136,14 @@ def test_closed_loop_overtake(N, H, overtake):
     assert s > overtake.road.project(overtake.obstacles_at(120)[0, :2])[0]  # it has passed the first vehicle
 
 
+def test_the_ensemble_size_matters(overtake):
+    """An ensemble method: the closed-loop cost on overtake differs between N = 50 and N = 200
+    (the Gauss-Newton smoother this planner no longer holds drove N = 7 as N = 200)."""
+    costs = [enkmp.metrics.summarize(enkmp.closed_loop(overtake, solvers.make("enks", ensemble=N), steps=60,
+                                                       horizon=40, seed=0))["total_cost"] for N in (50, 200)]
+    assert abs(costs[0] - costs[1]) > 0.01 * costs[1], costs
+
+
 def test_closed_loop_is_deterministic_for_a_seed(overtake):
     a, b, c = (enkmp.closed_loop(overtake, _enks(ensemble=50), steps=30, seed=seed)
                for seed in (4, 4, 5))

@@ -193,6 +193,42 @@ def test_the_line_search_never_raises_the_objective(overtake):
     assert plan.info["step"] in LENGTHS
 
 
+def test_the_longest_length_with_sufficient_decrease_is_taken(monkeypatch):
+    """Armijo: a full step that lowers J by a hair less than 1e-4 of its first-order
+    decrease is passed over for the longest length that lowers it enough; with none
+    sufficient, the lowest J below J(U) is taken."""
+    import solvers.ieks as ieks
+
+    p = tracking_problem(5)
+    planner = _ieks(bound_barrier=False)
+    vs = VirtualSystem(p, 1.0, 20.0, 0.01, False)
+    U = np.zeros((6, 1))
+    dU, grad = np.full((6, 1), 0.1), np.full((6, 1), -10.0)  # first-order change a * (-6)
+    J0 = 100.0
+    decrease = -6.0 * LENGTHS
+    for Jc, chosen in ((J0 + 1e-4 * decrease + np.array([1e-6, -1e-6, *np.zeros(11)]), 0.5),  # 1.0 falls short
+                       (J0 - 1e-9 * np.arange(1, 14), LENGTHS[-1])):  # none sufficient: the lowest J
+        monkeypatch.setattr(ieks, "_objective", lambda *a, values=Jc: values.copy())
+        _, _, J, length = planner._line_search(p, vs, U, np.zeros((6, 2)), dU, J0, grad, np.eye(1))
+        assert (length, J) == (chosen, Jc[list(LENGTHS).index(chosen)]), (length, J)
+
+
+def test_a_component_within_eps_of_its_bound_is_moved_onto_it():
+    """The box-constrained optimum with its active components a hair (1e-5) inside the
+    bound as the warm start: the iterations hold them and put them on the bound (the free
+    components' first step is taken with the held ones where they were; the second one
+    lands on the optimum)."""
+    tight = tracking_problem(15, 0.5)
+    u_box = qp_optimum(tight, bounded=True)
+    active = np.isclose(u_box, tight.u_max, atol=1e-9)
+    assert active.any()
+    warm = dataclasses.replace(tight, warm_start=np.where(active, tight.u_max - 1e-5, u_box))
+    first = _ieks(bound_barrier=False, passes=1).plan(warm)
+    np.testing.assert_array_equal(first.controls[active], tight.u_max[0])
+    plan = _ieks(bound_barrier=False, passes=2).plan(warm)
+    np.testing.assert_allclose(plan.controls, u_box, atol=1e-8)
+
+
 def test_a_step_length_that_fails_is_not_taken_but_a_shorter_one_is():
     class FragileModel(LinearModel):  # NaN beyond |u| = 0.6, where the full step goes (0.96)
         def step(self, x, u):
@@ -228,7 +264,25 @@ def test_a_non_finite_linearisation_is_an_error_not_a_silent_step():
         _ieks().plan(p)
 
 
+def _projected_gradient(planner, p, plan):
+    """max |U - clip(U - grad J)|: zero at a stationary point of J in the box."""
+    vs = VirtualSystem(p, planner.alpha, planner.beta, planner.r_eta, planner.bound_barrier)
+    AB, (_, g) = planner._linearise(p, vs, plan.states, plan.controls)
+    grad = lq.gradient(AB, g, plan.controls, p.input_weight)
+    return float(np.abs(plan.controls - np.clip(plan.controls - grad, p.u_min, p.u_max)).max())
+
+
 def test_cold_starts_iterate_to_convergence(overtake):
+    """From zero controls, H = 40: the cold start stops converged, where the projected
+    gradient is a small fraction of the start's (20 iterations left 0.25 here)."""
+    p = overtake.problem_at(0, overtake.x0, horizon=40)
+    planner = _ieks()
+    plan = planner.plan(p)
+    assert plan.info["converged"] and plan.info["cold_start"] and 3 < plan.info["iterations"] < planner.cold_passes
+    start = dataclasses.replace(plan, controls=np.zeros_like(plan.controls), states=np.array(p.rollout(np.zeros((41, 2)))))
+    assert _projected_gradient(planner, p, plan) < 1e-3 * _projected_gradient(planner, p, start)
+    early = _ieks(cold_passes=5).plan(p)
+    assert not early.info["converged"] and early.info["iterations"] == 5
     p = overtake.problem_at(0, overtake.x0, horizon=10)
     planner = _ieks(passes=2, cold_passes=30)
     plan = planner.plan(p)

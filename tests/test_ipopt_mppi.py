@@ -97,6 +97,22 @@ def test_ipopt_primal_start_begins_at_the_measured_state():
     np.testing.assert_allclose(controls, solvers.shift(plan.controls), atol=1e-12)
 
 
+def test_ipopt_cold_start_begins_without_the_inequality_constraints():
+    """s_bend's first step at H = 60: from the zero-control rollout through the traffic Ipopt
+    ends in a poor local optimum; from the constraint-free solution it reaches the one that
+    sqp_rti and ieks find (measured 3937.7 against 151.8)."""
+    import scenarios
+
+    sc = scenarios.load("s_bend")
+    p = sc.problem_at(0, np.asarray(sc.x0, dtype=float), 60)
+    free, plain = solvers.make("ipopt"), solvers.make("ipopt", free_start=False)
+    a, b = free.plan(p), plain.plan(p)
+    assert a.status == "ok" and a.info["cold_start"] and a.info["free_iterations"] > 0
+    assert a.info["objective"] < 0.1 * b.info["objective"], (a.info["objective"], b.info["objective"])
+    rti = solvers.make("sqp_rti").plan(p)
+    assert abs(rti.cost - a.cost) < 1e-3 * a.cost, (rti.cost, a.cost)
+
+
 def test_ipopt_starts_from_the_applied_plan_after_its_own_was_rejected():
     """The closed loop applied something else (the previous plan shifted, after rejecting
     this planner's plan): the next solve starts from that warm start, primal only, not from
@@ -319,7 +335,7 @@ def test_ipopt_codegen_build_compiles_once_and_solves_the_same_nlp(overtake, tmp
     import subprocess
 
     monkeypatch.setenv("ENKMP_CACHE", str(tmp_path))
-    reference = _nn_steps(solvers.make("ipopt"), overtake)
+    reference = _nn_steps(solvers.make("ipopt", build="sx"), overtake)
     planner = solvers.make("ipopt", build="codegen")
     _assert_same_plans(_nn_steps(planner, overtake), reference)
     assert planner._nlp(overtake.problem_at(0, overtake.x0, horizon=5))[1].build == "codegen"
