@@ -48,7 +48,7 @@ def _builds(text: str) -> list[str]:
     return builds
 
 
-def time_builds(horizon: int, builds: list[str], repeat: int) -> list[dict]:
+def measure_builds(horizon: int, builds: list[str], repeat: int) -> list[dict]:
     """One row per build: prepare (s), median warm step (s), iterations, cost, status."""
     sc, mid = mid_episode_problem(horizon)
     planners, prepare = {}, {}
@@ -111,7 +111,7 @@ def run(args) -> None:
     print("|---:|---|---:|---:|---:|---:|---:|---|")
     disagree = []
     for H in args.horizons:
-        rows = time_builds(H, args.builds, args.repeat)
+        rows = measure_builds(H, args.builds, args.repeat)
         ref = next(r for r in rows if r["build"] == base)
         for r in rows:
             made = r["build"] if r["made"] == r["build"] else f"{r['build']} (made {r['made']})"

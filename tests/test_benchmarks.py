@@ -114,3 +114,15 @@ def test_nested_timers_charge_each_part_its_own_time():
     timer.wrap("outer", outer_fn)()
     # inclusive timing would give outer >= 0.15
     assert timer.seconds["inner"] >= 0.1 and 0.05 <= timer.seconds["outer"] < 0.1, dict(timer.seconds)
+
+
+def test_ipopt_build_script_compares_the_builds(capsys):
+    """Two builds at a short horizon: one table row each, the costs checked against sx's."""
+    from benchmarks import ipopt_build
+
+    ipopt_build.main(["--repeat", "1", "--horizons", "10", "--builds", "sx,mx"])
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| 10 |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["sx", "mx"], out
+    assert "costs agree" in out and "load average before" in out
+
