@@ -58,12 +58,14 @@ class BuildCache:
     """What `build(problem)` made, kept per `structure_key` (the last CACHE_SIZE used), with
     the problem's model and constraints, so that the ids in the key stay valid."""
 
-    def __init__(self, build):
-        self._build, self._items = build, OrderedDict()
+    def __init__(self, build, tag=None):
+        self._build, self._items, self._tag = build, OrderedDict(), tag
 
     def get(self, problem: Problem):
-        """-> (structure key, the build for problem's structure), built on first use."""
-        key = structure_key(problem)
+        """-> (structure key, the build for problem's structure), built on first use. A
+        `tag` (what the planner's builds also depend on, e.g. whether constraints are
+        slacked) is part of the key."""
+        key = structure_key(problem) if self._tag is None else (structure_key(problem), self._tag)
         if key not in self._items:
             self._items[key] = (problem.model, problem.constraints, self._build(problem))
             while len(self._items) > CACHE_SIZE:
@@ -179,6 +181,36 @@ class Shooting:
             col += ng
         return np.concatenate(parts) if parts else np.zeros(0)
 
+    def constraint_rows(self, problem: Problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """(n_ineq,) every constraint row's value g_c(X_t, U_t) at (states (H+1, nx), controls
+        (H+1, nu)), by the CasADi functions the NLP uses, in the row layout above."""
+        X, U, parts = states.T, controls.T, []
+        for fun, theta in zip(self.constraints, self.theta(problem)):
+            out = fun(X, U, theta)
+            parts.append(np.array(out[0] if isinstance(out, (tuple, list)) else out).T.ravel())
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def slack_start(self, problem: Problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """(n_ineq,) the slacks that make (states, controls) feasible for the slacked rows
+        g <= s, s >= 0: max(g, 0) on binding rows, 0 on the others (their slacks are pinned)."""
+        return np.where(np.isinf(self.constraint_upper(problem)), 0.0,
+                        np.maximum(self.constraint_rows(problem, states, controls), 0.0))
+
+    def shift_rows(self, values: np.ndarray, problem: Problem) -> np.ndarray:
+        """(n_ineq,) per-row values of the last solve (constraint multipliers, slacks and their
+        bound multipliers) moved one step earlier, per constraint, the last step repeated;
+        0 on the rows not binding in `problem`."""
+        blocks, start, H = [], 0, self.H
+        for ng in self.constraint_sizes:
+            size = ng * (H + 1)
+            blocks.append(shift(values[start:start + size].reshape(H + 1, ng)).ravel())
+            start += size
+        if not blocks:
+            return np.zeros(0)
+        out = np.concatenate(blocks)
+        out[np.isinf(self.constraint_upper(problem))] = 0.0
+        return out
+
     def unpack(self, w: np.ndarray):
         """w -> states (H+1, nx), controls (H+1, nu)."""
         n_x = self.nx * (self.H + 1)
@@ -235,14 +267,7 @@ class Shooting:
         mu[0] = -mu[0]
         mu = shift(mu)
         mu[0] = -mu[0]
-        blocks, start = [mu.ravel()], self.n_eq
-        for ng in self.constraint_sizes:
-            size = ng * (H + 1)
-            blocks.append(shift(lam_g[start:start + size].reshape(H + 1, ng)).ravel())
-            start += size
-        out = np.concatenate(blocks)
-        out[self.n_eq:][np.isinf(self.constraint_upper(problem))] = 0.0
-        return out
+        return np.concatenate([mu.ravel(), self.shift_rows(lam_g[self.n_eq:], problem)])
 
     def shift_control_duals(self, lam_u: np.ndarray) -> np.ndarray:
         """The multipliers of the control bounds, (nu (H+1),), moved one step earlier."""
@@ -315,13 +340,31 @@ class _NLP:
     w and the rows as in `Shooting`; parameters p = [x0; vec(ref); vec(R); vec(Q);
     vec(Theta_1); ...]. `build` as `Ipopt`'s; ``self.build`` is the one made ("mx" where
     "codegen" could not compile).
+
+    With `slack` = w > 0 (and constraints), the L1 exact penalty
+
+        min  ... + w sum(s)   s.t. g_c(x_t, u_t, theta_c,t) <= s_c,t where binding,  s >= 0,
+
+    with one slack per constraint row, in the rows' layout. The decision vector takes them
+    as sigma = w s, each row's penalty in the cost's units (cost + sum(sigma), rows
+    g - sigma / w <= 0, sigma >= 0): the same NLP, but its gradient in sigma is 1 rather
+    than w, for which Ipopt's gradient scaling would shrink the whole objective (w > 100).
+    On `overtake` at step 40 with the ego 20 m behind the slow vehicle (its lane as the
+    reference, H = 20) that took 8-9 Ipopt iterations for w = 1e2-1e4 where s itself took
+    15-77 (the hard NLP 9; 17 m behind: 14-68 against 22-57, hard 32); for OSQP the scaling
+    decides more (`solvers.sqp_rti._QP`). sigma is appended to w; the slacks of rows not
+    binding are pinned to 0, and w is the last parameter (so one compiled library serves
+    every weight). ``n_w`` is the size of (X, U), ``n_s`` the slacks' (0 when hard: then the
+    NLP above, unchanged).
     """
 
-    def __init__(self, problem: Problem, opts: dict, warm_opts: dict | None = None, build: str = "sx"):
+    def __init__(self, problem: Problem, opts: dict, warm_opts: dict | None = None, build: str = "sx",
+                 slack: float = 0.0):
         import casadi as ca
 
         self.shooting = sh = Shooting(problem, build="sx" if build == "sx" else "mx")
         H, nx, nu = sh.H, sh.nx, sh.nu
+        self.slack, self.n_w, self.n_s = float(slack), (nx + nu) * (H + 1), sh.n_ineq if slack > 0 else 0
         X, U = ca.MX.sym("X", nx, H + 1), ca.MX.sym("U", nu, H + 1)
         x0, ref = ca.MX.sym("x0", nx), ca.MX.sym("ref", nx, H + 1)
         R, Q = ca.MX.sym("R", nx, nx), ca.MX.sym("Q", nu, nu)
@@ -329,11 +372,21 @@ class _NLP:
         cost = ca.sum1(ca.sum2(E * ca.mtimes(R, E))) + ca.sum1(ca.sum2(U * ca.mtimes(Q, U)))
         g = [X[:, 0] - x0, ca.vec(sh.step.map(H)(X[:, :H], U[:, :H]) - X[:, 1:])]
         params = [x0, ca.vec(ref), ca.vec(R), ca.vec(Q)]
+        w, slacks = [ca.vec(X), ca.vec(U)], []
+        weight = ca.MX.sym("slack_weight") if self.n_s else None
         for i, (fun, size) in enumerate(zip(sh.constraints, sh.param_sizes)):
             theta = ca.MX.sym(f"theta{i}", size, H + 1)
-            g.append(ca.vec(fun(X, U, theta)))
+            rows = ca.vec(fun(X, U, theta))
+            if self.n_s:
+                slacks.append(ca.MX.sym(f"sigma{i}", rows.shape[0]))
+                rows = rows - slacks[-1] / weight
+            g.append(rows)
             params.append(ca.vec(theta))
-        nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
+        if self.n_s:
+            cost = cost + ca.sum1(ca.vertcat(*slacks))
+            w += slacks
+            params.append(weight)
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
         self.build = build
         if build == "codegen":  # the same functions, compiled: both solver objects load one library
@@ -351,14 +404,31 @@ class _NLP:
     def parameters(self, problem: Problem) -> np.ndarray:
         parts = [problem.x0, problem.reference.ravel(), problem.state_weight.ravel(order="F"),
                  problem.input_weight.ravel(order="F")]
-        return np.concatenate(parts + [th.ravel(order="F") for th in self.shooting.theta(problem)])
+        parts += [th.ravel(order="F") for th in self.shooting.theta(problem)]
+        if self.n_s:
+            parts.append(np.array([self.slack]))
+        return np.concatenate(parts)
 
     def bounds(self, problem: Problem) -> dict:
         sh = self.shooting
         n_x = sh.nx * (sh.H + 1)
-        return dict(lbx=np.concatenate([np.full(n_x, -np.inf), np.tile(problem.u_min, sh.H + 1)]),
-                    ubx=np.concatenate([np.full(n_x, np.inf), np.tile(problem.u_max, sh.H + 1)]),
-                    lbg=self.lbg, ubg=np.concatenate([np.zeros(sh.n_eq), sh.constraint_upper(problem)]))
+        upper = sh.constraint_upper(problem)
+        lbx = [np.full(n_x, -np.inf), np.tile(problem.u_min, sh.H + 1)]
+        ubx = [np.full(n_x, np.inf), np.tile(problem.u_max, sh.H + 1)]
+        if self.n_s:  # sigma >= 0; pinned to 0 on the rows not binding (their rows are free anyway)
+            lbx.append(np.zeros(self.n_s))
+            ubx.append(np.where(np.isinf(upper), 0.0, np.inf))
+        return dict(lbx=np.concatenate(lbx), ubx=np.concatenate(ubx), lbg=self.lbg,
+                    ubg=np.concatenate([np.zeros(sh.n_eq), upper]))
+
+    def initial_point(self, problem: Problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """The decision vector at (states, controls): with slacks, s = max(g, 0) on binding rows
+        (`Shooting.slack_start`), the least that makes the point feasible for the slacked
+        rows, as sigma = w s."""
+        w = self.shooting.pack(states, controls)
+        if not self.n_s:
+            return w
+        return np.concatenate([w, self.slack * self.shooting.slack_start(problem, states, controls)])
 
 
 class Ipopt:
@@ -390,6 +460,13 @@ class Ipopt:
     is not finite, the problem's warm start) with Ipopt's return status as the status;
     nothing is raised.
 
+    With ``slack`` = w > 0 the constraints are softened by the L1 exact penalty (as acados'
+    slacks with linear weights zl = zu = w): every binding output becomes g <= s, s >= 0,
+    with w sum(s) added to the objective (`_NLP`); the control bounds stay hard. For w above
+    the constraints' largest multiplier the solution is the hard one wherever that is
+    feasible (Han and Mangasarian, Math. Prog., 1979); where it is not, the plan of least
+    weighted violation (sum of the slacks) instead of a failed solve.
+
     max_iter:      Ipopt iteration limit.
     max_cpu_time:  Ipopt's CPU-time limit (s); CPU, not wall-clock, time.
     tol:           Ipopt's convergence tolerance.
@@ -405,6 +482,10 @@ class Ipopt:
                    free solution in 151.8 (the optimum `sqp_rti` and `ieks` find) after 31 + 7;
                    the other families' first steps reach the same optima either way.
     verbose:       print Ipopt's iteration log.
+    slack:         the L1 penalty weight w of slacked constraints (above), in the cost's
+                   units per unit of constraint violation; 0 (the default): hard
+                   constraints, the NLP without slacks. Suggested: 1e4 (docs/planners.md).
+                   ``Plan.info["max_slack"]`` then holds the largest slack.
     build:         how the model's stage enters the NLP, for the same NLP and the same
                    exact Hessian (default "codegen", the fastest: `benchmarks.ipopt_build`):
                    "sx", its ``casadi_step`` on SX symbols (the 2 x 128 NN
@@ -423,7 +504,7 @@ class Ipopt:
 
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
                  linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = True,
-                 verbose: bool = False, build: str = "codegen", free_start: bool = True):
+                 verbose: bool = False, build: str = "codegen", free_start: bool = True, slack: float = 0.0):
         check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
             check_number("ipopt", key, value)
@@ -440,12 +521,15 @@ class Ipopt:
         self.mu_strategy, self.build = mu_strategy, build
         self.dual_warm_start = check_flag("ipopt", "dual_warm_start", dual_warm_start)
         self.free_start = check_flag("ipopt", "free_start", free_start)
+        self.slack = check_number("ipopt", "slack", slack, strict=False)
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
-                                dual_warm_start=self.dual_warm_start, build=self.build, free_start=self.free_start)
+                                dual_warm_start=self.dual_warm_start, build=self.build, free_start=self.free_start,
+                                slack=self.slack)
         self._nlps = BuildCache(lambda problem: _NLP(problem, self._options(False),
                                                      self._options(True) if self.dual_warm_start else None,
-                                                     self._build_for(problem)))
+                                                     self._build_for(problem), self.slack),
+                                tag=("slack", self.slack) if self.slack > 0 else None)
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -453,9 +537,10 @@ class Ipopt:
 
     @staticmethod
     def key_options(options: dict) -> dict:
-        """A results key without ``verbose``: Ipopt's log changes no number."""
+        """A results key without ``verbose``: Ipopt's log changes no number; ``slack`` as a
+        float (0 and 0.0 are the same hard NLP)."""
         options.pop("verbose", None)
-        return options
+        return _float_slack(options)
 
     def _build_for(self, problem: Problem) -> str:
         """The build for `problem`'s NLP: "codegen" compiles (seconds) once per structure, so
@@ -500,11 +585,14 @@ class Ipopt:
         sh = nlp.shooting
         warm = self._continuing(problem, key, sh)
         states, controls = sh.initial_guess(problem, self._last[1:3] if warm else None)
-        args = {"x0": sh.pack(states, controls)}
+        args = {"x0": nlp.initial_point(problem, states, controls)}
         if warm and self.dual_warm_start:
             lam_x, lam_g = self._last[3:]
             n_x = sh.nx * (sh.H + 1)
-            args["lam_x0"] = np.concatenate([np.zeros(n_x), sh.shift_control_duals(lam_x[n_x:])])
+            lam = [np.zeros(n_x), sh.shift_control_duals(lam_x[n_x:nlp.n_w])]
+            if nlp.n_s:  # the slacks' bound multipliers, per row as the constraint rows'
+                lam.append(sh.shift_rows(lam_x[nlp.n_w:], problem))
+            args["lam_x0"] = np.concatenate(lam)
             args["lam_g0"] = sh.shift_duals(lam_g, problem)
         return args
 
@@ -517,15 +605,20 @@ class Ipopt:
         cold = "lam_g0" not in start and not self._continuing(problem, key, sh)
         if cold and self.free_start and sh.n_ineq:
             free = dict(bounds, ubg=np.concatenate([bounds["ubg"][:sh.n_eq], np.full(sh.n_ineq, np.inf)]))
+            if nlp.n_s:  # the slacks pinned to 0: the hard NLP's free solve
+                free["ubx"] = np.concatenate([bounds["ubx"][:nlp.n_w], np.zeros(nlp.n_s)])
+                start = dict(start, x0=np.concatenate([start["x0"][:nlp.n_w], np.zeros(nlp.n_s)]))
             first = nlp.solver(p=nlp.parameters(problem), **free, **start)
             free_iterations = int(nlp.solver.stats().get("iter_count", 0))
             if np.all(np.isfinite(np.array(first["x"]))):
-                start = {"x0": np.array(first["x"]).ravel()}
+                start = {"x0": nlp.initial_point(problem, *sh.unpack(np.array(first["x"]).ravel()[:nlp.n_w]))}
         sol = solver(p=nlp.parameters(problem), **bounds, **start)
         stats = solver.stats()
         return_status = stats.get("return_status", "unknown")
         status = "ok" if stats.get("success", False) and return_status in SUCCESS else return_status
-        states, controls = sh.unpack(np.array(sol["x"]).ravel())
+        w = np.array(sol["x"]).ravel()
+        states, controls = sh.unpack(w[:nlp.n_w])
+        slacks = {"max_slack": float(w[nlp.n_w:].max(initial=0.0)) / self.slack} if self.slack > 0 else {}
         if np.all(np.isfinite(controls)) and np.all(np.isfinite(states)):
             self._last = (key, states, controls, np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
         else:
@@ -534,4 +627,13 @@ class Ipopt:
         controls = np.clip(controls, problem.u_min, problem.u_max)
         return Plan.from_controls(problem, controls, status=status, iterations=int(stats.get("iter_count", -1)),
                                   ipopt_status=return_status, objective=float(sol["f"]),
-                                  shooting_states=states, cold_start=cold, free_iterations=free_iterations)
+                                  shooting_states=states, cold_start=cold, free_iterations=free_iterations,
+                                  **slacks)
+
+
+def _float_slack(options: dict) -> dict:
+    """`options` with a numeric ``slack`` as a float: one spelling of one weight in a key."""
+    value = options.get("slack")
+    if isinstance(value, (int, float, np.number)) and not isinstance(value, bool):
+        options["slack"] = float(value)
+    return options

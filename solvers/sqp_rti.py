@@ -1,11 +1,13 @@
 """Real-time-iteration NMPC: one Gauss-Newton SQP step per planning step, its QP solved by OSQP."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from . import stable_name
 from .base import Plan, Problem, check_flag, check_integer, check_number
-from .ipopt import BuildCache, Shooting
+from .ipopt import BuildCache, Shooting, _float_slack
 
 OK = ("solved", "solved inaccurate")
 EIGEN_FLOOR = 1e-8  # the smallest eigenvalue a stage block of the cold start's Hessian keeps
@@ -55,15 +57,39 @@ class _QP:
     same rows with P = blockdiag(P_0, .., P_H) of dense stage blocks on (x_t, u_t): the
     Hessian of the Lagrangian, the constraints' curvature weighted by their multipliers
     included (`exact_hessian`), for the cold start's SQP.
+
+    With `slack` = w > 0 (and constraints) the L1 exact penalty of `solvers.ipopt._NLP`:
+    n_s = n_ineq slack variables s after dw, in the constraint rows' layout, each QP's own
+    (values, not steps), cost w sum(s) and no curvature, the linearised rows
+    g_c,t + G_c,t dz_t - s_c,t <= 0, and n_s rows 0 <= s <= inf after the control bounds
+    (0 <= s <= 0 on rows that are free: not binding, or every row on a constraint-free
+    step). The rows before them, and so the multipliers `exact_hessian` reads, keep their
+    places; s adds no curvature to the Lagrangian.
+
+    OSQP's ADMM is not invariant to how s is scaled, and no one scaling served both cases
+    (`solve`). In penalty units, sigma = w s (cost sum(sigma), rows ... - sigma / w <= 0),
+    the QPs of a feasible problem took about what the hard ones took (on `overtake` at step
+    40, the ego 20 m behind the slow vehicle and its own lane as reference, H = 20, w = 1e4:
+    250 ADMM iterations for the cold start against 175 hard, where s itself took over
+    200,000), while those of an infeasible one diverged (sigma -> 1e10, or OSQP certifies the
+    hard rows' infeasibility, which holds there to 1 / w); in constraint units, s, those took
+    175-300. So a QP is solved in penalty units first and, if OSQP does not solve it, again in
+    constraint units: the same QP, so the same solution either way, at the cost of the first
+    try (~125 iterations at w = 1e4, where OSQP certifies; the whole iteration limit at
+    w <~ 1e3, where it does not). The values of `linearise` are in penalty units; `solve`
+    gives x and y in them too. ``n_w`` is the size of dw, ``n`` of the QP's variables, ``m``
+    of its rows.
     """
 
-    def __init__(self, problem: Problem, settings: dict, cold_settings: dict | None = None):
+    def __init__(self, problem: Problem, settings: dict, cold_settings: dict | None = None, slack: float = 0.0):
         import osqp
 
         self.shooting = sh = Shooting(problem, jacobians=True, hessians=cold_settings is not None)
         H, nx, nu = sh.H, sh.nx, sh.nu
         nz, n_x, t = nx + nu, nx * (H + 1), np.arange(H + 1)
-        self.n = n_x + nu * (H + 1)
+        self.slack, self.n_s = float(slack), sh.n_ineq if slack > 0 else 0
+        self.n_w = n_x + nu * (H + 1)
+        self.n = self.n_w + self.n_s
         zcol = np.hstack([t[:, None] * nx + np.arange(nx), n_x + t[:, None] * nu + np.arange(nu)])  # (H+1, nz)
 
         def blocks(first_row, steps, ng):  # dense (ng, nz) blocks on z_t, rows first_row + t ng + j
@@ -83,6 +109,11 @@ class _QP:
         rows.append(first + np.arange(nu * (H + 1)))
         cols.append(n_x + np.arange(nu * (H + 1)))
         self.m = first + nu * (H + 1)
+        if self.n_s:  # -I / w on sigma in the constraint rows, then the rows that bound it
+            slack_cols = self.n_w + np.arange(self.n_s)
+            rows += [sh.n_eq + np.arange(self.n_s), self.m + np.arange(self.n_s)]
+            cols += [slack_cols, slack_cols]
+            self.m += self.n_s
         self.A = _Pattern(rows, cols, (self.m, self.n))
         ix, iu = np.triu_indices(nx), np.triu_indices(nu)
         self.P = _Pattern([(t[:, None] * nx + ix[0]).ravel(), (n_x + t[:, None] * nu + iu[0]).ravel()],
@@ -123,13 +154,19 @@ class _QP:
         g_upper = np.where(np.isinf(upper), np.inf, -np.concatenate(g)) if g else upper
         R, Q = problem.state_weight, problem.input_weight
         (ix, iu) = self._triu
-        return {
+        data = {
             "Px": np.concatenate([np.tile(2 * R[ix], H + 1), np.tile(2 * Q[iu], H + 1)]),
             "Ax": np.concatenate(Ax),
             "q": np.concatenate([(2 * (states - problem.reference) @ R).ravel(), (2 * controls @ Q).ravel()]),
             "l": np.concatenate([gap, np.full(sh.n_ineq, -np.inf), (problem.u_min - controls).ravel()]),
             "u": np.concatenate([gap, g_upper, (problem.u_max - controls).ravel()]),
         }
+        if self.n_s:  # sigma enters its rows with -1 / w, costs 1 each, is >= 0 (pinned to 0 where its row is free)
+            data["Ax"] = np.concatenate([data["Ax"], np.full(self.n_s, -1.0 / self.slack), np.ones(self.n_s)])
+            data["q"] = np.concatenate([data["q"], np.ones(self.n_s)])
+            data["l"] = np.concatenate([data["l"], np.zeros(self.n_s)])
+            data["u"] = np.concatenate([data["u"], np.where(np.isinf(upper), 0.0, np.inf)])
+        return data
 
     def exact_hessian(self, problem: Problem, states: np.ndarray, controls: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(H+1, nx+nu, nx+nu) the stage blocks of the Lagrangian's Hessian at w_bar =
@@ -159,7 +196,10 @@ class _QP:
 
     def solve(self, data: dict, y0: np.ndarray, blocks: np.ndarray | None = None):
         """Update the values, warm-start (dw = 0, multipliers y0) and solve: OSQP's result.
-        With `blocks` (`exact_hessian`), the QP with that P, by the second instance."""
+        With `blocks` (`exact_hessian`), the QP with that P, by the second instance. With
+        slacks, a QP that OSQP does not solve in penalty units is solved again in constraint
+        units (see the class): the result then has x, y in penalty units, ``info.status``
+        and ``info.iter`` (both solves' iterations)."""
         if blocks is None:
             solver, Px = self.solver, self.P.data(data["Px"])
         else:
@@ -167,13 +207,35 @@ class _QP:
             solver, Px = self.exact, self.P_full.data(blocks[:, iz[0], iz[1]].ravel())
         solver.update(Px=Px, Ax=self.A.data(data["Ax"]), q=data["q"], l=data["l"], u=data["u"])
         solver.warm_start(x=np.zeros(self.n), y=y0)
-        return solver.solve(raise_error=False)
+        result = solver.solve(raise_error=False)
+        if not self.n_s or result.info.status in OK:
+            return result
+        # s = sigma / w: its column in the rows is -1 (not -1 / w), its cost w (not 1), the
+        # multipliers of its bounds w times those of sigma's
+        w, Ax, q, bound_rows = self.slack, data["Ax"].copy(), data["q"].copy(), slice(self.m - self.n_s, self.m)
+        Ax[-2 * self.n_s:-self.n_s], q[self.n_w:] = -1.0, w
+        y = y0.copy()
+        y[bound_rows] *= w
+        solver.update(Ax=self.A.data(Ax), q=q)
+        solver.warm_start(x=np.zeros(self.n), y=y)
+        second = solver.solve(raise_error=False)
+        x, y = second.x.copy(), second.y.copy()
+        x[self.n_w:] *= w
+        y[bound_rows] /= w
+        return SimpleNamespace(x=x, y=y, info=SimpleNamespace(status=second.info.status,
+                                                              iter=result.info.iter + second.info.iter))
 
     def shift_duals(self, y: np.ndarray, problem: Problem) -> np.ndarray:
         """The QP's multipliers moved one step earlier (`Shooting.shift_duals`, whose sign
-        conventions OSQP's y shares: +y on an active upper bound)."""
-        sh, split = self.shooting, self.m - self.shooting.nu * (self.shooting.H + 1)
-        return np.concatenate([sh.shift_duals(y[:split], problem), sh.shift_control_duals(y[split:])])
+        conventions OSQP's y shares: +y on an active upper bound); the slack rows' per row
+        as the constraint rows' (`Shooting.shift_rows`)."""
+        sh = self.shooting
+        split = sh.n_eq + sh.n_ineq
+        controls = slice(split, split + sh.nu * (sh.H + 1))
+        parts = [sh.shift_duals(y[:split], problem), sh.shift_control_duals(y[controls])]
+        if self.n_s:
+            parts.append(sh.shift_rows(y[controls.stop:], problem))
+        return np.concatenate(parts)
 
 
 class SQPRTI:
@@ -240,13 +302,23 @@ class SQPRTI:
                  of the built-in scenarios took up to 17,525, on `parked` at H = 40).
     cold_polish: OSQP's solution polishing in the cold start's QPs (an accurate step, so
                  that the iterations can meet cold_tol).
+    slack:       the L1 penalty weight w of slacked constraints, in the cost's units per
+                 unit of violation (as acados' zl = zu = w): every QP's linearised binding
+                 rows become g + G dz <= s, s >= 0, with w sum(s) in its cost (`_QP`); the
+                 control bounds stay hard. For w above the constraints' largest multiplier
+                 a feasible QP's step is the hard one; an infeasible one still gives the
+                 step of least weighted violation instead of a failed QP. 0 (the default):
+                 hard constraints, the QP without slacks. Suggested: 1e4
+                 (docs/planners.md). ``Plan.info["max_slack"]`` then holds the largest slack
+                 of the QP that gave the plan (on a constraint-free step, 0).
     """
 
     stochastic = False  # no random numbers: one run stands for every seed
 
     def __init__(self, max_iter: int = 1, tol: float = 1e-8, eps_abs: float = 1e-5, eps_rel: float = 1e-5,
                  qp_max_iter: int = 4000, warm_start: bool = True, cold_iter: int = 3, cold_max_iter: int = 30,
-                 cold_tol: float = 1e-6, cold_qp_max_iter: int = 20000, cold_polish: bool = True):
+                 cold_tol: float = 1e-6, cold_qp_max_iter: int = 20000, cold_polish: bool = True,
+                 slack: float = 0.0):
         self.max_iter = check_integer("sqp_rti", "max_iter", max_iter, 1)
         self.qp_max_iter = check_integer("sqp_rti", "qp_max_iter", qp_max_iter, 1)
         self.cold_iter = check_integer("sqp_rti", "cold_iter", cold_iter, 0)
@@ -258,11 +330,13 @@ class SQPRTI:
         self.eps_rel = check_number("sqp_rti", "eps_rel", eps_rel)
         self.warm_start = check_flag("sqp_rti", "warm_start", warm_start)
         self.cold_polish = check_flag("sqp_rti", "cold_polish", cold_polish)
+        self.slack = check_number("sqp_rti", "slack", slack, strict=False)
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
                                 eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
                                 cold_iter=self.cold_iter, cold_max_iter=self.cold_max_iter, cold_tol=self.cold_tol,
-                                cold_qp_max_iter=self.cold_qp_max_iter, cold_polish=self.cold_polish)
-        self._qps = BuildCache(lambda problem: _QP(problem, self._settings(), self._settings(cold=True)))
+                                cold_qp_max_iter=self.cold_qp_max_iter, cold_polish=self.cold_polish, slack=self.slack)
+        self._qps = BuildCache(lambda problem: _QP(problem, self._settings(), self._settings(cold=True), self.slack),
+                               tag=("slack", self.slack) if self.slack > 0 else None)
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -283,10 +357,11 @@ class SQPRTI:
     @staticmethod
     def key_options(options: dict) -> dict:
         """A results key without ``tol`` when ``max_iter`` is 1: a warm step then takes its one
-        iteration whatever the tolerance (the cold start has its own ``cold_tol``)."""
+        iteration whatever the tolerance (the cold start has its own ``cold_tol``); ``slack``
+        as a float (0 and 0.0 are the same hard QP)."""
         if options.get("max_iter") == 1:
             options.pop("tol", None)
-        return options
+        return _float_slack(options)
 
     def _continues(self, problem: Problem, key) -> bool:
         """Whether `problem` continues this planner's last plan: the same structure, and a
@@ -299,6 +374,8 @@ class SQPRTI:
         point = qp.shooting.initial_guess(problem, self._last[1:3] if warm else None)
         y = qp.shift_duals(self._last[3], problem) if warm and self.warm_start else np.zeros(qp.m)
         counts = {"qp_iterations": 0, "sqp_iterations": 0}
+        if self.slack > 0:  # NaN until a QP with slacks is solved
+            counts["max_slack"] = float("nan") if qp.n_s else 0.0
         if warm:  # the real-time iteration
             point, y, status, qp_status, _ = self._iterate(problem, qp, point, y, self.max_iter, self.tol, counts)
         else:  # first reach the reference: a linearisation deep inside an obstacle can make the QP infeasible
@@ -331,9 +408,11 @@ class SQPRTI:
                 if status != "ok":
                     status = qp_status
                 break
-            dX, dU = qp.shooting.unpack(result.x)
+            dX, dU = qp.shooting.unpack(result.x[:qp.n_w])
             states, controls, y, status = states + dX, controls + dU, result.y, "ok"
-            step = float(np.abs(result.x).max())
+            step = float(np.abs(result.x[:qp.n_w]).max())  # the slacks are the QP's own values, not steps
+            if qp.n_s:
+                counts["max_slack"] = float(result.x[qp.n_w:].max(initial=0.0)) / qp.slack
             if step < tol:
                 break
         return (states, controls), y, status, qp_status, step
