@@ -2,13 +2,28 @@
 
 `tune(planner, trials=K)` searches the planner's documented space (`SPACES`) with Optuna's
 seeded TPE sampler (sequential trials, so the same seed gives the same search). A trial is
-`variants` x `horizons` closed-loop episodes of `steps` steps at ensemble size N (each
-training variant at each horizon the tables report, H = 40 and 60) on the *training*
+`variants` x `horizons` x `seeds` closed-loop episodes of `steps` steps at ensemble size N
+(each training variant at each horizon the tables report, H = 40 and 60, over seeds
+0..S-1 for a stochastic planner; a deterministic one on a scenario without random
+disturbances runs seed 0 alone, since every seed gives its one result) on the *training*
 variants of `overtake` (`training_scenarios`: its family's "tune" split, a seed stream
-that the evaluated variants never use), scored by `objective`; the first trial is always
-the planner's code defaults. Every sampling planner gets the same K, the same episodes and
-the same N; a planner without an ensemble (ipopt) has a handful of
-discrete options, evaluated exhaustively on the same training episodes instead.
+that the evaluated variants never use). The first trial is always the planner's code
+defaults. Every sampling planner gets the same K, the same episodes and the same N; a
+planner without an ensemble (ipopt) has a handful of discrete options, evaluated
+exhaustively on the same training episodes instead.
+
+Safety is a constraint, not a price: a trial's score is the pair (unsafe steps, summed
+cost) compared lexicographically (`rank`), so a trial with any collision, margin
+violation, off-road step or rejected plan ranks below every safe one, and safe trials rank
+by cost. The TPE sampler is told the same through Optuna's trial constraints
+(``Trial.set_constraint``: unsafe steps <= 0 is feasible).
+
+The search's best trials are then re-scored on what they were not chosen on (`rescore`):
+the best `rescore` distinct trials and the code defaults, on `rescore_variants` training
+variants the search never ran, at every horizon, over seeds S..2S-1. The chosen settings
+are the best there (by `rank` again), so a setting that only fits its training episodes
+is not kept. The re-score also ranks the candidates per horizon; the record says whether
+one horizon would choose differently (``per_horizon``).
 
 The result is a JSON record (`solvers/tuned/<planner>.json`) that `solvers.make` reads as
 the planner's defaults, so `compare`, `sweep` and asv all use tuned settings. It holds the
@@ -32,7 +47,7 @@ import numpy as np
 # [family].ranges), which `scenarios.variants` draws from a seed stream that evaluated
 # variants never use; the suite evaluates the "eval" split only.
 TRAINING_FAMILY = "overtake"
-SAFETY_PENALTY = 100.0  # cost units per unsafe or failed step (a whole step's stage cost is ~0.1-1 here)
+EDGE = 0.05  # a chosen value this close to a bound (as a fraction of the range, on its scale) is on the edge
 
 
 @dataclass(frozen=True)
@@ -57,15 +72,19 @@ class Param:
 
 # The documented search spaces. EnKS and the particle planner share the barrier's (beta,
 # r_eta); alpha is left at 1 since only alpha * sqrt(r_eta) enters their likelihood.
+# The spaces were widened where an earlier search's optimum sat on an edge (the particle
+# planner's beta at 2.05 of [2, 100], the Gauss-Newton smoother's r_eta at 0.0014 of
+# [0.001, 0.1], an iterative smoother's r_eta at 0.095 of [0.001, 0.1]); `on_edge` flags it
+# in every new record.
 SPACES = {
-    "enks": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
-             "init_spread": Param(0.2, 5.0, log=True)},
-    "ieks": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True)},
-    "particle": {"beta": Param(2.0, 100.0, log=True), "r_eta": Param(1e-3, 1e-1, log=True),
-                 "kernel_width": Param(0.01, 0.3, log=True)},
-    "mppi": {"temperature": Param(0.01, 10.0, log=True), "noise": Param(0.005, 0.2, log=True),
-             "penalty": Param(1e2, 1e6, log=True)},
-    "random_shooting": {"penalty": Param(1e2, 1e8, log=True)},
+    "enks": {"beta": Param(0.5, 200.0, log=True), "r_eta": Param(1e-4, 1.0, log=True),
+             "init_spread": Param(0.1, 10.0, log=True)},
+    "ieks": {"beta": Param(0.5, 200.0, log=True), "r_eta": Param(1e-5, 1e-1, log=True)},
+    "particle": {"beta": Param(0.2, 100.0, log=True), "r_eta": Param(1e-4, 1.0, log=True),
+                 "kernel_width": Param(0.002, 0.5, log=True)},
+    "mppi": {"temperature": Param(0.001, 10.0, log=True), "noise": Param(0.002, 0.3, log=True),
+             "penalty": Param(10.0, 1e7, log=True)},
+    "random_shooting": {"penalty": Param(10.0, 1e9, log=True)},
     "ipopt": {"dual_warm_start": Param(choices=(False, True)), "mu_strategy": Param(choices=("adaptive", "monotone"))},
 }
 
@@ -88,18 +107,53 @@ def training_scenarios(count: int) -> list:
     return scenarios.variants(TRAINING_FAMILY, count, seed=0, split="tune")
 
 
-def objective(summaries: list[dict]) -> float:
-    """What a trial minimises: the summed closed-loop cost of its episodes plus
-    `SAFETY_PENALTY` for every step with a collision, a margin violation, an off-road
-    state or a failure (a planner is not rewarded for cutting corners)."""
-    total = 0.0
-    for m in summaries:
-        unsafe = m["collisions"] + m["margin_violations"] + m["off_road"] + m["failures"]
-        total += m["total_cost"] + SAFETY_PENALTY * unsafe
-    return float(total) if math.isfinite(total) else float("inf")
+def unsafe_steps(summary: dict) -> int:
+    """Steps with a collision, a margin violation, an off-road state or a failure (a rejected plan)."""
+    return int(summary["collisions"] + summary["margin_violations"] + summary["off_road"] + summary["failures"])
 
 
-def _episodes(planner: str, options: dict, training: list, steps: int, horizons: tuple, ensemble: int | None) -> list:
+def score(summaries: list[dict]) -> dict:
+    """What a trial is judged by: its unsafe steps and its summed closed-loop cost over the
+    episodes (a non-finite cost counts as unsafe: the planner blew up)."""
+    cost = float(sum(m["total_cost"] for m in summaries))
+    unsafe = sum(unsafe_steps(m) for m in summaries)
+    if not math.isfinite(cost):
+        cost, unsafe = float("inf"), unsafe + 1
+    return {"cost": cost, "unsafe": int(unsafe)}
+
+
+def rank(entry: dict) -> tuple:
+    """The lexicographic order of trials: fewer unsafe steps first (so every safe trial
+    ranks above every unsafe one), then lower cost."""
+    return (entry["unsafe"], entry["cost"])
+
+
+def on_edge(options: dict, space: dict) -> list[str]:
+    """The float options of `options` within `EDGE` of their space's bounds (on the
+    space's scale): a search whose optimum sits there should have been wider."""
+    out = []
+    for name, p in space.items():
+        if p.choices or name not in options:
+            continue
+        f = (lambda v: math.log(v)) if p.log else (lambda v: v)
+        lo, hi, v = f(p.low), f(p.high), f(options[name])
+        if min(v - lo, hi - v) <= EDGE * (hi - lo):
+            out.append(name)
+    return out
+
+
+def _seeds_for(planner: str, config: dict, seeds) -> tuple:
+    """The seeds an episode runs: all of them for a stochastic planner or a scenario with
+    random disturbances, else the first alone (every seed gives the same run)."""
+    import scenarios
+    import solvers
+
+    seeds = tuple(seeds)
+    return seeds if solvers.stochastic(planner) or scenarios.is_random(config) else seeds[:1]
+
+
+def _episodes(planner: str, options: dict, training: list, steps: int, horizons: tuple, ensemble: int | None,
+              seeds=(0,)) -> list:
     import scenarios
     import solvers
 
@@ -108,22 +162,42 @@ def _episodes(planner: str, options: dict, training: list, steps: int, horizons:
 
     made = dict(options, **({"ensemble": ensemble} if ensemble is not None else {}))
     out = []
-    for (name, config, source), horizon in ((t, H) for t in training for H in horizons):
+    for name, config, source in training:
         scenario = scenarios.Scenario(scenarios.parse(config, source), source)
-        episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=0, horizon=horizon)
-        summary = summarize(episode, scenario)
-        iterations = [info["iterations"] for info in episode.plan_info if "iterations" in info]
-        summary["mean_iterations"] = float(np.mean(iterations)) if iterations else None
-        out.append(summary)
+        for horizon in horizons:
+            for seed in _seeds_for(planner, config, seeds):
+                episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=seed, horizon=horizon)
+                summary = summarize(episode, scenario)
+                iterations = [info["iterations"] for info in episode.plan_info if "iterations" in info]
+                summary["mean_iterations"] = float(np.mean(iterations)) if iterations else None
+                summary.update(variant=name, horizon=int(horizon), seed=int(seed))
+                out.append(summary)
     return out
+
+
+def _entry(summaries: list[dict]) -> dict:
+    iterations = [s.get("mean_iterations") for s in summaries]
+    return {**score(summaries),
+            "episodes": [{"variant": s["variant"], "horizon": s["horizon"], "seed": s["seed"],
+                          "total_cost": s["total_cost"], "unsafe_steps": unsafe_steps(s),
+                          "mean_solve_time_s": s["mean_solve_time_s"],
+                          **({"mean_iterations": s["mean_iterations"]} if s.get("mean_iterations") is not None else {})}
+                         for s in summaries],
+            **({"mean_iterations": float(np.mean([i for i in iterations if i is not None]))}
+               if any(i is not None for i in iterations) else {})}
 
 
 def _plain(value):
     return value.item() if isinstance(value, np.generic) else value
 
 
-def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, horizons=(40, 60), ensemble: int = 100,
-         seed: int = 0, progress: bool = True) -> dict:
+def _check_count(field: str, value, low: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise TuneError(f"tune: {field} must be an integer >= {low}, got {value!r}")
+
+
+def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, horizons=(40, 60), ensemble: int = 100,
+         seed: int = 0, seeds: int = 3, rescore: int = 5, rescore_variants: int = 2, progress: bool = True) -> dict:
     """Search `planner`'s space; returns the record `write_record` stores (see the module doc)."""
     import solvers
 
@@ -136,9 +210,12 @@ def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, ho
         raise TuneError(f"tune: planner {planner!r} is not registered")
     horizons = tuple(horizons) if isinstance(horizons, (list, tuple)) else (horizons,)
     for field, value in (("trials", trials), ("variants", variants), ("steps", steps), ("ensemble", ensemble),
-                         *((f"horizons[{i}]", H) for i, H in enumerate(horizons))):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise TuneError(f"tune: {field} must be an integer >= 1, got {value!r}")
+                         ("seeds", seeds), *((f"horizons[{i}]", H) for i, H in enumerate(horizons))):
+        _check_count(field, value)
+    _check_count("rescore", rescore, 0)
+    _check_count("rescore_variants", rescore_variants, 0)
+    if rescore and not rescore_variants:
+        raise TuneError("tune: rescore_variants must be >= 1 when rescore is >= 1, got 0")
     try:
         import optuna
     except ImportError:
@@ -146,7 +223,9 @@ def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, ho
     digest = code_digest()  # the source the trials run, read before they start
     space = SPACES[planner]
     N = ensemble if solvers.takes(planner, "ensemble") else None
-    training = training_scenarios(variants)
+    every = training_scenarios(variants + rescore_variants)
+    training, held_out = every[:variants], every[variants:]
+    search_seeds, fresh_seeds = tuple(range(seeds)), tuple(range(seeds, 2 * seeds))
     exhaustive = all(p.choices for p in space.values())
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     if exhaustive:  # a few discrete options: every combination, once, on the same episodes
@@ -156,10 +235,10 @@ def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, ho
     else:
         sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(8, trials))
     study = optuna.create_study(direction="minimize", sampler=sampler)
+    code = solvers.code_defaults(planner)
     if not exhaustive:
         # the first trial is the planner's code defaults (clipped into the space): the search can
         # only improve on what the planner would run untuned, for every planner alike
-        code = solvers.code_defaults(planner)
         study.enqueue_trial({name: min(max(code[name], p.low), p.high) for name, p in space.items() if name in code})
     history = []
     bar = None
@@ -170,42 +249,70 @@ def tune(planner: str, trials: int = 30, variants: int = 4, steps: int = 200, ho
 
     def run(trial):
         options = {name: _plain(p.suggest(trial, name)) for name, p in space.items()}
-        summaries = _episodes(planner, options, training, steps, horizons, N)
-        value = objective(summaries)
-        iterations = [s.get("mean_iterations") for s in summaries]
-        history.append({"trial": trial.number, "options": options, "objective": value,
-                        "total_cost": [s["total_cost"] for s in summaries],
-                        "unsafe_steps": [s["collisions"] + s["margin_violations"] + s["off_road"] + s["failures"]
-                                         for s in summaries],
-                        "mean_solve_time_s": [s["mean_solve_time_s"] for s in summaries],
-                        **({"mean_iterations": iterations} if any(i is not None for i in iterations) else {})})
+        entry = {"trial": trial.number, "options": options,
+                 **_entry(_episodes(planner, options, training, steps, horizons, N, search_seeds))}
+        history.append(entry)
+        trial.set_constraint("unsafe_steps", float(entry["unsafe"]))  # feasible (<= 0): no unsafe step
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(best=f"{min(h['objective'] for h in history):.1f}", refresh=False)
-        return value
+            best = min(history, key=rank)
+            bar.set_postfix(best=f"{best['cost']:.1f} ({best['unsafe']} unsafe)", refresh=False)
+        return entry["cost"] if math.isfinite(entry["cost"]) else 1e300
 
     try:
         study.optimize(run, n_trials=trials)
     finally:
         if bar is not None:
             bar.close()
-    best = min(history, key=lambda h: (h["objective"], h["trial"]))
-    if exhaustive and "mean_iterations" in best:
-        # discrete solver options change speed more than cost: among those within 0.1 % of the
-        # best objective, the one with the fewest iterations per step (a count, not a timing)
-        close = [h for h in history if h["objective"] <= best["objective"] * 1.001]
-        best = min(close, key=lambda h: (float(np.mean(h["mean_iterations"])), h["trial"]))
-    code = solvers.code_defaults(planner)
+    ordered = sorted(history, key=lambda h: (rank(h), h["trial"]))
+    if exhaustive and "mean_iterations" in ordered[0]:
+        # discrete solver options change speed more than cost: among the safe ones within 0.1 % of
+        # the best cost, those with the fewest iterations per step (a count, not a timing) first
+        best = ordered[0]
+        close = [h for h in ordered if h["unsafe"] == best["unsafe"] and h["cost"] <= best["cost"] * 1.001]
+        close.sort(key=lambda h: (h["mean_iterations"], h["trial"]))
+        ordered = close + [h for h in ordered if h not in close]
+    candidates = []
+    for h in ordered:
+        if len(candidates) < rescore and h["options"] not in [c["options"] for c in candidates]:
+            candidates.append(h)
+    defaults_trial = next((h for h in history if all(h["options"][k] == code.get(k) for k in h["options"])), None)
+    if rescore and defaults_trial is not None and defaults_trial not in candidates:
+        candidates.append(defaults_trial)
+    rescored = []
+    for h in candidates:
+        summaries = _episodes(planner, h["options"], held_out, steps, horizons, N, fresh_seeds)
+        per_horizon = {str(H): score([s for s in summaries if s["horizon"] == H]) for H in horizons}
+        rescored.append({"trial": h["trial"], "options": h["options"], "search": {"cost": h["cost"], "unsafe": h["unsafe"]},
+                         **_entry(summaries), "per_horizon": per_horizon})
+    if rescored:
+        chosen = min(rescored, key=lambda r: (rank(r), r["trial"]))
+        by_horizon = {H: min(rescored, key=lambda r: (rank(r["per_horizon"][H]), r["trial"]))["trial"]
+                      for H in map(str, horizons)}
+    else:
+        chosen, by_horizon = ordered[0], {}
     return {
-        "planner": planner, "options": best["options"], "objective": best["objective"],
+        "planner": planner, "options": chosen["options"], "chosen_trial": chosen["trial"],
+        "score": {"cost": chosen["cost"], "unsafe": chosen["unsafe"]},
+        "selection": ("lexicographic: fewest unsafe steps (collision, margin violation, off-road, rejected plan), "
+                      "then least summed cost; " + ("the best of the re-scored trials on held-out variants and fresh seeds"
+                                                    if rescored else "the best search trial (no re-score)")),
+        "per_horizon": {"best_trial": by_horizon,
+                        "differs": len(set(by_horizon.values())) > 1},
+        "on_edge": on_edge(chosen["options"], space),
         # the variant the search ran (its code defaults): `solvers.tuned` applies the record to it only
         "fixed_options": {k: code[k] for k in VARIANT_KEYS.get(planner, ()) if k in code},
-        "method": "grid (every combination)" if exhaustive else f"Optuna {optuna.__version__} TPESampler(seed={seed})",
-        "budget": {"trials": trials, "episodes_per_trial": variants * len(horizons), "steps": steps,
-                   "horizons": list(horizons), "ensemble": N},
+        "method": "grid (every combination)" if exhaustive else
+                  f"Optuna {optuna.__version__} TPESampler(seed={seed}), constraint: unsafe steps <= 0",
+        "budget": {"trials": trials, "episodes_per_trial": len(history[0]["episodes"]), "steps": steps,
+                   "horizons": list(horizons), "ensemble": N, "seeds": list(search_seeds), "variants": variants},
         "space": {name: p.describe() for name, p in space.items()},
         "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
-                     "safety_penalty": SAFETY_PENALTY},
+                     "seeds": list(_seeds_for(planner, training[0][1], search_seeds)),
+                     "safety": "constraint (unsafe steps <= 0), ranked lexicographically"},
+        "rescore": {"variants": [name for name, _, _ in held_out],
+                    "seeds": list(_seeds_for(planner, held_out[0][1], fresh_seeds)) if held_out else [],
+                    "candidates": rescored},
         "history": history, "code": digest, "libraries": library_versions(), "threads": requested(),
         "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }

@@ -130,14 +130,22 @@ def cmd_tune(args) -> int:
     writable_target(str(out), "--out")
     try:
         record = tune(args.planner, trials=args.trials, variants=args.variants, steps=args.steps,
-                      horizons=args.horizons, ensemble=args.ensemble, seed=args.seed, progress=not args.quiet)
+                      horizons=args.horizons, ensemble=args.ensemble, seed=args.seed, seeds=args.seeds,
+                      rescore=args.rescore, rescore_variants=args.rescore_variants, progress=not args.quiet)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     write_record(record, out)
-    budget = record["budget"]
-    print(f"{args.planner}: best objective {record['objective']:,.1f} over {budget['trials']} trials "
-          f"x {budget['episodes_per_trial']} episodes x {budget['steps']} steps "
-          f"(H = {', '.join(map(str, budget['horizons']))}; N = {budget['ensemble']})")
+    budget, best = record["budget"], record["score"]
+    where = "on the re-score" if record["rescore"]["candidates"] else "in the search"
+    print(f"{args.planner}: chose trial {record['chosen_trial']} {where}: cost {best['cost']:,.1f}, "
+          f"{best['unsafe']} unsafe steps; {budget['trials']} trials x {budget['episodes_per_trial']} episodes "
+          f"x {budget['steps']} steps (H = {', '.join(map(str, budget['horizons']))}; N = {budget['ensemble']})")
+    if record["on_edge"]:
+        print(f"warning: {', '.join(record['on_edge'])} chosen at the edge of the search space: widen it",
+              file=sys.stderr)
+    if record["per_horizon"]["differs"]:
+        print("note: the re-score's best trial differs by horizon: "
+              + ", ".join(f"H = {H}: trial {t}" for H, t in record["per_horizon"]["best_trial"].items()))
     print("options: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                   for k, v in record["options"].items()))
     print(f"wrote {out}")
@@ -274,9 +282,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = sub.add_parser("tune", help="tune a planner's options with Optuna on the training scenarios (needs [tune])")
     tu.add_argument("planner", help="registry name")
-    tu.add_argument("--trials", type=positive_int, default=30, help="trials (default 30; a grid for ipopt)")
-    tu.add_argument("--variants", type=positive_int, default=4, help="training variants per trial (default 4)")
-    tu.add_argument("--steps", type=positive_int, default=200, help="steps per episode (default 200)")
+    tu.add_argument("--trials", type=positive_int, default=20, help="trials (default 20; a grid for ipopt)")
+    tu.add_argument("--variants", type=positive_int, default=2, help="training variants per trial (default 2)")
+    tu.add_argument("--steps", type=positive_int, default=150, help="steps per episode (default 150)")
+    tu.add_argument("--seeds", type=positive_int, default=3,
+                    help="seeds per episode for a stochastic planner (default 3; the re-score runs the next as many)")
+    tu.add_argument("--rescore", type=nonneg_int, default=5,
+                    help="best trials re-scored on held-out variants and fresh seeds, with the code defaults (default 5)")
+    tu.add_argument("--rescore-variants", type=nonneg_int, default=2,
+                    help="held-out training variants the re-score runs (default 2)")
     tu.add_argument("--horizons", type=comma_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
     tu.add_argument("--ensemble", type=positive_int, default=100, help="N for every sampling planner (default 100)")
     tu.add_argument("--seed", type=nonneg_int, default=0, help="the sampler's seed")

@@ -4,8 +4,9 @@
 
 One row per record (a variant record's ``fixed_options``, such as ``passes = 2``, named
 beside the planner): the space, the budget, the code defaults' score (trial 0, which
-`enkmp tune` always enqueues) and the chosen settings' score, with the unsafe steps
-(collision, margin violation, off-road state or failure) summed over the episodes.
+`enkmp tune` always enqueues) and the chosen settings' score as summed cost with the unsafe
+steps (collision, margin violation, off-road state or failure) summed over the episodes,
+and both again on the re-score (training variants the search never ran, fresh seeds).
 """
 from __future__ import annotations
 
@@ -36,26 +37,50 @@ def _code_defaults_trial(record: dict) -> dict:
     return record["history"][0]
 
 
+def _score(entry: dict) -> str:
+    return f"{entry['cost']:,.1f} ({entry['unsafe']} unsafe)"
+
+
 def row(record: dict) -> str:
+    """One record's row. A record of the lexicographic protocol (``score`` in it) shows the
+    search scores and the re-score on held-out variants and fresh seeds; an older record
+    (a penalised ``objective``) shows its two search scores."""
     history = record["history"]
     first = _code_defaults_trial(record)
-    chosen = next(h for h in history if h["options"] == record["options"])
     space = "; ".join(f"{k} {v}" for k, v in record["space"].items())
-    default = f"{_settings(first['options'])}: {first['objective']:,.1f} ({sum(first['unsafe_steps'])} unsafe)"
-    if chosen is first:
-        tuned = "unchanged (no trial beat the code defaults)"
-    else:
-        tuned = f"{_settings(chosen['options'])}: {chosen['objective']:,.1f} ({sum(chosen['unsafe_steps'])} unsafe)"
     b = record["budget"]
-    budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}"
     fixed = record.get("fixed_options", {})
     name = f"`{record['planner']}`" + (f" ({_settings(fixed)})" if fixed else "")
-    return f"| {name} | {space} | {budget} | {default} | {tuned} |"
+    if "score" not in record:  # a record of the old protocol: 100 per unsafe step in the objective
+        chosen = next(h for h in history if h["options"] == record["options"])
+        default = f"{_settings(first['options'])}: {first['objective']:,.1f} ({sum(first['unsafe_steps'])} unsafe)"
+        tuned = ("unchanged (no trial beat the code defaults)" if chosen is first else
+                 f"{_settings(chosen['options'])}: {chosen['objective']:,.1f} ({sum(chosen['unsafe_steps'])} unsafe)")
+        budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seed 0, penalty 100 per unsafe step"
+        return f"| {name} | {space} | {budget} | {default} | {tuned} | not re-scored |"
+    chosen = next(h for h in history if h["trial"] == record["chosen_trial"])
+    seeds = record["training"]["seeds"]
+    budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seeds {seeds[0]}-{seeds[-1]}" \
+        if len(seeds) > 1 else f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seed {seeds[0]}"
+    default = f"{_settings(first['options'])}: {_score(first)}"
+    tuned = ("unchanged (the code defaults won)" if chosen is first else f"{_settings(chosen['options'])}: {_score(chosen)}")
+    rescored = {c["trial"]: c for c in record["rescore"]["candidates"]}
+    if rescored:
+        parts = [f"defaults {_score(rescored[first['trial']])}" if first["trial"] in rescored else "defaults not re-scored"]
+        if chosen is not first:
+            parts.append(f"chosen {_score(rescored[chosen['trial']])}")
+        re = "; ".join(parts) + f" ({len(rescored)} trials re-scored)"
+    else:
+        re = "not re-scored"
+    if record.get("on_edge"):
+        tuned += f" (on the edge: {', '.join(record['on_edge'])})"
+    return f"| {name} | {space} | {budget} | {default} | {tuned} | {re} |"
 
 
 def table(directory: Path) -> str:
-    lines = ["| planner | space | trials x episodes x steps | code defaults: score | chosen: score |",
-             "|---|---|---|---|---|"]
+    lines = ["| planner | space | trials x episodes x steps | code defaults: search score | chosen: search score "
+             "| re-score (held-out variants, fresh seeds) |",
+             "|---|---|---|---|---|---|"]
     for path in sorted(Path(directory).glob("*.json")):
         lines.append(row(json.loads(path.read_text())))
     return "\n".join(lines)

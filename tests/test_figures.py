@@ -79,3 +79,30 @@ def test_cli_compare_and_figures(tmp_path):
 def test_scripts_run_as_modules(tmp_path):
     r = subprocess.run([sys.executable, "-m", "paper_figures.fig3_cost", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "Fig. 3" in r.stdout
+
+
+def test_tuning_eval_pairs_tuned_and_code_defaults_per_seed(store, tmp_path, monkeypatch):
+    """Each planner with a record runs its tuned settings and its code defaults on the same
+    seeds; the change is paired per seed; a deterministic planner runs once."""
+    import numpy as np
+
+    import solvers
+    from paper_figures import tuning_eval
+
+    records = {r["planner"]: r for r in tuning_eval.records_on_disk()}
+    enks = dict(records["enks"], budget=dict(records["enks"]["budget"], ensemble=20))
+    assert tuning_eval.code_options(enks) == {k: solvers.code_defaults("enks")[k] for k in enks["options"]}
+    monkeypatch.setattr(tuning_eval, "records_on_disk", lambda: [enks, records["ieks"]])
+    planned = tuning_eval.specs([enks, records["ieks"]], steps=5, horizons=(10,), seeds=(0, 1))
+    assert [(p, setting, s.seed) for p, _, setting, s in planned] == [
+        ("enks", "tuned", 0), ("enks", "tuned", 1), ("enks", "code", 0), ("enks", "code", 1),
+        ("ieks", "tuned", 0), ("ieks", "code", 0)]
+    tuned, code = planned[0][3], planned[2][3]
+    assert tuned.key != code.key and solvers.make("enks", **code.make_options).beta == solvers.code_defaults("enks")["beta"]
+    path, = tuning_eval.make(store, tmp_path, steps=5, progress=False, seeds=(0, 1), horizons=(10,))
+    by_key = {r["key"]: r for r in store.runs()}
+    costs = {(p, setting, s.seed): by_key[s.key]["total_cost"] for p, _, setting, s in planned}
+    row = next(line for line in path.read_text().splitlines() if line.startswith("| `enks` | 10 |")).split("|")
+    change = [100 * (costs["enks", "tuned", k] / costs["enks", "code", k] - 1) for k in (0, 1)]
+    assert row[4].strip() == "2" and row[7].strip().startswith(f"{np.mean(change):+.1f} [")
+    assert row[6].strip().startswith(f"{np.mean([costs['enks', 'tuned', k] for k in (0, 1)]):,.1f} [")

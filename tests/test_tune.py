@@ -1,5 +1,6 @@
 """Equal tuning: seeded Optuna searches, a training set apart from the evaluated scenarios,
 and tuned settings that every entry point reads through `solvers.make`."""
+import itertools
 import json
 import subprocess
 import sys
@@ -13,19 +14,33 @@ optuna = pytest.importorskip("optuna", reason="the tune extra (Optuna) is not in
 from enkmp import tune as tuning  # noqa: E402
 
 
+SMALL = dict(variants=1, steps=4, horizons=(10,), ensemble=8, seeds=2, rescore=2, rescore_variants=1, progress=False)
+
+
 def test_the_same_seed_gives_the_same_search():
-    a = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
-    b = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
-    c = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=6, progress=False)
+    a = tuning.tune("random_shooting", trials=3, seed=5, **SMALL)
+    b = tuning.tune("random_shooting", trials=3, seed=5, **SMALL)
+    c = tuning.tune("random_shooting", trials=3, seed=6, **SMALL)
     assert [h["options"] for h in a["history"]] == [h["options"] for h in b["history"]]
-    assert a["options"] == b["options"] and a["objective"] == b["objective"]
+    assert a["options"] == b["options"] and a["score"] == b["score"]
     assert [h["options"] for h in a["history"]] != [h["options"] for h in c["history"]]
-    assert a["objective"] == min(h["objective"] for h in a["history"])
     # the search starts from the planner's own defaults, so it can only improve on them
     assert a["history"][0]["options"] == {"penalty": solvers.code_defaults("random_shooting")["penalty"]}
-    assert a["budget"] == {"trials": 3, "episodes_per_trial": 1, "steps": 4, "horizons": [10], "ensemble": 8}
-    both = tuning.tune("random_shooting", trials=1, variants=1, steps=3, horizons=(8, 10), ensemble=8, progress=False)
-    assert both["budget"]["episodes_per_trial"] == 2 and len(both["history"][0]["total_cost"]) == 2
+    assert a["budget"] == {"trials": 3, "episodes_per_trial": 2, "steps": 4, "horizons": [10], "ensemble": 8,
+                           "seeds": [0, 1], "variants": 1}
+    # a stochastic planner runs every seed of every episode; the re-score runs fresh seeds on a held-out variant
+    assert [e["seed"] for e in a["history"][0]["episodes"]] == [0, 1]
+    assert a["rescore"]["seeds"] == [2, 3] and a["rescore"]["variants"] == ["overtake~tune.0.1"]
+    assert a["training"]["variants"] == ["overtake~tune.0.0"]
+    assert {e["variant"] for c in a["rescore"]["candidates"] for e in c["episodes"]} == {"overtake~tune.0.1"}
+    both = tuning.tune("random_shooting", trials=1, **dict(SMALL, horizons=(8, 10), rescore=0))
+    assert both["budget"]["episodes_per_trial"] == 4 and [e["horizon"] for e in both["history"][0]["episodes"]] == [8, 8, 10, 10]
+
+
+def test_a_deterministic_planner_runs_one_seed_per_episode():
+    record = tuning.tune("ipopt", trials=1, **dict(SMALL, steps=2, horizons=(8,), rescore=1))
+    assert record["training"]["seeds"] == [0] and record["rescore"]["seeds"] == [2]
+    assert all(len(h["episodes"]) == 1 for h in record["history"])
 
 
 def test_training_variants_are_not_the_evaluated_scenarios():
@@ -39,15 +54,56 @@ def test_training_variants_are_not_the_evaluated_scenarios():
     assert not any({**config, "name": ""} == {**e, "name": ""} for _, config, _ in training for e in evaluated)
 
 
-def test_the_objective_charges_every_unsafe_step():
+def test_safety_is_a_constraint_not_a_price():
     safe = {"total_cost": 10.0, "collisions": 0, "margin_violations": 0, "off_road": 0, "failures": 0}
-    unsafe = dict(safe, collisions=1, margin_violations=2, failures=1)
-    assert tuning.objective([safe]) == 10.0
-    assert tuning.objective([safe, unsafe]) == 20.0 + 4 * tuning.SAFETY_PENALTY
+    unsafe = dict(safe, total_cost=1.0, collisions=1, margin_violations=2, failures=1)
+    assert tuning.score([safe, safe]) == {"cost": 20.0, "unsafe": 0}
+    assert tuning.score([safe, unsafe]) == {"cost": 11.0, "unsafe": 4}
+    assert tuning.score([dict(safe, total_cost=float("nan"))])["unsafe"] == 1  # a blown-up run is not safe
+    # however much cheaper, a trial with an unsafe step ranks below every safe one
+    entries = [tuning.score([safe] * 100), tuning.score([unsafe]), tuning.score([dict(unsafe, collisions=0, failures=0)])]
+    assert sorted(entries, key=tuning.rank) == [entries[0], entries[2], entries[1]]
+
+
+def _fake_episodes(costs):
+    """`_episodes` answering from a table: option penalty -> (cost, unsafe steps) on the
+    training variants and on the re-score's held-out ones."""
+    def episodes(planner, options, training, steps, horizons, ensemble, seeds=(0,)):
+        held_out = any(name.endswith(".1") for name, _, _ in training)
+        cost, unsafe = costs[round(options["penalty"])][held_out]
+        return [{"total_cost": cost, "collisions": unsafe, "margin_violations": 0, "off_road": 0, "failures": 0,
+                 "mean_solve_time_s": 0.0, "variant": training[0][0], "horizon": H, "seed": s}
+                for H in horizons for s in seeds]
+    return episodes
+
+
+def test_the_choice_is_the_best_safe_trial_on_the_re_score(monkeypatch):
+    penalties = itertools.cycle([1e3, 1e4, 1e5, 1e6, 1e7])
+    monkeypatch.setattr(tuning.Param, "suggest", lambda self, trial, name: next(penalties))
+    monkeypatch.setattr(solvers, "code_defaults", lambda name: {"penalty": 1e3})
+    costs = {1000: ((50.0, 0), (50.0, 0)),  # the code defaults
+             10000: ((1.0, 3), (1.0, 3)),  # cheapest, unsafe: never chosen
+             100000: ((20.0, 0), (90.0, 0)),  # the search's best safe trial, worse on held-out data
+             1000000: ((30.0, 0), (40.0, 0)),  # second in the search, best on the re-score
+             10000000: ((35.0, 0), (35.0, 2))}
+    monkeypatch.setattr(tuning, "_episodes", _fake_episodes(costs))
+    record = tuning.tune("random_shooting", trials=5, **dict(SMALL, rescore=2))
+    assert [c["trial"] for c in record["rescore"]["candidates"]] == [2, 3, 0]  # best 2 safe, then the code defaults
+    assert record["chosen_trial"] == 3 and record["options"] == {"penalty": 1e6}
+    assert record["score"] == {"cost": 40.0 * 2, "unsafe": 0}
+    without = tuning.tune("random_shooting", trials=5, **dict(SMALL, rescore=0))
+    assert without["chosen_trial"] == 2  # no re-score: the search's best safe trial
+
+
+def test_an_optimum_on_the_edge_of_its_space_is_flagged():
+    space = {"a": tuning.Param(1e-3, 1e-1, log=True), "b": tuning.Param(0.0, 1.0), "c": tuning.Param(choices=(1, 2))}
+    assert tuning.on_edge({"a": 0.095, "b": 0.5, "c": 1}, space) == ["a"]
+    assert tuning.on_edge({"a": 0.01, "b": 0.01, "c": 2}, space) == ["b"]
+    assert tuning.on_edge({"a": 0.01, "b": 0.5}, space) == []
 
 
 def test_ipopt_options_are_searched_exhaustively():
-    record = tuning.tune("ipopt", trials=1, variants=1, steps=2, horizons=(8,), progress=False)
+    record = tuning.tune("ipopt", trials=1, **dict(SMALL, steps=2, horizons=(8,), rescore=0))
     assert len(record["history"]) == 4 and record["budget"]["ensemble"] is None
     assert {(h["options"]["dual_warm_start"], h["options"]["mu_strategy"]) for h in record["history"]} == {
         (False, "adaptive"), (True, "adaptive"), (False, "monotone"), (True, "monotone")}
@@ -98,26 +154,32 @@ def test_cli_tune_writes_the_record_and_rejects_bad_input(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "enkmp", "tune", *a], capture_output=True, text=True,  # noqa: E731
                                     timeout=300)
     r = run("random_shooting", "--trials", "2", "--variants", "1", "--steps", "3", "--horizons", "8",
-            "--ensemble", "5", "--quiet", "--out", str(out))
+            "--ensemble", "5", "--seeds", "2", "--rescore", "1", "--rescore-variants", "1", "--quiet", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert json.loads(out.read_text())["planner"] == "random_shooting" and "penalty =" in r.stdout
+    record = json.loads(out.read_text())
+    assert record["planner"] == "random_shooting" and "penalty =" in r.stdout
+    assert record["training"]["seeds"] == [0, 1] and len(record["rescore"]["candidates"]) >= 1
+    r = run("random_shooting", "--seeds", "0", "--out", str(tmp_path / "y.json"))
+    assert r.returncode == 2 and "--seeds" in r.stderr and not (tmp_path / "y.json").exists()
     r = run("nope", "--out", str(tmp_path / "x.json"))
     assert r.returncode == 2 and "nope" in r.stderr and not (tmp_path / "x.json").exists()
 
 
-def test_the_readme_table_shows_code_defaults_and_the_chosen_trial(tmp_path):
+def test_the_readme_table_shows_code_defaults_and_the_chosen_trial(tmp_path, monkeypatch):
     from paper_figures.tuning_table import table
 
-    record = tuning.tune("random_shooting", trials=3, variants=1, steps=4, horizons=(10,), ensemble=8, seed=5, progress=False)
+    penalties = itertools.cycle([1e3, 1e5, 1e4])
+    monkeypatch.setattr(tuning.Param, "suggest", lambda self, trial, name: next(penalties))
+    monkeypatch.setattr(solvers, "code_defaults", lambda name: {"penalty": 1e3})
+    costs = {1000: ((50.0, 0), (60.0, 1)), 100000: ((20.0, 0), (30.0, 0)), 10000: ((40.0, 0), (45.0, 0))}
+    monkeypatch.setattr(tuning, "_episodes", _fake_episodes(costs))
+    record = tuning.tune("random_shooting", trials=3, **dict(SMALL, rescore=1))
     tuning.write_record(record, tmp_path / "random_shooting.json")
-    line = table(tmp_path).splitlines()[2]
-    first, chosen = record["history"][0], min(record["history"], key=lambda h: (h["objective"], h["trial"]))
-    assert line.startswith("| `random_shooting` | penalty [100, 1e+08] log | 3 x 1 x 4 |")
-    assert f"{first['objective']:,.1f}" in line.split("|")[4]  # the code defaults' score in its column
-    if chosen is first:
-        assert "unchanged" in line
-    else:
-        assert f"{chosen['objective']:,.1f}" in line.split("|")[5] and "unchanged" not in line
-    record["options"] = first["options"]  # a search that kept the defaults says so
+    cells = table(tmp_path).splitlines()[2].split("|")
+    assert cells[1].strip() == "`random_shooting`" and cells[3].strip() == "3 x 2 x 4, seeds 0-1"
+    assert "penalty = 1e+03: 100.0 (0 unsafe)" in cells[4]  # the code defaults' search score
+    assert "penalty = 1e+05: 40.0 (0 unsafe)" in cells[5]  # the chosen trial's
+    assert "defaults 120.0 (2 unsafe); chosen 60.0 (0 unsafe)" in cells[6]  # both on the re-score
+    record["chosen_trial"] = 0  # a search that kept the defaults says so
     tuning.write_record(record, tmp_path / "random_shooting.json")
     assert "unchanged" in table(tmp_path).splitlines()[2]
