@@ -55,6 +55,11 @@ CV = {"prediction": "constant_velocity"}
 # suite. Capped at 1 s of CPU (ten sampling periods) it returns its current iterate, which the
 # closed loop judges like every plan (status recorded, not used).
 SUITE_OPTIONS = {"ipopt": {"max_cpu_time": 1.0}}
+# The gradient planners run in both forms practitioners use: hard state constraints (their
+# default) and L1-slacked ones (`slack`, acados' exact penalty) at the weight docs/planners.md
+# suggests; the slacked form's rows read "<planner>+slack".
+SLACKED = ("ipopt", "sqp_rti")
+SLACK_WEIGHT = 1e4
 SUITE = (
     SuiteEntry("overtake", "overtake"),
     SuiteEntry("s_bend", "s_bend"),
@@ -163,11 +168,23 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tupl
     return out
 
 
+def forms(planner: str, slacked: bool = True) -> list[dict]:
+    """The option sets a planner runs with in the suite: its `SUITE_OPTIONS`, and for the
+    planners in `SLACKED` (when `slacked`) the same with ``slack = SLACK_WEIGHT``."""
+    base = dict(SUITE_OPTIONS.get(planner, {}))
+    return [base] + ([dict(base, slack=SLACK_WEIGHT)] if slacked and planner in SLACKED else [])
+
+
+def planner_label(planner: str, options: dict) -> str:
+    """The planner's name in the suite's rows: ``ipopt``, or ``ipopt+slack`` for its slacked form."""
+    return planner + ("+slack" if options.get("slack", 0) > 0 else "")
+
+
 def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
-                horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS) -> list[SuiteRun]:
-    """One `SuiteRun` per planner x H x N (for planners that take an ensemble) x variant x seed
-    (seed 0 alone for a deterministic planner, `solvers.stochastic`, on a scenario without
-    random disturbances, `scenarios.is_random`)."""
+                horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS, slacked: bool = True) -> list[SuiteRun]:
+    """One `SuiteRun` per planner x form (`forms`) x H x N (for planners that take an ensemble)
+    x variant x seed (seed 0 alone for a deterministic planner, `solvers.stochastic`, on a
+    scenario without random disturbances, `scenarios.is_random`)."""
     import scenarios
     import solvers
 
@@ -176,26 +193,27 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
     runs = []
     for entry, name, config, source in suite_variants(entries, variants):
         for planner in planners:
-            for H in horizons:
-                for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                    # a deterministic planner once, unless the scenario itself draws from the seed
-                    once = not solvers.stochastic(planner) and not scenarios.is_random(config)
-                    for seed in range(1 if once else seeds):
-                        runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner,
-                                                                  dict(SUITE_OPTIONS.get(planner, {})), int(H),
-                                                                  None if N is None else int(N), seed, steps)))
+            for options in forms(planner, slacked):
+                for H in horizons:
+                    for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
+                        # a deterministic planner once, unless the scenario itself draws from the seed
+                        once = not solvers.stochastic(planner) and not scenarios.is_random(config)
+                        for seed in range(1 if once else seeds):
+                            runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner, dict(options),
+                                                                      int(H), None if N is None else int(N), seed,
+                                                                      steps)))
     return runs
 
 
 def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
               horizons=(40,), ensembles=(200,), store=None, workers: int = 1, steps: int | None = DEFAULT_STEPS,
-              progress: bool = True) -> list[SuiteRun]:
+              progress: bool = True, slacked: bool = True) -> list[SuiteRun]:
     """Run (through `store`, skipping what is there) every planner on K eval variants of every
     entry with `seeds` seeds; returns the `SuiteRun`s. H and N are given by `horizons` and
     `ensembles`; `steps` per run (None: each family file's own)."""
     from .sweep import run_sweep
 
-    runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps)
+    runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps, slacked)
     run_sweep([r.spec for r in runs], store, workers=workers, progress=progress)
     # the suite reports times: any run timed beside others is rerun alone before it counts
     run_sweep([r.spec for r in runs], store, workers=1, progress=progress, alone=True)
@@ -225,8 +243,9 @@ def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
             scenes[run.variant] = scenarios.Scenario(scenarios.parse(run.spec.scenario, run.spec.source), run.spec.source)
         success = int(row["collisions"] == 0 and row["margin_violations"] == 0 and row["off_road"] == 0
                       and row["failures"] == 0)
-        rec = {"entry": run.entry, "variant": run.variant, "planner": run.spec.planner,
-               "label": _label(run.spec.planner, run.spec.ensemble), "horizon": run.spec.horizon,
+        planner = planner_label(run.spec.planner, run.spec.options)
+        rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
+               "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
                "seed": run.spec.seed, "total_cost": row["total_cost"], "success": success}
         rec.update(driving_metrics(series["states"], scenes[run.variant]))
         records.append(rec)

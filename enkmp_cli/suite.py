@@ -24,7 +24,7 @@ class _DefaultList(list):
 
 
 def add_suite_options(parser: argparse.ArgumentParser) -> None:
-    """Add --suite, --variants, --seeds and --families to the `compare` parser."""
+    """Add --suite, --variants, --seeds, --families and --hard-only to the `compare` parser."""
     parser.add_argument("--suite", action="store_true",
                         help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
                              "every family; prints success, paired cost ratio, time and driving metrics")
@@ -35,6 +35,9 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
                              f"Table I, per variant with --suite (default {DEFAULT_SEEDS})")
     parser.add_argument("--families", default=None,
                         help="with --suite: comma-separated suite entries (default: all; see enkmp.suite.SUITE)")
+    parser.add_argument("--hard-only", action="store_true",
+                        help="with --suite: run ipopt and sqp_rti with hard state constraints only (default: both "
+                             "hard and L1-slacked, rows <planner>+slack)")
     for action in parser._actions:  # mark the shared defaults, see the module docstring
         if action.dest == "steps" and isinstance(action.default, int):
             action.default = _DefaultInt(action.default)
@@ -70,7 +73,7 @@ def cmd_compare_suite(args) -> int:
         raise UsageError(str(exc)) from None
     with store:
         runs = suite.run_suite(planners, entries, args.variants, args.seeds, horizons, ensembles, store,
-                               workers=args.workers, steps=steps, progress=not args.quiet)
+                               workers=args.workers, steps=steps, progress=not args.quiet, slacked=not args.hard_only)
         records, times = suite.suite_records(runs, store)
     rows = suite.suite_rows(records, times)
     out = Path(args.out)

@@ -105,19 +105,24 @@ def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
     with ResultsStore(tmp_path / "r.db") as store:
         runs = suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
                                store=store, steps=10, progress=False)
-        assert len(runs) == 2 and {r.spec.steps for r in runs} == {10}
+        # ipopt in both forms (hard, and slacked: the gradient planners' two practices), enks once
+        assert len(runs) == 3 and {r.spec.steps for r in runs} == {10}
+        assert [r.spec.options.get("slack", 0.0) for r in runs] == [0.0, suite.SLACK_WEIGHT, 0.0]
         assert suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
                                store=store, steps=10, progress=False) == runs  # nothing runs again
-        assert len(store.runs()) == 2
+        assert len(store.runs()) == 3
         records, times = suite.suite_records(runs, store)
-        costs = {r["config"]["planner"]: r["total_cost"] for r in store.runs()}
+        costs = {suite.planner_label(r["config"]["planner"], r["config"]["planner_options"]): r["total_cost"]
+                 for r in store.runs()}
     by = {r["planner"]: r for r in records}
     assert by["ipopt"]["ratio"] == 1.0 and by["enks"]["ratio"] == pytest.approx(costs["enks"] / costs["ipopt"])
+    assert by["ipopt+slack"]["ratio"] == pytest.approx(costs["ipopt+slack"] / costs["ipopt"])  # paired with the hard form
     assert all(len(t) == 10 for t in times.values())
     rows = suite.suite_rows(records, times)
-    assert [(r["entry"], r["planner"]) for r in rows] == [("cut_in", "ipopt"), ("cut_in", "enks[N=20]"),
-                                                          ("all", "ipopt"), ("all", "enks[N=20]")]
-    assert rows[1]["ratio_median"] == pytest.approx(costs["enks"] / costs["ipopt"])
+    assert [(r["entry"], r["planner"]) for r in rows] == [
+        ("cut_in", "ipopt"), ("cut_in", "ipopt+slack"), ("cut_in", "enks[N=20]"),
+        ("all", "ipopt"), ("all", "ipopt+slack"), ("all", "enks[N=20]")]
+    assert rows[2]["ratio_median"] == pytest.approx(costs["enks"] / costs["ipopt"])
     md, tex = suite.markdown(rows), suite.latex(rows)
     assert md.count("\n") == 2 + len(rows) and "1 (ref.)" in md and "cut\\_in" in tex and r"\toprule" in tex
 
@@ -139,7 +144,10 @@ def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
 
 def test_the_suite_gives_ipopt_a_real_time_budget_and_no_one_else_options():
     specs = suite.suite_specs(["ipopt", "enks", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3)
-    options = {r.spec.planner: r.spec.options for r in specs}
-    assert options == {"ipopt": {"max_cpu_time": 1.0}, "enks": {}, "sqp_rti": {}}
+    options = {suite.planner_label(r.spec.planner, r.spec.options): r.spec.options for r in specs}
+    assert options == {"ipopt": {"max_cpu_time": 1.0}, "ipopt+slack": {"max_cpu_time": 1.0, "slack": suite.SLACK_WEIGHT},
+                       "enks": {}, "sqp_rti": {}, "sqp_rti+slack": {"slack": suite.SLACK_WEIGHT}}
+    hard_only = suite.suite_specs(["ipopt", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3, slacked=False)
+    assert [r.spec.options for r in hard_only] == [{"max_cpu_time": 1.0}, {}]
     # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
     assert solvers.make("ipopt", **options["ipopt"]).max_cpu_time == 1.0

@@ -1,0 +1,72 @@
+"""The gradient planners' two forms on the suite: hard state constraints against L1-slacked
+ones (`slack`, weight `enkmp.suite.SLACK_WEIGHT`), for ipopt (with the suite's 1 s CPU
+budget per step) and sqp_rti, on every suite entry's eval variants, seed 0 (and every seed
+the suite runs on the disturbed entry), at the suite's H = 40 and 150 steps.
+
+    python scripts/slack_forms.py STORE [--workers 2] [--variants 2] [--horizons 40] [--steps 150] [--families a,b]
+
+Costs and safety only: runs share the cores, so no time is reported. Prints, per entry and
+planner form: the runs, the successes (no collision, margin violation, off-road step or
+rejected plan) with their 95 % Wilson interval, the rejected plans (summed, and the largest
+in one run), the off-road and collision steps, and the median paired cost ratio to the hard
+form of the same planner.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def main(argv=None) -> None:
+    from enkmp import suite
+    from enkmp.store import ResultsStore
+    from enkmp.sweep import run_sweep
+    from enkmp.threads import pin
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("store")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--variants", type=int, default=suite.DEFAULT_VARIANTS)
+    p.add_argument("--horizons", default="40")
+    p.add_argument("--steps", type=int, default=suite.DEFAULT_STEPS)
+    p.add_argument("--families", default=None, help="comma-separated suite entries (default: all)")
+    args = p.parse_args(argv)
+    pin(1)
+    horizons = tuple(int(h) for h in args.horizons.split(","))
+    entries = suite.SUITE if args.families is None else tuple(e for e in suite.SUITE if e.name in args.families.split(","))
+    runs = suite.suite_specs(["ipopt", "sqp_rti"], entries, variants=args.variants, seeds=suite.DEFAULT_SEEDS,
+                             horizons=horizons, steps=args.steps)
+    start, load = time.time(), os.getloadavg()[0]
+    with ResultsStore(args.store) as store:
+        run_sweep([r.spec for r in runs], store, workers=args.workers, progress=True)
+        rows = {r["key"]: r for r in store.runs()}
+    print(f"{len(runs)} runs; wall {time.time() - start:.0f} s; load {load:.2f} before, {os.getloadavg()[0]:.2f} after; "
+          f"code {rows[runs[0].spec.key]['config']['code'][:12]}; machine {rows[runs[0].spec.key]['machine']}")
+    groups: dict = {}
+    for r in runs:
+        label = suite.planner_label(r.spec.planner, r.spec.options)
+        for entry in (r.entry, "all"):
+            groups.setdefault((entry, r.spec.horizon, r.spec.planner), {}).setdefault(label, []).append(
+                (r.variant, r.spec.seed, rows[r.spec.key]))
+    print("| entry | H | form | runs | success [95 % Wilson] | rejected plans (sum / max) | off-road steps | "
+          "collision steps | cost ratio to the hard form, median |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (entry, H, planner), forms in sorted(groups.items(), key=lambda kv: kv[0][0] == "all"):  # stable: "all" last
+        hard = {(v, s): row["total_cost"] for v, s, row in forms[planner]}
+        for label, items in forms.items():
+            rs = [row for _, _, row in items]
+            ok = sum(int(r["collisions"] == 0 and r["margin_violations"] == 0 and r["off_road"] == 0
+                         and r["failures"] == 0) for r in rs)
+            lo, hi = suite.wilson_interval(ok, len(rs))
+            ratios = [row["total_cost"] / hard[(v, s)] for v, s, row in items if hard.get((v, s), 0) > 0]
+            print(f"| {entry} | {H} | {label} | {len(rs)} | {ok / len(rs):.2f} [{lo:.2f}, {hi:.2f}] | "
+                  f"{sum(r['failures'] for r in rs)} / {max(r['failures'] for r in rs)} | "
+                  f"{sum(r['off_road'] for r in rs)} | {sum(r['collisions'] for r in rs)} | "
+                  f"{np.median(ratios):.3f} |")
+
+
+if __name__ == "__main__":
+    main()
