@@ -2,7 +2,8 @@
 
 `run_suite` draws K evaluation variants of each suite entry (`SUITE`: the five families,
 `cut_in` and `oncoming` once more with constant-velocity prediction, and `overtake` with
-plant disturbances), builds one `enkmp.sweep.RunSpec` per planner x H x N x variant x seed
+plant disturbances), builds one `enkmp.sweep.RunSpec` per planner x form (`forms`: ipopt and
+sqp_rti hard and L1-slacked) x H x N x variant x seed
 and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs again).
 `suite_rows` turns the stored runs into the statistics, per entry and over all:
 
@@ -19,7 +20,8 @@ The default size (`DEFAULT_VARIANTS` = 2 variants x `DEFAULT_SEEDS` = 1 seed x 8
 `DEFAULT_STEPS` = 150 steps = 2,400 planning steps per planner) is sized from the measured
 one-process speeds (Ipopt ~0.55 s per step at H = 40, particle N = 200 ~80 ms, EnKS ~20 ms,
 MPPI ~15 ms, random shooting ~10 ms, ~4 ms of problem building per step): about 28 minutes
-with one worker on a 2-core machine, nearly all of it Ipopt's.
+with one worker on a 2-core machine, nearly all of it Ipopt's (measured before the slacked forms:
+Ipopt's second form about doubles it).
 
 Tuning never sees these variants: they are the "eval" split of `scenarios.variants`
 (variant seeds 0..999), the tuner draws the "tune" split (1000..1999).
@@ -57,7 +59,8 @@ CV = {"prediction": "constant_velocity"}
 SUITE_OPTIONS = {"ipopt": {"max_cpu_time": 1.0}}
 # The gradient planners run in both forms practitioners use: hard state constraints (their
 # default) and L1-slacked ones (`slack`, acados' exact penalty) at the weight docs/planners.md
-# suggests; the slacked form's rows read "<planner>+slack".
+# suggests; the slacked form's rows read "<planner>+slack". Their cost ratio, like every row's,
+# is to hard Ipopt's (scripts/slack_forms.py pairs each form with its own hard form).
 SLACKED = ("ipopt", "sqp_rti")
 SLACK_WEIGHT = 1e4
 SUITE = (

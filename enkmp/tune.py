@@ -187,6 +187,20 @@ def _entry(summaries: list[dict]) -> dict:
                if any(i is not None for i in iterations) else {})}
 
 
+def _order(entries: list[dict], exhaustive: bool) -> list[dict]:
+    """Trials best first by `rank`. For a grid of discrete solver options (which change speed
+    more than cost) those as safe as the best and within 0.1 % of its cost come first, fewest
+    iterations per step first (a count, not a timing): a 1e-6 cost difference does not pick a
+    setting that takes 3x the iterations."""
+    ordered = sorted(entries, key=lambda h: (rank(h), h["trial"]))
+    if exhaustive and ordered and "mean_iterations" in ordered[0]:
+        best = ordered[0]
+        close = [h for h in ordered if h["unsafe"] == best["unsafe"] and h["cost"] <= best["cost"] * 1.001]
+        close.sort(key=lambda h: (h["mean_iterations"], h["trial"]))
+        ordered = close + [h for h in ordered if h not in close]
+    return ordered
+
+
 def _plain(value):
     return value.item() if isinstance(value, np.generic) else value
 
@@ -237,9 +251,13 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     study = optuna.create_study(direction="minimize", sampler=sampler)
     code = solvers.code_defaults(planner)
     if not exhaustive:
-        # the first trial is the planner's code defaults (clipped into the space): the search can
-        # only improve on what the planner would run untuned, for every planner alike
-        study.enqueue_trial({name: min(max(code[name], p.low), p.high) for name, p in space.items() if name in code})
+        # the first trial is the planner's code defaults: the search can only improve on what the
+        # planner would run untuned, for every planner alike (a space must hold them)
+        outside = [name for name, p in space.items() if not p.choices and name in code and not p.low <= code[name] <= p.high]
+        if outside:
+            raise TuneError(f"tune: the code default of {outside[0]} ({code[outside[0]]!r}) is outside its space "
+                            f"{space[outside[0]].describe()}")
+        study.enqueue_trial({name: code[name] for name in space if name in code})
     history = []
     bar = None
     if progress:
@@ -264,20 +282,15 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     finally:
         if bar is not None:
             bar.close()
-    ordered = sorted(history, key=lambda h: (rank(h), h["trial"]))
-    if exhaustive and "mean_iterations" in ordered[0]:
-        # discrete solver options change speed more than cost: among the safe ones within 0.1 % of
-        # the best cost, those with the fewest iterations per step (a count, not a timing) first
-        best = ordered[0]
-        close = [h for h in ordered if h["unsafe"] == best["unsafe"] and h["cost"] <= best["cost"] * 1.001]
-        close.sort(key=lambda h: (h["mean_iterations"], h["trial"]))
-        ordered = close + [h for h in ordered if h not in close]
+    ordered = _order(history, exhaustive)
     candidates = []
     for h in ordered:
         if len(candidates) < rescore and h["options"] not in [c["options"] for c in candidates]:
             candidates.append(h)
-    defaults_trial = next((h for h in history if all(h["options"][k] == code.get(k) for k in h["options"])), None)
-    if rescore and defaults_trial is not None and defaults_trial not in candidates:
+    # the code defaults: the enqueued trial 0 of a search, the matching point of a grid
+    defaults_trial = history[0] if not exhaustive else next(
+        (h for h in history if all(h["options"][k] == code.get(k) for k in h["options"])), None)
+    if rescore and defaults_trial is not None and defaults_trial["options"] not in [c["options"] for c in candidates]:
         candidates.append(defaults_trial)
     rescored = []
     for h in candidates:
@@ -286,7 +299,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         rescored.append({"trial": h["trial"], "options": h["options"], "search": {"cost": h["cost"], "unsafe": h["unsafe"]},
                          **_entry(summaries), "per_horizon": per_horizon})
     if rescored:
-        chosen = min(rescored, key=lambda r: (rank(r), r["trial"]))
+        chosen = _order(rescored, exhaustive)[0]
         by_horizon = {H: min(rescored, key=lambda r: (rank(r["per_horizon"][H]), r["trial"]))["trial"]
                       for H in map(str, horizons)}
     else:

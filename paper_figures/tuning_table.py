@@ -53,9 +53,11 @@ def row(record: dict) -> str:
     name = f"`{record['planner']}`" + (f" ({_settings(fixed)})" if fixed else "")
     if "score" not in record:  # a record of the old protocol: 100 per unsafe step in the objective
         chosen = next(h for h in history if h["options"] == record["options"])
-        default = f"{_settings(first['options'])}: {first['objective']:,.1f} ({sum(first['unsafe_steps'])} unsafe)"
+        default = (f"{_settings(first['options'])}: penalised objective {first['objective']:,.1f} "
+                   f"({sum(first['unsafe_steps'])} unsafe)")
         tuned = ("unchanged (no trial beat the code defaults)" if chosen is first else
-                 f"{_settings(chosen['options'])}: {chosen['objective']:,.1f} ({sum(chosen['unsafe_steps'])} unsafe)")
+                 f"{_settings(chosen['options'])}: penalised objective {chosen['objective']:,.1f} "
+                 f"({sum(chosen['unsafe_steps'])} unsafe)")
         budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seed 0, penalty 100 per unsafe step"
         return f"| {name} | {space} | {budget} | {default} | {tuned} | not re-scored |"
     chosen = next(h for h in history if h["trial"] == record["chosen_trial"])

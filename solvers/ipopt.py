@@ -464,8 +464,9 @@ class Ipopt:
     slacks with linear weights zl = zu = w): every binding output becomes g <= s, s >= 0,
     with w sum(s) added to the objective (`_NLP`); the control bounds stay hard. For w above
     the constraints' largest multiplier the solution is the hard one wherever that is
-    feasible (Han and Mangasarian, Math. Prog., 1979); where it is not, the plan of least
-    weighted violation (sum of the slacks) instead of a failed solve.
+    feasible (Han and Mangasarian, Math. Prog., 1979); where it is not, the minimiser of
+    cost + w sum(s) (close to the least violation for w large against the cost's pull)
+    instead of a failed solve.
 
     max_iter:      Ipopt iteration limit.
     max_cpu_time:  Ipopt's CPU-time limit (s); CPU, not wall-clock, time.

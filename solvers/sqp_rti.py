@@ -307,7 +307,8 @@ class SQPRTI:
                  rows become g + G dz <= s, s >= 0, with w sum(s) in its cost (`_QP`); the
                  control bounds stay hard. For w above the constraints' largest multiplier
                  a feasible QP's step is the hard one; an infeasible one still gives the
-                 step of least weighted violation instead of a failed QP. 0 (the default):
+                 step that minimises cost + w sum(s) (close to the least violation for large w)
+                 instead of a failed QP. 0 (the default):
                  hard constraints, the QP without slacks. Suggested: 1e4
                  (docs/planners.md). ``Plan.info["max_slack"]`` then holds the largest slack
                  of the QP that gave the plan (on a constraint-free step, 0).

@@ -95,6 +95,28 @@ def test_the_choice_is_the_best_safe_trial_on_the_re_score(monkeypatch):
     assert without["chosen_trial"] == 2  # no re-score: the search's best safe trial
 
 
+def test_a_grid_of_solver_options_keeps_the_fewest_iterations_among_equal_costs(monkeypatch):
+    """Ipopt's grid: costs equal to 1e-6 (on the search and on the re-score) do not pick a
+    setting that takes 3x the iterations; a 1 % cheaper one does win."""
+    iterations = {(True, "adaptive"): 2.2, (False, "adaptive"): 6.3, (True, "monotone"): 4.2, (False, "monotone"): 7.8}
+
+    def episodes(planner, options, training, steps, horizons, ensemble, seeds=(0,)):
+        key = (options["dual_warm_start"], options["mu_strategy"])
+        cost = 817.03 - (1e-6 if key == (False, "monotone") else 0.0) - (cheaper.get(key, 0.0))
+        return [{"total_cost": cost, "collisions": 0, "margin_violations": 0, "off_road": 0, "failures": 0,
+                 "mean_solve_time_s": 0.0, "mean_iterations": iterations[key], "variant": training[0][0],
+                 "horizon": H, "seed": 0} for H in horizons]
+
+    monkeypatch.setattr(tuning, "_episodes", episodes)
+    cheaper = {}
+    for rescore in (0, 5):
+        record = tuning.tune("ipopt", trials=1, **dict(SMALL, steps=2, horizons=(8,), rescore=rescore))
+        assert record["options"] == {"dual_warm_start": True, "mu_strategy": "adaptive"}, rescore
+    cheaper = {(False, "adaptive"): 10.0}  # 1.2 % cheaper: cost decides
+    record = tuning.tune("ipopt", trials=1, **dict(SMALL, steps=2, horizons=(8,), rescore=5))
+    assert record["options"] == {"dual_warm_start": False, "mu_strategy": "adaptive"}
+
+
 def test_an_optimum_on_the_edge_of_its_space_is_flagged():
     space = {"a": tuning.Param(1e-3, 1e-1, log=True), "b": tuning.Param(0.0, 1.0), "c": tuning.Param(choices=(1, 2))}
     assert tuning.on_edge({"a": 0.095, "b": 0.5, "c": 1}, space) == ["a"]
