@@ -14,6 +14,16 @@
 The lanelet network and the obstacles' occupancies are those of the CommonRoad file a
 scenario was imported from, or of `scenarios.commonroad.to_commonroad(scenario)` otherwise.
 
+Time: enkmp's step k is the time k * dt after the episode's start, the planning problem's
+initial time step t0, so the checker reads the file at time step t0 + k * dt / dt_file
+(`file_step`), with dt the scenario's and dt_file the file's time step size (a highD file: t0 =
+116, dt_file = 0.04 s). Where that is a whole time step (within 1e-6) the obstacle is the file's
+occupancy there (`occupancy_at_time`); where it falls between two, its rectangle is interpolated
+linearly between the two neighbouring occupancies (centre, and heading the short way round),
+which is what the importer gives the planner (`scenarios.commonroad.TrackedVehicle.at`); an
+obstacle without an occupancy at either neighbour is absent. `checker_obstacles` returns the
+rectangles the checker uses.
+
 Agreement at the boundary: enkmp counts contact at gap <= 0, the checker an overlap (pycrcc
 counts exact touching as contact too). A step where the two differ, enkmp's smallest gap is
 at most `TOUCH_TOL` (1e-9 m) and the checker's verdict flips when the ego's half-extents grow or
@@ -29,11 +39,14 @@ Counts are over the T+1 states x_0..x_T, like `summarize`.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 TOUCH_TOL = 1e-9
 ROAD_TOL = 1e-3
 BUFFER = 5e-5
+STEP_TOL = 1e-6   # file time steps: how close t0 + k * dt / dt_file must be to a whole step to be read there
 
 
 def _require():
@@ -53,13 +66,64 @@ def _road_polygons(network):
     return pycrcc.Util.lane_polygons_postprocess(group, BUFFER, False)
 
 
-def _occupancy_box(occupancy):
-    import commonroad_dc.pycrcc as pycrcc
+def _commonroad_of(scenario, commonroad, steps: int):
+    if commonroad is None:
+        commonroad = getattr(scenario, "commonroad", None)
+    if commonroad is None:
+        from scenarios.commonroad import to_commonroad
 
-    if occupancy is None:
+        commonroad = to_commonroad(scenario, steps=max(steps, 1))
+    return commonroad
+
+
+def time_base(scenario, commonroad) -> tuple[int, float]:
+    """(t0, dt_file): the initial time step of the planning problem the scenario plans for (the
+    one its import recorded, else the lowest ID) and the file's time step size."""
+    cr, problems = commonroad
+    info = getattr(scenario, "config", {}).get("commonroad", {})
+    chosen = info.get("planning_problem_id", min(problems.planning_problem_dict))
+    return int(problems.planning_problem_dict[chosen].initial_state.time_step), float(cr.dt)
+
+
+def file_step(scenario, commonroad, k) -> float:
+    """The file's time step (a float: it may fall between two) at enkmp's step k."""
+    t0, dt_file = time_base(scenario, commonroad)
+    return t0 + k * scenario.dt / dt_file
+
+
+def _rectangle(obstacle, step: float):
+    """[cx, cy, psi, length, width] of the obstacle's occupancy at file time `step` (interpolated
+    between whole steps), or None where it has none."""
+    def at(j):
+        occ = obstacle.occupancy_at_time(int(j))
+        if occ is None:
+            return None
+        c = occ.rect_center
+        return np.array([c.x, c.y, occ.orientation, occ.length, occ.width], dtype=float)
+
+    j = round(step)
+    if abs(step - j) <= STEP_TOL:
+        return at(j)
+    lo = math.floor(step)
+    a, b = at(lo), at(lo + 1)
+    if a is None or b is None:
         return None
-    c = occupancy.rect_center
-    return pycrcc.RectOBB(occupancy.length / 2, occupancy.width / 2, occupancy.orientation, c.x, c.y)
+    f = step - lo
+    turn = math.remainder(b[2] - a[2], 2 * math.pi)
+    return np.array([*(a[:2] + f * (b[:2] - a[:2])), a[2] + f * turn, a[3], a[4]])
+
+
+def checker_obstacles(scenario, k: int, commonroad=None) -> np.ndarray:
+    """(M, 5) [cx, cy, psi, length, width] of every dynamic obstacle of the file (by ID) as the
+    checker sees it at enkmp's step k (see the module docstring); NaN rows where absent."""
+    commonroad = _commonroad_of(scenario, commonroad, k)
+    step = file_step(scenario, commonroad, k)
+    out = np.full((len(commonroad[0].dynamic_obstacles), 5), np.nan)
+    for i, o in enumerate(sorted(commonroad[0].dynamic_obstacles, key=lambda o: o.obstacle_id)):
+        r = _rectangle(o, step)
+        if r is not None:
+            out[i] = r
+    return out
 
 
 def footprint_excess(scenario, x) -> float:
@@ -82,7 +146,8 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
     "collisions", "off_road" (enkmp's), "agree": bool, "collision_steps" / "off_road_steps":
     the steps where the two disagree beyond the tolerance ("off_road_detail": enkmp's road
     excess and the footprint's, `footprint_excess`, at each), "touching_steps": where they differ
-    only within it, "tolerance_m": {"touch", "road"}}.
+    only within it, "tolerance_m": {"touch", "road"}, "time": {"dt", "file_dt",
+    "initial_time_step", "interpolated"} (how enkmp's steps were mapped to the file's)}.
     """
     _require()
     import commonroad_dc.pycrcc as pycrcc
@@ -91,16 +156,15 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
     states = np.asarray(states, dtype=float)
     if states.ndim != 2 or states.shape[1] != 4 or not np.all(np.isfinite(states)):
         raise ValueError(f"verify_episode: states must be a finite (T+1, 4) array, got shape {states.shape}")
-    if commonroad is None:
-        commonroad = getattr(scenario, "commonroad", None)
-    if commonroad is None:
-        from scenarios.commonroad import to_commonroad
-
-        commonroad = to_commonroad(scenario, steps=max(len(states) - 1, 1))
+    commonroad = _commonroad_of(scenario, commonroad, len(states) - 1)
     cr = commonroad[0]
+    t0, dt_file = time_base(scenario, commonroad)
     road = _road_polygons(cr.lanelet_network)
     obstacles = sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id)
     hl, hw = scenario.ego_length / 2, scenario.ego_width / 2
+
+    def box(r):
+        return None if r is None else pycrcc.RectOBB(r[3] / 2, r[4] / 2, float(r[2]), float(r[0]), float(r[1]))
 
     def ego(x, grow=0.0):
         return pycrcc.RectOBB(hl + grow, hw + grow, float(x[2]), float(x[0]), float(x[1]))
@@ -115,7 +179,8 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
     mine_c, mine_r, theirs_c, theirs_r = [], [], [], []
     collision_steps, off_road_steps, touching, off_road_detail = [], [], [], []
     for k, x in enumerate(states):
-        boxes = [_occupancy_box(o.occupancy_at_time(k)) for o in obstacles]
+        step = file_step(scenario, commonroad, k)
+        boxes = [box(_rectangle(o, step)) for o in obstacles]
         gaps = np.asarray(scenario.footprint_gaps(x, k))
         mine = bool(gaps.size and gaps.min() <= 0.0)
         theirs = hits(boxes, x)
@@ -136,9 +201,12 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
         theirs_c.append(theirs)
         mine_r.append(off_mine)
         theirs_r.append(off_theirs)
+    on_file = file_step(scenario, commonroad, np.arange(len(states)))
     return {"steps": len(states), "cr_collisions": int(sum(theirs_c)), "cr_off_road": int(sum(theirs_r)),
             "collisions": int(sum(mine_c)), "off_road": int(sum(mine_r)),
             "agree": not collision_steps and not off_road_steps, "collision_steps": collision_steps,
             "off_road_steps": off_road_steps,
             "off_road_detail": off_road_detail, "touching_steps": sorted(set(touching)),
-            "tolerance_m": {"touch": TOUCH_TOL, "road": ROAD_TOL}}
+            "tolerance_m": {"touch": TOUCH_TOL, "road": ROAD_TOL},
+            "time": {"dt": float(scenario.dt), "file_dt": dt_file, "initial_time_step": t0,
+                     "interpolated": bool(np.any(np.abs(on_file - np.round(on_file)) > STEP_TOL))}}

@@ -4,10 +4,13 @@
     enkmp verify [--db results.db] [--run KEY ... | --all] [--scenario FILE.xml]
 
 Bad input exits 2 with one line, and nothing is written then; `verify` exits 1 when the
-checker and enkmp's metrics disagree on some run, 0 when they agree on all.
+checker and enkmp's metrics disagree on some run, 0 when they agree on all. What an imported
+CommonRoad file holds that enkmp does not honour is printed as ``enkmp: warning: ...`` lines.
 """
 from __future__ import annotations
 
+import sys
+import warnings
 from pathlib import Path
 
 from .common import UsageError, positive_int, writable_target
@@ -15,6 +18,25 @@ from .common import UsageError, positive_int, writable_target
 
 def _usage(exc) -> Exception:
     return UsageError(str(exc))
+
+
+def _load(spec: str):
+    """`scenarios.load(spec)`, its CommonRoad warnings printed as one ``enkmp: warning:`` line each."""
+    import scenarios
+    from scenarios.commonroad import CommonRoadWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CommonRoadWarning)
+        try:
+            scenario = scenarios.load(spec)
+        except ValueError as exc:
+            raise _usage(exc) from None
+    for w in caught:
+        if issubclass(w.category, CommonRoadWarning):
+            print(f"enkmp: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return scenario
 
 
 def _solution_path(out: str) -> Path:
@@ -61,25 +83,25 @@ def _scenario_of_run(record: dict, given):
 
 
 def cmd_export_commonroad(args) -> int:
-    import scenarios
-    from scenarios.commonroad import write_commonroad, write_sidecar, write_solution
+    from scenarios.commonroad import solution_for, write_commonroad, write_sidecar, write_solution
 
     writable_target(args.out, "OUT")
-    try:
-        scenario = scenarios.load(args.scenario)
-    except ValueError as exc:
-        raise _usage(exc) from None
-    states = controls = None
+    scenario = _load(args.scenario)
+    states = controls = solution = None
     steps = args.steps
     if args.run:
-        solution = Path(args.solution) if args.solution else _solution_path(args.out)
-        writable_target(str(solution), "--solution")
+        solution_file = Path(args.solution) if args.solution else _solution_path(args.out)
+        writable_target(str(solution_file), "--solution")
         with _open_store(args.db) as store:
             record = _run_record(store, args.run)
             _scenario_of_run(record, scenario)
             series = store.series(record["key"])
         states, controls = series["states"], series["controls"]
         steps = len(states) - 1
+        try:  # before anything is written: a run whose solution cannot be written writes nothing
+            solution = solution_for(scenario, states, controls)
+        except ValueError as exc:
+            raise _usage(exc) from None
     try:
         cr, problems = write_commonroad(scenario, args.out, steps)
     except ValueError as exc:
@@ -91,27 +113,25 @@ def cmd_export_commonroad(args) -> int:
           f"obstacles over time steps 0..{k_end}, planning problem {next(iter(problems.planning_problem_dict))} "
           f"(dt = {scenario.dt} s)")
     print(f"wrote {side}: the NMPC settings the CommonRoad file cannot carry (weights, bounds, d_min, H, steps, ego)")
-    if states is not None:
-        vehicle = scenario.config.get("vehicle") or "commonroad:2"
-        write_solution(states, controls, cr.scenario_id, scenario.dt, solution, int(vehicle.partition(":")[2]))
-        print(f"wrote {solution}: the ego's {len(states)} driven states of run {args.run[:12]} "
-              f"(KS trajectory, CommonRoad vehicle type {vehicle.partition(':')[2]}, cost function SM1)")
+    if solution is not None:
+        write_solution(solution, solution_file)
+        pps = solution.planning_problem_solutions[0]
+        written = pps.trajectory.state_list
+        against = (f"the source file {scenario.source}" if getattr(scenario, "commonroad", None) is not None
+                   else f"{args.out}; a made-up benchmark ID")
+        print(f"wrote {solution_file}: the ego's {len(states)} driven states of run {args.run[:12]} as a solution to "
+              f"{solution.scenario_id}, planning problem {pps.planning_problem_id} (of {against}): "
+              f"{len(written)} states at time steps {written[0].time_step}..{written[-1].time_step}, KS trajectory, "
+              f"CommonRoad vehicle type {pps.vehicle_type.value}, cost function SM1")
     return 0
 
 
 def cmd_verify(args) -> int:
-    import scenarios
-
     from enkmp.verify import verify_episode
 
     if not args.all and not args.run:
         raise _usage("verify: name runs with --run KEY (repeatable) or check every run with --all")
-    given = None
-    if args.scenario:
-        try:
-            given = scenarios.load(args.scenario)
-        except ValueError as exc:
-            raise _usage(exc) from None
+    given = _load(args.scenario) if args.scenario else None
     store = _open_store(args.db)
     rows = []
     with store:
@@ -125,6 +145,11 @@ def cmd_verify(args) -> int:
             except ValueError as exc:
                 raise _usage(exc) from None
             rows.append((record, report))
+    for t in sorted({tuple(r["time"].items()) for _, r in rows}):
+        t = dict(t)
+        if t["dt"] != t["file_dt"] or t["initial_time_step"] != 0:
+            print(f"enkmp step k is file time step {t['initial_time_step']} + k * {t['dt']:g} / {t['file_dt']:g}"
+                  + (" (obstacles interpolated between the file's time steps)" if t["interpolated"] else ""))
     head = f"{'run':<12}  {'planner':<28} {'states':>6}  {'collisions enkmp/cr':>19}  {'off road enkmp/cr':>17}  verdict"
     print(head)
     for record, r in rows:
@@ -150,7 +175,8 @@ def add_commands(sub) -> None:
     ex.add_argument("out", help="CommonRoad scenario file to write (.xml)")
     ex.add_argument("--steps", type=positive_int, default=None, help="obstacle trajectories cover steps + horizon (default: the scenario's)")
     ex.add_argument("--db", default="results.db", help="results store of --run (default: results.db)")
-    ex.add_argument("--run", default=None, metavar="KEY", help="also write this stored run's ego trajectory as a solution")
+    ex.add_argument("--run", default=None, metavar="KEY", help="also write this stored run's ego trajectory as a CommonRoad solution "
+                    "(to the source file's benchmark ID and planning problem when SCENARIO is a CommonRoad file)")
     ex.add_argument("--solution", default=None, help="solution file (default: OUT with .solution before the suffix)")
     ex.set_defaults(func=cmd_export_commonroad)
 

@@ -8,6 +8,14 @@ predecessors along the road), every obstacle vehicle a
 (so that a re-import predicts exactly what the original did), and a planning problem with the
 ego's initial state and a goal region over the last 20 m of the road. Arcs are sampled so that
 the chord sagitta stays below `CHORD_TOL` (0.1 mm); coordinates are written with 10 decimals.
+An export's benchmark ID is the made-up ``ZAM_enkmp-1`` (`EXPORT_MAP`), its planning problem PROBLEM_ID.
+
+Solutions (`solution_for`, `solution_of`, `write_solution`): a driven episode as a KS trajectory
+of the CommonRoad vehicle type the ego was (`vehicle_type_of`: its length, width, lf and lr; an
+ego that is none of the four types is refused). A run on an imported file names that file's
+benchmark ID and planning problem and lies on its time steps (from the planning problem's initial
+time step, one state per file step; the file's dt must be a whole multiple of the run's); any
+other run names the export's made-up IDs.
 
 Import (`load_commonroad`, reached through ``scenarios.load("file.xml")``): a road-following
 scenario. The route starts at the lanelet holding the planning problem's initial position and
@@ -21,11 +29,22 @@ reason: an intersection or merge (a route lanelet with several successors or pre
 lane without an adjacent same-direction lane, lanes that end or split, a route that cannot be
 fitted, obstacles that are not rectangles with a trajectory.
 
+Time: enkmp's step k (k * dt after the start, dt the sidecar's or SCHEMA's 0.1 s, whatever
+the file's) is the file's time step t0 + k * dt / dt_file, t0 the planning problem's initial time
+step (a highD file starts at 116): file time step j is enkmp step (j - t0) * dt_file / dt. States
+before t0 are not read (an obstacle gone by t0 is left out).
+
 Dynamic obstacles become the vehicles the planner is given, exactly: their states are
-interpolated linearly in time (at CommonRoad's time steps they are exact) and an obstacle is
+interpolated linearly in time (at the file's time steps they are exact) and an obstacle is
 absent before its first and after its last state (parked far away: no constraint, no gap).
 Constant-velocity extrapolation past the end of a trajectory is not implemented yet. The
 lane-change rule of `Scenario.reference_at` reads each obstacle's lane at its first state.
+
+What the file holds and the scenario cannot honour (`unhonoured`: other planning problems,
+traffic lights and signs, stop lines, solid markings between the route's lanes, obstacles that are
+not road vehicles, environment and phantom obstacles, lanelets off the route) is named in a
+`CommonRoadWarning` each and listed in ``config["commonroad"]["warnings"]``; the goal region is
+not read (the ego follows the route at its reference speed).
 
 The NMPC settings (dt, steps, horizon, weights, bounds, d_min, reference speed, lane-change
 thresholds, the ego's size and axle distances or ``vehicle = "commonroad:N"``) are the defaults of
@@ -42,6 +61,7 @@ import math
 import os
 import tempfile
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,7 +72,7 @@ from .errors import ScenarioError
 from .road import Road
 from .scenario import SCHEMA, Scenario, parse
 from .traffic import Traffic
-from .vehicle_catalog import vehicle_parameters  # noqa: F401  (scenarios.commonroad.vehicle_parameters, as before)
+from .vehicle_catalog import vehicle_parameters
 
 FIT_TOL = 0.05        # m: the largest deviation of a lanelet bound from the fitted road
 CHORD_TOL = 1e-4      # m: the largest sagitta of an exported arc's polyline
@@ -61,7 +81,14 @@ GOAL_LENGTH = 20.0    # m: the goal region covers the road's last GOAL_LENGTH me
 DECIMALS = 10         # written per coordinate (CommonRoad truncates, it does not round)
 ABSENT = 1e6          # m: where an obstacle sits outside its trajectory's time span
 LANELET_ID, OBSTACLE_ID, PROBLEM_ID = 1, 10_000, 90_000
+EXPORT_MAP = "enkmp"  # an export's made-up benchmark ID: ZAM_enkmp-1
 SIDECAR_SUFFIX = ".enkmp.toml"
+VEHICLE_TOL = 1e-6    # m: the ego's size and axle distances must match a CommonRoad vehicle type's within this
+STEP_TOL = 1e-6       # time steps: how close to a whole file time step an enkmp step must fall to be on it
+
+
+class CommonRoadWarning(UserWarning):
+    """An imported CommonRoad file holds something the enkmp scenario does not honour."""
 
 
 def require():
@@ -139,7 +166,7 @@ def to_commonroad(scenario, steps: int | None = None):
 
     steps = scenario.steps if steps is None else steps
     K = steps + scenario.horizon
-    cr = CRScenario(dt=scenario.dt, scenario_id=ScenarioID(map_name="enkmp"))
+    cr = CRScenario(dt=scenario.dt, scenario_id=ScenarioID(map_name=EXPORT_MAP))
     for lanelet in lanelets_of(scenario.road):
         cr.lanelet_network.add_lanelet(lanelet)
     track = scenario.obstacles_at(np.arange(K + 1))  # (K+1, M, 4)
@@ -239,11 +266,35 @@ def write_sidecar(scenario, path, steps: int | None = None) -> Path:
     return side
 
 
-def solution_of(states, controls, scenario_id, dt: float, vehicle_type: int = 2):
-    """A CommonRoad `Solution`: the ego's driven states (T+1, 4) [px, py, psi, v] as a kinematic
-    single-track (KS) trajectory of CommonRoad vehicle type `vehicle_type` (the format names one
-    of its four cars; 2, the BMW 320i, unless the scenario said ``vehicle = "commonroad:N"``),
-    steering angle from the applied controls (T, 2) [a, delta] (the last state repeats the last one)."""
+def vehicle_type_of(scenario) -> int:
+    """The CommonRoad vehicle type (1..4, commonroad-vehicle-models) the ego drove as: the one whose
+    length, width, a and b equal the ego's length, width and the plant's lf and lr within
+    VEHICLE_TOL. A solution names its vehicle type, and names none the ego was not: an ego that is
+    no CommonRoad vehicle is refused with a ScenarioError naming its figures."""
+    mine = {"length": float(scenario.ego_length), "width": float(scenario.ego_width),
+            "lf": float(scenario.plant.lf), "lr": float(scenario.plant.lr)}
+    for n in (1, 2, 3, 4):
+        theirs = vehicle_parameters(f"commonroad:{n}", scenario.source)
+        if all(abs(mine[k] - theirs[k]) <= VEHICLE_TOL for k in mine):
+            return n
+    figures = ", ".join(f"{k} {v:g} m" for k, v in mine.items())
+    raise ScenarioError(f"scenario {scenario.source}: a CommonRoad solution names the vehicle type the ego drove as, "
+                        f"and this ego ({figures}) is none of CommonRoad's types 1..4 (type 2, the BMW 320i, is "
+                        "4.508 x 1.61 m): drive as one with vehicle = \"commonroad:N\" in the scenario or its sidecar "
+                        "(and no disturbance.wheelbase_factor)")
+
+
+def solution_of(states, controls, scenario_id, dt: float, vehicle_type: int = 2, planning_problem_id: int = PROBLEM_ID,
+                initial_time_step: int = 0, file_dt: float | None = None):
+    """A CommonRoad `Solution` to planning problem `planning_problem_id` of scenario `scenario_id`:
+    the ego's driven states (T+1, 4) [px, py, psi, v] at enkmp's steps (dt s apart) as a kinematic
+    single-track (KS) trajectory of CommonRoad vehicle type `vehicle_type`, steering angle from
+    the applied controls (T, 2) [a, delta] (the last state repeats the last one).
+
+    The trajectory lies on the scenario's own time steps: state k is written at time step
+    initial_time_step + k * dt / file_dt (file_dt: the scenario's time step size, dt by default).
+    file_dt must be a whole multiple m of dt (then every m-th state is written); otherwise the
+    driven states do not lie on the scenario's time steps and a ScenarioError names both dts."""
     from commonroad.common.solution import CostFunction, PlanningProblemSolution, Solution, VehicleModel, VehicleType
     from commonroad.scenario.state import KSState
     from commonroad.scenario.trajectory import Trajectory
@@ -251,26 +302,48 @@ def solution_of(states, controls, scenario_id, dt: float, vehicle_type: int = 2)
     states, controls = np.asarray(states, dtype=float), np.asarray(controls, dtype=float)
     if states.ndim != 2 or states.shape[1] != 4 or controls.shape != (len(states) - 1, 2):
         raise ValueError(f"solution_of: states must be (T+1, 4) and controls (T, 2), got {states.shape} and {controls.shape}")
+    file_dt = float(dt if file_dt is None else file_dt)
+    m = round(file_dt / dt)
+    if m < 1 or abs(file_dt / dt - m) > STEP_TOL:
+        raise ScenarioError(f"solution: the CommonRoad file's time step size dt = {file_dt:g} s is not a whole multiple of "
+                            f"the run's dt = {dt:g} s, so the driven states do not lie on the file's time steps; run with "
+                            f"dt = {file_dt:g} s or a whole fraction of it (sidecar dt, with model = \"bicycle\" "
+                            "unless it is the NN model's 0.1 s)")
     delta = np.append(controls[:, 1], controls[-1, 1] if len(controls) else 0.0)
-    trajectory = Trajectory(0, [KSState(time_step=k, position=states[k, :2].copy(), steering_angle=float(delta[k]),
-                                        velocity=float(states[k, 3]), orientation=float(states[k, 2]))
-                                for k in range(len(states))])
-    pps = PlanningProblemSolution(PROBLEM_ID, VehicleModel.KS, VehicleType(vehicle_type), CostFunction.SM1, trajectory)
+    ks = range(0, len(states), m)
+    trajectory = Trajectory(initial_time_step, [
+        KSState(time_step=initial_time_step + j, position=states[k, :2].copy(), steering_angle=float(delta[k]),
+                velocity=float(states[k, 3]), orientation=float(states[k, 2])) for j, k in enumerate(ks)])
+    pps = PlanningProblemSolution(int(planning_problem_id), VehicleModel.KS, VehicleType(vehicle_type), CostFunction.SM1,
+                                  trajectory)
     return Solution(scenario_id, [pps])
 
 
-def write_solution(states, controls, scenario_id, dt: float, path, vehicle_type: int = 2) -> None:
-    """Write `solution_of(...)` as a CommonRoad solution XML file to `path`, atomically."""
+def solution_for(scenario, states, controls):
+    """The CommonRoad `Solution` of an episode driven on `scenario` (`solution_of`): for a scenario
+    imported from a CommonRoad file, to that file's benchmark ID and planning problem, on its
+    time steps (from the planning problem's initial time step, at the file's dt); for any other,
+    to the made-up benchmark ID ``ZAM_enkmp-1`` and planning problem PROBLEM_ID (90000) that
+    `to_commonroad` writes. The vehicle type is `vehicle_type_of(scenario)` (refused if none)."""
+    require()
+    from commonroad.scenario.scenario import ScenarioID
+
+    vehicle = vehicle_type_of(scenario)
+    source = getattr(scenario, "commonroad", None)
+    if source is None:
+        return solution_of(states, controls, ScenarioID(map_name=EXPORT_MAP), scenario.dt, vehicle)
+    info = scenario.config["commonroad"]
+    return solution_of(states, controls, source[0].scenario_id, scenario.dt, vehicle, info["planning_problem_id"],
+                       info["initial_time_step"], source[0].dt)
+
+
+def write_solution(solution, path) -> None:
+    """Write a CommonRoad `Solution` (`solution_of`, `solution_for`) as solution XML to `path`, atomically."""
     require()
     from commonroad.common.solution import CommonRoadSolutionWriter
 
-    writer = CommonRoadSolutionWriter(solution_of(states, controls, scenario_id, dt, vehicle_type))
-    path = Path(path)
-
-    def write(tmp):
-        Path(tmp).write_text(writer.dump())
-
-    _atomic(path, write)
+    writer = CommonRoadSolutionWriter(solution)
+    _atomic(Path(path), lambda tmp: Path(tmp).write_text(writer.dump()))
 
 
 # --- import: the route -----------------------------------------------------------------------
@@ -516,7 +589,10 @@ def _sidecar(path: Path) -> dict:
     return raw
 
 
-def _obstacle_tracks(cr, road: Road, dt: float, where: str) -> list:
+def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
+    """The file's dynamic obstacles as `TrackedVehicle`s on enkmp's clock: file time step j is
+    enkmp step (j - t0) * cr.dt / dt (t0: the planning problem's initial time step). States
+    before t0 are not read; an obstacle whose trajectory ends before t0 never shows and is left out."""
     from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
 
     if cr.static_obstacles:
@@ -533,10 +609,13 @@ def _obstacle_tracks(cr, road: Road, dt: float, where: str) -> list:
             if not hasattr(ob.prediction, "trajectory"):
                 raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has a set-based prediction, not a trajectory")
             states += list(ob.prediction.trajectory.state_list)
-        steps = np.array([s.time_step for s in states], dtype=float)
-        pos = np.array([np.asarray(s.position, dtype=float) for s in states])
-        psi = np.unwrap([float(s.orientation) for s in states])
-        vel = [getattr(s, "velocity", None) for s in states]
+        states = [st for st in states if st.time_step >= t0]
+        if not states:
+            continue
+        steps = np.array([st.time_step for st in states], dtype=float)
+        pos = np.array([np.asarray(st.position, dtype=float) for st in states])
+        psi = np.unwrap([float(st.orientation) for st in states])
+        vel = [getattr(st, "velocity", None) for st in states]
         if any(v is None for v in vel):
             raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has states without a velocity")
         x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
@@ -544,8 +623,66 @@ def _obstacle_tracks(cr, road: Road, dt: float, where: str) -> list:
         lane = int(np.clip(np.round(float(e0) / road.lane_width + (road.lanes - 1) / 2), 0, road.lanes - 1))
         tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=float(shape.length),
                                      width=float(shape.width), obstacle_id=int(ob.obstacle_id),
-                                     times=tuple((steps * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist()))))
+                                     times=tuple(((steps - t0) * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist()))))
     return tracks
+
+
+def _listed(items, most: int = 8) -> str:
+    """Up to `most` items, comma-separated, and how many more."""
+    items = list(items)
+    return ", ".join(map(str, items[:most])) + (f" and {len(items) - most} more" if len(items) > most else "")
+
+
+def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
+    """What the CommonRoad file holds that an enkmp scenario cannot honour, one sentence each
+    (`load_commonroad` warns with each): other planning problems, traffic lights, traffic signs,
+    stop lines, solid markings between the route's lanes, obstacles that are not road vehicles,
+    environment and phantom obstacles, lanelets off the route."""
+    out = []
+    network = cr.lanelet_network
+    route = [lt for sec in sections for lt in sec]
+    others = sorted(set(problems.planning_problem_dict) - {problem_id})
+    if others:
+        out.append(f"planning problems {_listed(others)} are ignored: enkmp plans for planning problem {problem_id} "
+                   "(the lowest ID)")
+    if network.traffic_lights:
+        out.append(f"traffic lights {_listed(sorted(t.traffic_light_id for t in network.traffic_lights))} are ignored: "
+                   "enkmp stops for no light")
+    if network.traffic_signs:
+        def named(sign):
+            return " ".join(" ".join([e.traffic_sign_element_id.name, ",".join(e.additional_values)]).strip()
+                            for e in sign.traffic_sign_elements)
+
+        signs = [f"{t.traffic_sign_id} ({named(t)})" for t in sorted(network.traffic_signs, key=lambda t: t.traffic_sign_id)]
+        out.append(f"traffic signs {_listed(signs)} are ignored: enkmp drives at its reference speed and obeys no sign")
+    stops = [lt.lanelet_id for lt in route if lt.stop_line is not None]
+    if stops:
+        out.append(f"stop lines on lanelets {_listed(stops)} are ignored: enkmp does not stop")
+    solid = [f"{right.lanelet_id}|{left.lanelet_id}" for sec in sections for right, left in zip(sec, sec[1:])
+             if any(m is not None and "solid" in m.value
+                    for m in (right.line_marking_left_vertices, left.line_marking_right_vertices))]
+    if solid:
+        out.append(f"solid lane markings between lanelets {_listed(solid)} are ignored: enkmp changes lanes across them")
+    odd = [f"{ob.obstacle_id} ({ob.obstacle_type.value})" for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id)
+           if ob.obstacle_type not in _vehicle_types()]
+    if odd:
+        out.append(f"obstacles {_listed(odd)} are not road vehicles: enkmp treats each as a vehicle "
+                   "(its rectangle following its trajectory)")
+    for kind in ("environment_obstacle", "phantom_obstacle"):
+        ignored = getattr(cr, kind, None) or []
+        if ignored:
+            out.append(f"{kind.replace('_', ' ')}s {_listed(sorted(o.obstacle_id for o in ignored))} are ignored")
+    off = {lt.lanelet_id for lt in network.lanelets} - {lt.lanelet_id for lt in route}
+    if off:
+        out.append(f"lanelets {_listed(sorted(off))} are off the route and are no road to enkmp "
+                   "(enkmp verify's checker counts every lanelet as road)")
+    return out
+
+
+def _vehicle_types() -> frozenset:
+    from commonroad.scenario.obstacle import ObstacleType as T
+
+    return frozenset({T.CAR, T.TRUCK, T.BUS, T.TAXI, T.PRIORITY_VEHICLE, T.MOTORCYCLE, T.BICYCLE, T.PARKED_VEHICLE})
 
 
 def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
@@ -564,8 +701,10 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         raise ScenarioError(f"scenario {where}: not a readable CommonRoad file ({type(exc).__name__}: {exc})") from None
     if not problems.planning_problem_dict:
         raise ScenarioError(f"scenario {where}: has no planning problem")
-    problem = problems.planning_problem_dict[min(problems.planning_problem_dict)]
+    problem_id = min(problems.planning_problem_dict)
+    problem = problems.planning_problem_dict[problem_id]
     init = problem.initial_state
+    t0 = int(init.time_step)
     x0 = np.array([*np.asarray(init.position, dtype=float), float(init.orientation), float(init.velocity)])
     network = cr.lanelet_network
     found = network.find_lanelet_by_position([x0[:2]])[0]
@@ -616,10 +755,15 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
                                 f"at reference speed {v_ref} m/s")
         raw["steps"] = min(SCHEMA[""]["steps"][0], room)
     config = parse(raw, where)
-    tracks = _obstacle_tracks(cr, road, config["dt"], where)
+    tracks = _obstacle_tracks(cr, road, config["dt"], t0, where)
+    notes = unhonoured(cr, problems, problem_id, sections)
+    for note in notes:
+        warnings.warn(f"scenario {where}: {note}", CommonRoadWarning, stacklevel=3)
     config["commonroad"] = {
         "sha256": hashlib.sha256(data).hexdigest(), "fit_tolerance_m": tol,
         "sidecar_sha256": hashlib.sha256(sidecar_of(path).read_bytes()).hexdigest() if side else None,
+        "benchmark_id": str(cr.scenario_id), "planning_problem_id": int(problem_id), "dt": float(cr.dt),
+        "initial_time_step": t0, "warnings": notes,
         "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
                                           "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}
     return CommonRoadScenario(config, where, tracks, x0, (cr, problems))

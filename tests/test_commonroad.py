@@ -48,9 +48,12 @@ def _offset(s, e):
     return p + np.asarray(e, dtype=float)[..., None] * np.column_stack([-np.sin(th), np.cos(th)])
 
 
-def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0), (60.0, 1, 10.0))):
+def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0), (60.0, 1, 10.0)), initial_time_step=0,
+              problem_id=1, extras=None):
     """Write a two-lane road (one lanelet per lane over the whole curve, or two sections when
-    `successors_of_first` asks for a fork) with obstacles (s, lane, speed) to `path`."""
+    `successors_of_first` asks for a fork) with obstacles (s, lane, speed) over time steps 0..199
+    and a planning problem (benchmark ID ZAM_test-1) starting at `initial_time_step` to `path`;
+    `extras(scenario, problems)` may add to them before they are written."""
     from commonroad.common.common_lanelet import LaneletType
     from commonroad.common.file_writer import CommonRoadFileWriter
     from commonroad.common.util import FileFormat, Interval
@@ -98,12 +101,31 @@ def _write_cr(path, successors_of_first=None, lanes=2, obstacles=((20.0, 0, 8.0)
         shape = RectObstacleShape(width=1.8, length=4.5)
         sc.add_objects(DynamicObstacle(1000 + m, ObstacleType.CAR, shape, init, TrajectoryPrediction(Trajectory(1, states), shape)))
     p0 = _offset(np.array([5.0]), np.array([centre(0)]))[0]
-    init = InitialState(time_step=0, position=p0, orientation=0.0, velocity=10.0, acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
-    goal = GoalRegion([CustomState(time_step=Interval(0, 150))])
-    CommonRoadFileWriter(sc, PlanningProblemSet([PlanningProblem(1, init, goal)]), author="test", affiliation="test",
+    init = InitialState(time_step=initial_time_step, position=p0, orientation=0.0, velocity=10.0, acceleration=0.0,
+                        yaw_rate=0.0, slip_angle=0.0)
+    goal = GoalRegion([CustomState(time_step=Interval(initial_time_step, 150 + initial_time_step))])
+    problems = PlanningProblemSet([PlanningProblem(problem_id, init, goal)])
+    if extras is not None:
+        extras(sc, problems)
+    CommonRoadFileWriter(sc, problems, author="test", affiliation="test",
                          source="test", tags=set(), decimal_precision=8, file_format=FileFormat.XML).write_to_file(
         str(path), OverwriteExistingFile.ALWAYS)
     return path
+
+
+def _rewrite_dt(path, dt):
+    """The file at `path` with its time step size rewritten to `dt` (its states untouched), as a
+    user copies a scenario and edits its timeStepSize."""
+    text = path.read_text()
+    assert text.count('timeStepSize="0.1"') == 1
+    path.write_text(text.replace('timeStepSize="0.1"', f'timeStepSize="{dt}"'))
+    return path
+
+
+def _file_states(k_file, s0, lane, v):
+    """Positions (n, 2) of a `_write_cr` obstacle at the file's time steps k_file."""
+    sk = s0 + v * 0.1 * np.asarray(k_file, dtype=float)
+    return _offset(sk, np.full_like(sk, (lane - 0.5) * LANE))
 
 
 # --- round trip --------------------------------------------------------------------------------
@@ -303,31 +325,230 @@ def test_touching_within_tolerance_is_not_a_disagreement(overtake):
     assert not wrong["agree"] and wrong["collision_steps"] == [0]
 
 
-def test_verify_and_export_commands_read_a_stored_run(tmp_path, overtake, capsys):
-    from commonroad.common.solution import CommonRoadSolutionReader
-
+def _stored_run(db, scenario, steps=15, horizon=40):
+    """The key of a short random-shooting run on `scenario`, put in the results store `db`."""
     from enkmp.store import ResultsStore
     from enkmp.sweep import RunSpec, execute
 
-    db = tmp_path / "runs.db"
-    spec = RunSpec("overtake", overtake.config, overtake.source, "random_shooting", horizon=40, ensemble=20, steps=15)
+    spec = RunSpec(scenario.name, scenario.config, scenario.source, "random_shooting", horizon=horizon, ensemble=20,
+                   steps=steps)
     with ResultsStore(db) as store:
-        key = store.put(*execute(spec))
-        states = store.series(key)["states"]
-    report = verify_episode(overtake, states)
+        return store.put(*execute(spec))
+
+
+def _series(db, key):
+    from enkmp.store import ResultsStore
+
+    with ResultsStore(db) as store:
+        return store.series(key)
+
+
+def test_verify_and_export_commands_read_a_stored_run(tmp_path, capsys):
+    from commonroad.common.solution import CommonRoadSolutionReader
+
+    toml = tmp_path / "bmw.toml"  # a solution names the ego's vehicle type: the ego drives as the BMW 320i
+    toml.write_text((resources.files("scenarios") / "data" / "overtake.toml").read_text()
+                    .replace('name = "overtake"', 'name = "overtake"\nvehicle = "commonroad:2"', 1))
+    bmw = scenarios.load(str(toml))
+    db = tmp_path / "runs.db"
+    key = _stored_run(db, bmw)
+    states = _series(db, key)["states"]
+    report = verify_episode(bmw, states)
     assert main(["verify", "--db", str(db), "--all"]) == (0 if report["agree"] else 1)
     row = [line for line in capsys.readouterr().out.splitlines() if line.startswith(key[:12])]
     assert len(row) == 1
     assert f"{report['collisions']:>9} / {report['cr_collisions']:<7}  {report['off_road']:>8} / {report['cr_off_road']:<6}" in row[0]
     assert ("agree" if report["agree"] else "DISAGREE") in row[0]
     out_xml = tmp_path / "o.xml"
-    assert main(["export-commonroad", "overtake", str(out_xml), "--db", str(db), "--run", key]) == 0
+    assert main(["export-commonroad", str(toml), str(out_xml), "--db", str(db), "--run", key]) == 0
+    assert "to ZAM_enkmp-1, planning problem 90000" in capsys.readouterr().out
     solution = CommonRoadSolutionReader.open(str(tmp_path / "o.solution.xml"))
-    got = np.array([[*st.position, st.orientation, st.velocity] for st in solution.planning_problem_solutions[0].trajectory.state_list])
+    # A TOML-made scenario's solution names the made-up benchmark ID and planning problem of its export.
+    pps = solution.planning_problem_solutions[0]
+    assert (str(solution.scenario_id), pps.planning_problem_id, pps.vehicle_type.value) == ("ZAM_enkmp-1", 90000, 2)
+    assert (str(solution.scenario_id), pps.planning_problem_id) == (str(crio.to_commonroad(bmw)[0].scenario_id),
+                                                                   next(iter(crio.to_commonroad(bmw)[1].planning_problem_dict)))
+    got = np.array([[*st.position, st.orientation, st.velocity] for st in pps.trajectory.state_list])
     np.testing.assert_allclose(got, states, atol=1e-9)
+    assert [st.time_step for st in pps.trajectory.state_list] == list(range(len(states)))
     capsys.readouterr()
     assert main(["verify", "--db", str(db), "--run", "nosuchkey"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+# --- enkmp's time against the file's -----------------------------------------------------------
+OBSTACLES = ((20.0, 0, 8.0), (60.0, 1, 10.0))  # _write_cr's: (s, lane, speed)
+
+
+def test_a_file_at_0_2_s_is_read_on_enkmps_clock_by_the_import_and_by_verify(tmp_path, capsys):
+    from enkmp.verify import checker_obstacles
+
+    path = _rewrite_dt(_write_cr(tmp_path / "slow.xml"), 0.2)
+    sc = scenarios.load(str(path))
+    assert (sc.dt, sc.config["commonroad"]["dt"]) == (0.1, 0.2)
+    # The import: the file's time step j (0.2 j s) is enkmp's step 2 j (0.1 s each).
+    for m, obstacle in enumerate(OBSTACLES):
+        j = np.array([0, 5, 30, 99])
+        np.testing.assert_allclose(sc.obstacles_at(2 * j)[:, m, :2], _file_states(j, *obstacle), atol=1e-6)
+    # verify: the checker's rectangles are enkmp's obstacles at every step, on the file's time
+    # steps (even k) and between them (odd k, interpolated as the import does).
+    for k in range(0, 61):
+        theirs = checker_obstacles(sc, k)
+        np.testing.assert_allclose(theirs[:, :3], sc.obstacles_at(k)[:, :3], atol=1e-9, err_msg=f"step {k}")
+        np.testing.assert_array_equal(theirs[:, 3:], [[4.5, 1.8], [4.5, 1.8]])
+    # A contact made on purpose, 4 m behind the first vehicle at steps 21..31: both count it.
+    states = _lane_states(sc, lane=1, T=40)
+    k = np.arange(21, 32)
+    ob = sc.obstacles_at(k)[:, 0]
+    states[k, :3] = ob[:, :3] + np.column_stack([-4.0 * np.cos(ob[:, 2]), -4.0 * np.sin(ob[:, 2]), np.zeros(len(k))])
+    report = verify_episode(sc, states)
+    assert report["collisions"] == report["cr_collisions"] == 11
+    assert report["agree"] and report["collision_steps"] == []
+    assert report["time"] == {"dt": 0.1, "file_dt": 0.2, "initial_time_step": 0, "interpolated": True}
+
+
+def test_a_file_whose_planning_problem_starts_at_time_step_30(tmp_path):
+    from enkmp.verify import checker_obstacles
+
+    path = _write_cr(tmp_path / "late.xml", initial_time_step=30)
+    sc = scenarios.load(str(path))
+    assert sc.config["commonroad"]["initial_time_step"] == 30
+    # enkmp's step k is the file's time step 30 + k: the import reads the trajectories from there on.
+    for m, obstacle in enumerate(OBSTACLES):
+        k = np.array([0, 7, 50, 169])
+        np.testing.assert_allclose(sc.obstacles_at(k)[:, m, :2], _file_states(30 + k, *obstacle), atol=1e-6)
+        assert sc.vehicles[m].s == pytest.approx(obstacle[0] + obstacle[2] * 3.0, abs=crio.FIT_TOL)  # its state at 30
+    assert np.all(np.abs(sc.obstacles_at(170)[:, :2]) > 1e5)  # the file's last time step, 199, is enkmp's 169
+    for k in (0, 13, 100, 169, 170):
+        theirs, mine = checker_obstacles(sc, k), sc.obstacles_at(k)
+        present = np.abs(mine[:, 0]) < 1e5
+        np.testing.assert_allclose(theirs[present, :3], mine[present, :3], atol=1e-9)
+        assert np.all(np.isnan(theirs[~present]))
+    states = _lane_states(sc, lane=1, T=10)  # 4 m behind the first vehicle at step 5: both count the contact
+    ob = sc.obstacles_at(5)[0]
+    states[5, :3] = ob[:3] - [4.0 * np.cos(ob[2]), 4.0 * np.sin(ob[2]), 0.0]
+    report = verify_episode(sc, states)
+    assert report["collisions"] == report["cr_collisions"] == 1 and report["agree"]
+    # Both at once: a file at 0.2 s whose problem starts at 30: enkmp's step k is 30 + k / 2.
+    both = scenarios.load(str(_rewrite_dt(_write_cr(tmp_path / "both.xml", initial_time_step=30), 0.2)))
+    for k in (0, 1, 2, 17, 60):
+        np.testing.assert_allclose(checker_obstacles(both, k)[:, :3], both.obstacles_at(k)[:, :3], atol=1e-9)
+    np.testing.assert_allclose(both.obstacles_at(40)[0, :2], _file_states([50], *OBSTACLES[0])[0], atol=1e-6)
+
+
+# --- solutions -----------------------------------------------------------------------------------
+def test_a_solution_to_an_imported_file_names_its_benchmark_id_and_planning_problem(tmp_path, capsys):
+    from commonroad.common.solution import CommonRoadSolutionReader
+
+    path = _rewrite_dt(_write_cr(tmp_path / "late.xml", initial_time_step=30, problem_id=7), 0.2)
+    crio.sidecar_of(path).write_text('vehicle = "commonroad:2"\nsteps = 11\nhorizon = 10\n')
+    sc = scenarios.load(str(path))
+    db = tmp_path / "runs.db"
+    key = _stored_run(db, sc, steps=11, horizon=10)
+    series = _series(db, key)
+    out = tmp_path / "out" / "late.xml"
+    assert main(["verify", "--db", str(db), "--all", "--scenario", str(path)]) in (0, 1)
+    assert "enkmp step k is file time step 30 + k * 0.1 / 0.2 (obstacles interpolated" in capsys.readouterr().out
+    assert main(["export-commonroad", str(path), str(out), "--db", str(db), "--run", key]) == 0
+    assert f"to ZAM_test-1, planning problem 7 (of the source file {path})" in capsys.readouterr().out
+    solution = CommonRoadSolutionReader.open(str(tmp_path / "out" / "late.solution.xml"))
+    pps = solution.planning_problem_solutions[0]
+    assert (str(solution.scenario_id), pps.planning_problem_id, pps.vehicle_type.value) == ("ZAM_test-1", 7, 2)
+    # On the file's own time steps: from its initial time step 30, one per 0.2 s (every second state).
+    states = pps.trajectory.state_list
+    assert [st.time_step for st in states] == list(range(30, 36))
+    got = np.array([[*st.position, st.orientation, st.velocity, st.steering_angle] for st in states])
+    np.testing.assert_allclose(got[:, :4], series["states"][::2], atol=1e-9)
+    np.testing.assert_allclose(got[:, 4], series["controls"][::2, 1], atol=1e-12)
+    np.testing.assert_allclose(got[0, :4], sc.x0, atol=1e-9)  # the planning problem's initial state
+    # A file whose dt is no whole multiple of the run's: the driven states are not on its time steps.
+    with pytest.raises(scenarios.ScenarioError, match=r"dt = 0.15 s is not a whole multiple of the run's dt = 0.1 s"):
+        crio.solution_of(series["states"], series["controls"], solution.scenario_id, 0.1, 2, 7, 30, file_dt=0.15)
+
+
+def test_a_solution_names_no_vehicle_type_the_ego_was_not(tmp_path, overtake, capsys):
+    raw = tomllib.loads((resources.files("scenarios") / "data" / "overtake.toml").read_text())
+    raw["model"] = "bicycle"  # the NN model was trained for one wheelbase
+    for n in (1, 2, 3, 4):
+        assert crio.vehicle_type_of(scenarios.Scenario(scenarios.parse(dict(raw, vehicle=f"commonroad:{n}")))) == n
+    # The same figures typed in, without naming the vehicle: still the Vanagon.
+    vanagon = crio.vehicle_parameters("commonroad:3")
+    typed = dict(raw, ego=dict(raw["ego"], **vanagon))
+    assert crio.vehicle_type_of(scenarios.Scenario(scenarios.parse(typed))) == 3
+    # The BMW's size, driven with a longer wheelbase, is not the BMW.
+    longer = dict(raw, vehicle="commonroad:2", disturbance=dict(raw.get("disturbance", {}), wheelbase_factor=1.1))
+    with pytest.raises(scenarios.ScenarioError, match="none of CommonRoad's types"):
+        crio.vehicle_type_of(scenarios.Scenario(scenarios.parse(longer)))
+    with pytest.raises(scenarios.ScenarioError, match=r"length 4.5 m, width 1.8 m, lf 1.35 m, lr 1.35 m\) is none"):
+        crio.vehicle_type_of(overtake)
+    # The command refuses such a run's solution, with one line, and writes nothing.
+    db = tmp_path / "runs.db"
+    key = _stored_run(db, overtake, steps=3)
+    capsys.readouterr()
+    assert main(["export-commonroad", "overtake", str(tmp_path / "x" / "o.xml"), "--db", str(db), "--run", key]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "vehicle = \"commonroad:N\"" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+# --- what the importer cannot honour -------------------------------------------------------------
+def _unhonoured_extras(sc, problems):
+    """A traffic sign, a traffic light, a stop line, a solid marking between the two lanes, a
+    pedestrian, a second planning problem and a lanelet off the route."""
+    import copy
+
+    from commonroad.common.common_lanelet import LaneletType, LineMarking, StopLine
+    from commonroad.planning.planning_problem import PlanningProblem
+    from commonroad.scenario.lanelet import Lanelet
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.traffic_light import TrafficLight, TrafficLightCycle, TrafficLightCycleElement, TrafficLightState
+    from commonroad.scenario.traffic_sign import TrafficSign, TrafficSignElement, TrafficSignIDGermany
+
+    net = sc.lanelet_network
+    right, left = net.find_lanelet_by_id(10), net.find_lanelet_by_id(20)
+    right.line_marking_left_vertices = left.line_marking_right_vertices = LineMarking.SOLID
+    right.stop_line = StopLine(right.left_vertices[100], right.right_vertices[100], LineMarking.SOLID)
+    net.add_traffic_sign(TrafficSign(500, [TrafficSignElement(TrafficSignIDGermany.MAX_SPEED, ["20"])], {10},
+                                     np.array([30.0, -4.0])), {10})
+    cycle = TrafficLightCycle([TrafficLightCycleElement(TrafficLightState.GREEN, 10),
+                               TrafficLightCycleElement(TrafficLightState.RED, 10)])
+    net.add_traffic_light(TrafficLight(600, np.array([100.0, -4.0]), cycle), {10})
+    net.add_lanelet(Lanelet(left.left_vertices + [0, 50], left.center_vertices + [0, 50], left.right_vertices + [0, 50], 77,
+                            lanelet_type={LaneletType.COUNTRY}))
+    ob = sc.obstacle_by_id(1001)
+    sc.remove_obstacle(ob)
+    sc.add_objects(DynamicObstacle(1001, ObstacleType.PEDESTRIAN, ob.obstacle_shape, ob.initial_state, ob.prediction))
+    first = problems.planning_problem_dict[1]
+    problems.add_planning_problem(PlanningProblem(2, copy.deepcopy(first.initial_state), first.goal))
+
+
+UNHONOURED = ("planning problems 2 are ignored", "traffic lights 600 are ignored",
+              "traffic signs 500 (MAX_SPEED 20) are ignored", "stop lines on lanelets 10 are ignored",
+              "solid lane markings between lanelets 10|20 are ignored", "obstacles 1001 (pedestrian) are not road vehicles",
+              "lanelets 77 are off the route")
+
+
+def test_what_the_import_cannot_honour_is_named_in_a_warning(tmp_path, exported, capsys):
+    import warnings
+
+    path = _write_cr(tmp_path / "busy.xml", extras=_unhonoured_extras)
+    with pytest.warns(crio.CommonRoadWarning) as caught:
+        sc = scenarios.load(str(path))
+    messages = [str(w.message) for w in caught if issubclass(w.category, crio.CommonRoadWarning)]
+    assert len(messages) == len(UNHONOURED)
+    for text, message in zip(UNHONOURED, messages):
+        assert message.startswith(f"scenario {path}: {text}"), message
+    assert [f"scenario {path}: {note}" for note in sc.config["commonroad"]["warnings"]] == messages
+    # The commands print each as one line.
+    capsys.readouterr()
+    assert main(["export-commonroad", str(path), str(tmp_path / "again.xml")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == len(UNHONOURED) and all(line.startswith("enkmp: warning: scenario ") for line in err)
+    # A file with none of these, and enkmp's own export, load without a warning.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", crio.CommonRoadWarning)
+        for clean in (_write_cr(tmp_path / "clean.xml"), exported):
+            assert scenarios.load(str(clean)).config["commonroad"]["warnings"] == []
 
 
 # --- a CommonRoad vehicle's parameters ---------------------------------------------------------
