@@ -338,7 +338,8 @@ class Scenario:
     plant:      the simulated vehicle (the kinematic bicycle, lf and lr scaled by
                 ``disturbance.wheelbase_factor``).
     traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion.
-    prediction: what the planner is told about it ("exact" or "constant_velocity").
+    prediction: what the planner is told about it ("exact", "constant_velocity" or
+                "lane_constant_velocity"; `scenarios.traffic`).
     config:     the validated fields, defaults filled in (what makes two scenarios equal).
     vehicle_lengths, vehicle_widths: (M,) the obstacle vehicles' footprints (m).
 
@@ -358,6 +359,13 @@ class Scenario:
         self.noise_std = np.array(d["process_noise_std"], dtype=float)
         self.tyre_limit = d["tyre_limit"]
         self.prediction = config["prediction"]
+        if self.prediction == "lane_constant_velocity" and config.get("commonroad"):
+            # A CommonRoad file's obstacles follow recorded tracks that may leave the route the
+            # road was fitted to (other lanelets, or far away before and after their track):
+            # moving them along this road's lanes would put them where they are not.
+            raise ScenarioError(f"scenario {source}: field prediction = 'lane_constant_velocity' needs vehicles that "
+                                "drive along the road's lanes, which a CommonRoad file's obstacles need not; "
+                                "use 'exact' or 'constant_velocity'")
         self.ego_length, self.ego_width = e["length"], e["width"]
         self.reference_speed = e["reference_speed"]
         self.vehicles = tuple(Vehicle(**o) for o in config["obstacles"])
@@ -403,6 +411,8 @@ class Scenario:
         if self.prediction == "exact":
             s, n, ds, _ = self.traffic.road_coordinates(k + t)
             return s, n, ds[0]
+        if self.prediction == "lane_constant_velocity":
+            return self.traffic.lane_prediction(k, t)  # road coordinates already: no projection
         states = self.predicted_obstacles(k, H)
         s, n = self.road.project(states[..., :2])
         _, th, _ = self.road.frame(s[0])

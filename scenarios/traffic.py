@@ -20,6 +20,19 @@ Predictions (what the constraints and the reference see):
                        psi and v held (the usual baseline of prediction benchmarks, e.g.
                        Schoeller et al., "What the constant velocity model can teach us about
                        pedestrian motion prediction", RA-L 2020).
+    lane_constant_velocity
+                       each vehicle moved along the road from its road coordinates at
+                       step k, at its along-road speed then:
+                           s(k + t) = s(k) + (ds/dt)(k) t dt,   n(k + t) = n(k),
+                           heading = road heading at s(k + t) (+ pi when oncoming),
+                           v = (1 - kappa n) |ds/dt|   (the plane speed of that motion),
+                       so a lane-keeping vehicle's prediction is its exact future, also on
+                       a curve where the straight line of constant_velocity leaves the lane.
+                       n is held where it is now: a vehicle in mid lane change is predicted
+                       to go on at its current lateral offset, not to finish the change (the
+                       lane-following form of the constant-velocity baseline: it knows the
+                       road, not the manoeuvre). It needs vehicles that drive along the road
+                       (a `Traffic`); recorded tracks are refused.
 """
 from __future__ import annotations
 
@@ -28,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 BEHAVIOURS = ("lane_keep", "lane_change", "oncoming", "parked")
-PREDICTIONS = ("exact", "constant_velocity")
+PREDICTIONS = ("exact", "constant_velocity", "lane_constant_velocity")
 
 
 @dataclass(frozen=True)
@@ -106,12 +119,32 @@ class Traffic:
         speed = np.hypot(along, dn)
         return np.concatenate([p + n[..., None] * normal, psi[..., None], speed[..., None]], axis=-1)
 
+    def lane_prediction(self, k: int, steps: np.ndarray) -> tuple:
+        """The lane-constant-velocity prediction in road coordinates: s, n (T, M) at steps
+        k + steps (T,), and the along-road speed ds/dt (M,) at step k that it holds."""
+        s, n, ds, _ = self.road_coordinates(k)
+        t = np.asarray(steps, dtype=float)[:, None] * self.dt
+        return s + ds * t, np.broadcast_to(n, t.shape[:1] + n.shape), ds
+
     def predicted_states(self, k: int, steps: np.ndarray, prediction: str) -> np.ndarray:
         """(T, M, 4) what the planner is told about steps k + steps (T,): the truth, or the
-        constant-velocity extrapolation of the true state at step k."""
+        constant-velocity extrapolation of the true state at step k in a straight line or
+        along the lane (see the module docstring)."""
         steps = np.asarray(steps)
         if prediction == "exact":
             return self.states(k + steps)
+        if prediction == "lane_constant_velocity":
+            if not isinstance(self, Traffic):  # e.g. CommonRoad tracks, which need not follow the road
+                raise ValueError(f"prediction = {prediction!r} needs vehicles that drive along the road's lanes "
+                                 f"(scenarios.traffic.Traffic), not {type(self).__name__}")
+            s, n, ds = self.lane_prediction(k, steps)
+            p, th, kappa = self.road.frame(s)
+            normal = np.stack([-np.sin(th), np.cos(th)], axis=-1)
+            psi = th + np.where(self._dir < 0, np.pi, 0.0)
+            speed = (1 - kappa * n) * np.abs(ds)
+            return np.concatenate([p + n[..., None] * normal, psi[..., None], speed[..., None]], axis=-1)
+        if prediction != "constant_velocity":
+            raise ValueError(f"prediction = {prediction!r}: must be one of {', '.join(map(repr, PREDICTIONS))}")
         now = self.states(k)  # (M, 4)
         dist = now[:, 3] * self.dt * steps[:, None].astype(float)  # (T, M)
         heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], axis=-1)
