@@ -7,8 +7,13 @@ sqp_rti hard and L1-slacked) x H x N x variant x seed
 and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs again).
 `suite_rows` turns the stored runs into the statistics, per entry and over all:
 
-- success rate (no collision, margin violation, off-road state or failure) with its 95 %
-  Wilson score interval (Wilson, JASA 1927; Brown, Cai and DasGupta, Stat. Sci. 2001);
+- two verdicts per run, reported apart (`verdicts`), each as a rate with its 95 % Wilson
+  score interval (Wilson, JASA 1927; Brown, Cai and DasGupta, Stat. Sci. 2001): *safe*, no
+  collision, margin violation or off-road step (what the plant did), and *clean*, no rejected
+  plan (what the planner did: a step whose plan the closed loop did not apply and replaced
+  by a fallback); beside them the mean rejected plans per run with a seeded 95 %
+  percentile-bootstrap interval of the mean. One fallback step in 150 makes a run not clean,
+  not unsafe;
 - the paired cost ratio to the reference planner (Ipopt) at the same H on the same variant
   and seed: the median ratio and a seeded 95 % percentile-bootstrap interval of that median
   (Efron and Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13);
@@ -122,19 +127,34 @@ def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | 
     return out
 
 
+def verdicts(row: dict) -> dict:
+    """A run's two verdicts from its stored counts (collisions, margin_violations, off_road,
+    failures): ``safe`` (1 when no collision, margin violation or off-road step), ``clean``
+    (1 when no rejected plan, failures == 0) and ``rejected`` (the rejected plans, failures)."""
+    safe = int(row["collisions"] == 0 and row["margin_violations"] == 0 and row["off_road"] == 0)
+    return {"safe": safe, "clean": int(row["failures"] == 0), "rejected": int(row["failures"])}
+
+
 def group_statistics(runs: list[dict], solve_times: list[np.ndarray], seed: int = 0) -> dict:
-    """The suite's statistics over one group of runs (dicts with success, ratio and the
-    driving metrics) and their per-step solve times."""
+    """The suite's statistics over one group of runs (dicts with safe, clean, rejected, ratio
+    and the driving metrics, see `verdicts`) and their per-step solve times: for each verdict v
+    in (safe, clean) the count ``v``, ``v_rate`` and its Wilson interval ``v_lo``, ``v_hi``;
+    ``rejected_mean`` with its bootstrap interval ``rejected_lo``, ``rejected_hi``."""
     n = len(runs)
-    ok = int(sum(r["success"] for r in runs))
-    lo, hi = wilson_interval(ok, n)
+    out = {"runs": n}
+    for verdict in ("safe", "clean"):
+        k = int(sum(r[verdict] for r in runs))
+        lo, hi = wilson_interval(k, n)
+        out.update({verdict: k, f"{verdict}_rate": k / n, f"{verdict}_lo": lo, f"{verdict}_hi": hi})
+    rejected = np.array([r["rejected"] for r in runs], dtype=float)
+    out["rejected_mean"] = float(np.mean(rejected))
+    out["rejected_lo"], out["rejected_hi"] = bootstrap_interval(rejected, np.mean, seed)
     ratios = np.array([r["ratio"] for r in runs if r.get("ratio") is not None], dtype=float)
     times = np.concatenate(solve_times) if solve_times else np.zeros(0)
-    out = {"runs": n, "successes": ok, "success_rate": ok / n, "success_lo": lo, "success_hi": hi,
-           "ratio_median": float(np.median(ratios)) if len(ratios) else None,
-           "ratio_lo": None, "ratio_hi": None,
-           "time_median_s": float(np.median(times)) if len(times) else None,
-           "time_p95_s": float(np.percentile(times, 95)) if len(times) else None}
+    out.update({"ratio_median": float(np.median(ratios)) if len(ratios) else None,
+                "ratio_lo": None, "ratio_hi": None,
+                "time_median_s": float(np.median(times)) if len(times) else None,
+                "time_p95_s": float(np.percentile(times, 95)) if len(times) else None})
     if len(ratios):
         out["ratio_lo"], out["ratio_hi"] = bootstrap_median_interval(ratios, seed)
     for name in DRIVING:
@@ -228,8 +248,9 @@ def _label(planner: str, ensemble) -> str:
 
 
 def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
-    """Each run's record (entry, variant, planner label, horizon, seed, total_cost, success,
-    driving metrics, ratio) and its per-step solve times {index: (T,)}."""
+    """Each run's record (entry, variant, planner label, horizon, seed, total_cost, the
+    `verdicts` safe, clean and rejected, driving metrics, ratio) and its per-step solve times
+    {index: (T,)}."""
     import scenarios
 
     from .metrics import driving_metrics
@@ -244,12 +265,10 @@ def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
         series = store.series(row["key"])
         if run.variant not in scenes:
             scenes[run.variant] = scenarios.Scenario(scenarios.parse(run.spec.scenario, run.spec.source), run.spec.source)
-        success = int(row["collisions"] == 0 and row["margin_violations"] == 0 and row["off_road"] == 0
-                      and row["failures"] == 0)
         planner = planner_label(run.spec.planner, run.spec.options)
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
-               "seed": run.spec.seed, "total_cost": row["total_cost"], "success": success}
+               "seed": run.spec.seed, "total_cost": row["total_cost"], **verdicts(row)}
         rec.update(driving_metrics(series["states"], scenes[run.variant]))
         records.append(rec)
         times[i] = np.asarray(series["solve_time"], dtype=float)
@@ -287,13 +306,16 @@ def _cells(r: dict) -> list[str]:
     ratio = "1 (ref.)" if r["planner"] == REFERENCE else (
         "---" if r["ratio_median"] is None else f"{r['ratio_median']:.3f} [{r['ratio_lo']:.3f}, {r['ratio_hi']:.3f}]")
     return [r["entry"], r["planner"], str(r["horizon"]), str(r["runs"]),
-            f"{r['success_rate']:.2f} [{r['success_lo']:.2f}, {r['success_hi']:.2f}]", ratio,
+            f"{r['safe_rate']:.2f} [{r['safe_lo']:.2f}, {r['safe_hi']:.2f}]",
+            f"{r['clean_rate']:.2f} [{r['clean_lo']:.2f}, {r['clean_hi']:.2f}]",
+            f"{r['rejected_mean']:.2f} [{r['rejected_lo']:.2f}, {r['rejected_hi']:.2f}]", ratio,
             f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / {_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}",
             _fmt(r["progress_ratio"], ".3f"), _fmt(r["min_ttc_s"], ".2f"), _fmt(r["max_abs_lon_jerk"], ".2f"),
             _fmt(r["max_abs_lat_accel"], ".2f"), _fmt(r["uncomfortable_steps"], ".0f")]
 
 
-HEADER = ["family", "planner", "H", "runs", "success [95 % Wilson]", "cost ratio to Ipopt, median [95 % bootstrap]",
+HEADER = ["family", "planner", "H", "runs", "safe [95 % Wilson]", "clean [95 % Wilson]",
+          "rejected plans per run, mean [95 % bootstrap]", "cost ratio to Ipopt, median [95 % bootstrap]",
           "time/step median / p95 (ms)", "progress ratio", "min TTC (s)", "max |lon. jerk| (m/s^3)",
           "max |lat. acc.| (m/s^2)", "uncomfortable steps"]
 

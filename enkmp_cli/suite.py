@@ -27,7 +27,7 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
     """Add --suite, --variants, --seeds, --families and --hard-only to the `compare` parser."""
     parser.add_argument("--suite", action="store_true",
                         help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
-                             "every family; prints success, paired cost ratio, time and driving metrics")
+                             "every family; prints safe and clean rates, rejected plans, paired cost ratio, time and driving metrics")
     parser.add_argument("--variants", type=positive_int, default=DEFAULT_VARIANTS,
                         help=f"with --suite: evaluation variants per family (default {DEFAULT_VARIANTS})")
     parser.add_argument("--seeds", type=positive_int, default=DEFAULT_SEEDS,

@@ -1,10 +1,12 @@
 """Beyond the paper: the scenario suite's figures, drawn from `enkmp.suite.suite_rows`.
 
-Not in the paper (it has one scenario). `suite_success`: success rate per family with its
-95 % Wilson interval; `suite_cost_ratio`: the median paired cost ratio to Ipopt per family
-with its 95 % bootstrap interval; `suite_pareto`: over all families, median cost ratio
-(bootstrap interval) against time per planning step (the bar runs from the median to the
-95th percentile). One marker per planner and H, the same in every panel.
+Not in the paper (it has one scenario). `suite_safe`: the rate of safe runs (no collision,
+margin violation or off-road step) per family with its 95 % Wilson interval; `suite_clean`:
+the rate of clean runs (no rejected plan) per family, likewise; `suite_cost_ratio`: the
+median paired cost ratio to Ipopt per family with its 95 % bootstrap interval;
+`suite_pareto`: over all families, median cost ratio (bootstrap interval) against time per
+planning step (the bar runs from the median to the 95th percentile). One marker per planner
+and H, the same in every panel.
 
 ``python -m paper_figures.suite [--db results.db] [--out DIR] [--variants K] [--seeds S]``
 runs (or reads from the store) the default suite and draws these.
@@ -29,7 +31,7 @@ def _name(planner, H, many_h):
 
 
 def make_figures(rows: list[dict], out) -> list[Path]:
-    """Write suite_success, suite_cost_ratio and suite_pareto (PNG and PDF) into `out`."""
+    """Write suite_safe, suite_clean, suite_cost_ratio and suite_pareto (PNG and PDF) into `out`."""
     plt = pyplot()
     configs = _configs(rows)
     many_h = len({H for _, H in configs}) > 1
@@ -38,22 +40,27 @@ def make_figures(rows: list[dict], out) -> list[Path]:
     width = 0.8 / max(len(configs), 1)
     written = []
 
-    for what, ylabel, fname in (("success", "success rate (95 % Wilson interval)", "suite_success"),
-                                ("ratio", "cost / Ipopt's, same variant and seed\n(median, 95 % bootstrap interval)",
-                                 "suite_cost_ratio")):
+    panels = (  # (row key: value, interval from _lo to _hi; y label; file; title)
+        ("safe_rate", "safe runs: no collision, margin violation\nor off-road step (rate, 95 % Wilson interval)",
+         "suite_safe", "Safe runs per family"),
+        ("clean_rate", "clean runs: no rejected plan\n(rate, 95 % Wilson interval)", "suite_clean",
+         "Clean runs per family"),
+        ("ratio_median", "cost / Ipopt's, same variant and seed\n(median, 95 % bootstrap interval)",
+         "suite_cost_ratio", "Paired cost ratio to Ipopt per family"))
+    for key, ylabel, fname, title in panels:
+        stem = key.rsplit("_", 1)[0]  # safe_rate -> safe_lo, safe_hi; ratio_median -> ratio_lo, ratio_hi
+        rate = key.endswith("_rate")
         fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(entries) + 2), 4.2))
         for j, (planner, H) in enumerate(configs):
             xs, ys, lo, hi = [], [], [], []
             for i, entry in enumerate(entries):
                 r = next((r for r in rows if r["entry"] == entry and r["planner"] == planner and r["horizon"] == H), None)
-                key = "success_rate" if what == "success" else "ratio_median"
                 if r is None or r[key] is None:
                     continue
-                lo_key, hi_key = ("success_lo", "success_hi") if what == "success" else ("ratio_lo", "ratio_hi")
                 xs.append(i - 0.4 + width * (j + 0.5))
                 ys.append(r[key])
-                lo.append(r[key] - r[lo_key])
-                hi.append(r[hi_key] - r[key])
+                lo.append(r[key] - r[f"{stem}_lo"])
+                hi.append(r[f"{stem}_hi"] - r[key])
             if xs:
                 ax.errorbar(xs, ys, yerr=[lo, hi], fmt=MARKERS[j % len(MARKERS)], capsize=3, markersize=5,
                             label=_name(planner, H, many_h))
@@ -63,14 +70,14 @@ def make_figures(rows: list[dict], out) -> list[Path]:
             ax.axvspan(i - 0.5, i + 0.5, color="0.94", zorder=0)
         ax.set_xlim(-0.5, len(entries) - 0.5)
         ax.set_ylabel(ylabel)
-        if what == "success":
+        if rate:
             ax.set_ylim(-0.03, 1.03)
         else:
             ax.set_yscale("log")
             ax.axhline(1.0, color="0.5", linewidth=0.8, linestyle="--")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8, ncol=min(len(configs), 4), loc="upper center", bbox_to_anchor=(0.5, -0.22))
-        ax.set_title("Success per family" if what == "success" else "Paired cost ratio to Ipopt per family")
+        ax.set_title(title)
         written += save(fig, out, fname)
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5))

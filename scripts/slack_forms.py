@@ -6,10 +6,10 @@ the suite runs on the disturbed entry), at the suite's H = 40 and 150 steps.
     python scripts/slack_forms.py STORE [--workers 2] [--variants 2] [--horizons 40] [--steps 150] [--families a,b]
 
 Costs and safety only: runs share the cores, so no time is reported. Prints, per entry and
-planner form: the runs, the successes (no collision, margin violation, off-road step or
-rejected plan) with their 95 % Wilson interval, the rejected plans (summed, and the largest
-in one run), the off-road and collision steps, and the median paired cost ratio to the hard
-form of the same planner.
+planner form: the runs, the safe runs (no collision, margin violation or off-road step) and
+the clean ones (no rejected plan), each with its 95 % Wilson interval (`enkmp.suite.verdicts`),
+the rejected plans (summed, and the largest in one run), the off-road and collision steps, and
+the median paired cost ratio to the hard form of the same planner.
 """
 from __future__ import annotations
 
@@ -51,18 +51,20 @@ def main(argv=None) -> None:
         for entry in (r.entry, "all"):
             groups.setdefault((entry, r.spec.horizon, r.spec.planner), {}).setdefault(label, []).append(
                 (r.variant, r.spec.seed, rows[r.spec.key]))
-    print("| entry | H | form | runs | success [95 % Wilson] | rejected plans (sum / max) | off-road steps | "
-          "collision steps | cost ratio to the hard form, median |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| entry | H | form | runs | safe [95 % Wilson] | clean [95 % Wilson] | rejected plans (sum / max) | "
+          "off-road steps | collision steps | cost ratio to the hard form, median |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for (entry, H, planner), forms in sorted(groups.items(), key=lambda kv: kv[0][0] == "all"):  # stable: "all" last
         hard = {(v, s): row["total_cost"] for v, s, row in forms[planner]}
         for label, items in forms.items():
             rs = [row for _, _, row in items]
-            ok = sum(int(r["collisions"] == 0 and r["margin_violations"] == 0 and r["off_road"] == 0
-                         and r["failures"] == 0) for r in rs)
-            lo, hi = suite.wilson_interval(ok, len(rs))
+            cells = []
+            for verdict in ("safe", "clean"):
+                ok = sum(suite.verdicts(r)[verdict] for r in rs)
+                lo, hi = suite.wilson_interval(ok, len(rs))
+                cells.append(f"{ok / len(rs):.2f} [{lo:.2f}, {hi:.2f}]")
             ratios = [row["total_cost"] / hard[(v, s)] for v, s, row in items if hard.get((v, s), 0) > 0]
-            print(f"| {entry} | {H} | {label} | {len(rs)} | {ok / len(rs):.2f} [{lo:.2f}, {hi:.2f}] | "
+            print(f"| {entry} | {H} | {label} | {len(rs)} | {cells[0]} | {cells[1]} | "
                   f"{sum(r['failures'] for r in rs)} / {max(r['failures'] for r in rs)} | "
                   f"{sum(r['off_road'] for r in rs)} | {sum(r['collisions'] for r in rs)} | "
                   f"{np.median(ratios):.3f} |")

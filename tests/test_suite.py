@@ -7,7 +7,8 @@ import pytest
 
 import solvers
 from enkmp import suite
-from enkmp.suite import bootstrap_median_interval, group_statistics, paired_ratios, wilson_interval
+from enkmp.suite import (bootstrap_interval, bootstrap_median_interval, group_statistics, paired_ratios, verdicts,
+                         wilson_interval)
 
 
 def test_wilson_interval_of_7_of_10_by_hand():
@@ -67,20 +68,81 @@ def test_paired_ratios_pair_the_same_variant_seed_and_horizon():
     assert paired_ratios(runs) == [1.0, 1.0, 1.1, 1.05, 1.1, 1.0, 1.2, None, None]
 
 
+def _counts(collisions=0, margin_violations=0, off_road=0, failures=0):
+    return dict(collisions=collisions, margin_violations=margin_violations, off_road=off_road, failures=failures)
+
+
+def test_verdicts_separate_the_planner_from_the_plant():
+    # one rejected plan in an otherwise perfect run: safe, not clean (before: a failure like a crash)
+    assert verdicts(_counts(failures=1)) == {"safe": 1, "clean": 0, "rejected": 1}
+    # a collision without any rejected plan: clean, not safe
+    assert verdicts(_counts(collisions=2)) == {"safe": 0, "clean": 1, "rejected": 0}
+    assert verdicts(_counts(margin_violations=1))["safe"] == 0 and verdicts(_counts(off_road=5))["safe"] == 0
+    assert verdicts(_counts()) == {"safe": 1, "clean": 1, "rejected": 0}
+    assert verdicts(_counts(off_road=3, failures=4)) == {"safe": 0, "clean": 0, "rejected": 4}
+
+
 def test_group_statistics():
-    runs = [dict(success=s, ratio=r, progress_ratio=p, min_ttc_s=t, max_abs_lon_jerk=1.0, max_abs_lat_accel=2.0,
+    runs = [dict(**verdicts(c), ratio=r, progress_ratio=p, min_ttc_s=t, max_abs_lon_jerk=1.0, max_abs_lat_accel=2.0,
                  uncomfortable_steps=u)
-            for s, r, p, t, u in [(1, 1.1, 0.9, None, 0), (1, 1.3, 0.8, 4.0, 2), (0, 1.2, 0.7, 2.0, 5)]]
+            for c, r, p, t, u in [(_counts(failures=1), 1.1, 0.9, None, 0), (_counts(), 1.3, 0.8, 4.0, 2),
+                                  (_counts(collisions=1), 1.2, 0.7, 2.0, 5)]]
     times = [np.array([0.01, 0.02]), np.array([0.03]), np.array([0.04, 0.05, 0.06, 0.07])]
     st = group_statistics(runs, times, seed=3)
-    assert st["runs"] == 3 and st["successes"] == 2 and st["success_rate"] == pytest.approx(2 / 3)
-    assert (st["success_lo"], st["success_hi"]) == wilson_interval(2, 3)
+    assert st["runs"] == 3 and st["safe"] == 2 and st["clean"] == 2 and "success_rate" not in st
+    assert st["safe_rate"] == pytest.approx(2 / 3) and st["clean_rate"] == pytest.approx(2 / 3)
+    assert (st["safe_lo"], st["safe_hi"]) == wilson_interval(2, 3) == (st["clean_lo"], st["clean_hi"])
+    assert st["rejected_mean"] == pytest.approx(1 / 3)
+    assert (st["rejected_lo"], st["rejected_hi"]) == bootstrap_interval([1.0, 0.0, 0.0], np.mean, seed=3)
     assert st["ratio_median"] == pytest.approx(1.2)
     assert (st["ratio_lo"], st["ratio_hi"]) == bootstrap_median_interval([1.1, 1.3, 1.2], seed=3)
     assert st["time_median_s"] == pytest.approx(0.04)  # over all 7 steps, not per run
     assert st["time_p95_s"] == pytest.approx(np.percentile([0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07], 95))
     assert st["min_ttc_s"] == 4.0  # None (never closing) counts as infinite
     assert st["progress_ratio"] == pytest.approx(0.8) and st["uncomfortable_steps"] == 2
+
+
+def test_suite_rows_report_safe_clean_and_rejected_plans_apart():
+    # four enks runs on two entries, two ipopt runs; counts as the store keeps them
+    made = [("a", "enks", _counts(failures=1)),        # safe, not clean
+            ("a", "enks", _counts(collisions=1)),      # clean, not safe
+            ("b", "enks", _counts()),                  # safe and clean
+            ("b", "enks", _counts(failures=3)),        # safe, not clean
+            ("a", "ipopt", _counts()), ("b", "ipopt", _counts(off_road=2, failures=2))]
+    records = [dict(entry=e, variant=f"{e}~{i}", planner=p, label=p, horizon=40, seed=0, total_cost=100.0,
+                    ratio=1.0, **verdicts(c), **{m: 1.0 for m in suite.DRIVING})
+               for i, (e, p, c) in enumerate(made)]
+    times = {i: np.array([0.01]) for i in range(len(records))}
+    rows = {(r["entry"], r["planner"]): r for r in suite.suite_rows(records, times, seed=5)}
+    assert list(rows) == [("a", "enks"), ("a", "ipopt"), ("b", "enks"), ("b", "ipopt"), ("all", "enks"),
+                          ("all", "ipopt")]
+    every = rows[("all", "enks")]
+    assert (every["runs"], every["safe"], every["clean"]) == (4, 3, 2)
+    assert (every["safe_rate"], every["clean_rate"], every["rejected_mean"]) == (0.75, 0.5, 1.0)
+    # Wilson by hand, z = 1.96: 3 of 4 -> [0.3006, 0.9544], 2 of 4 -> [0.1500, 0.8500]
+    assert (every["safe_lo"], every["safe_hi"]) == pytest.approx((0.3006, 0.9544), abs=5e-5)
+    assert (every["clean_lo"], every["clean_hi"]) == pytest.approx((0.1500, 0.8500), abs=5e-5)
+    # the mean's bootstrap: the same seeded resamples, one at a time
+    draws = np.random.default_rng(5).integers(0, 4, (2000, 4))
+    means = [float(np.mean(np.array([1.0, 0.0, 0.0, 3.0])[row])) for row in draws]
+    assert (every["rejected_lo"], every["rejected_hi"]) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+    assert 0.0 <= every["rejected_lo"] < 1.0 < every["rejected_hi"] <= 3.0
+    # per entry: a has one unsafe run and one with a rejected plan, b two safe runs, one not clean
+    a, b = rows[("a", "enks")], rows[("b", "enks")]
+    assert (a["safe"], a["clean"], a["rejected_mean"]) == (1, 1, 0.5)
+    assert (b["safe"], b["clean"], b["rejected_mean"]) == (2, 1, 1.5)
+    assert (a["safe_lo"], a["safe_hi"]) == pytest.approx((0.0945, 0.9055), abs=5e-5)  # 1 of 2
+    assert (b["safe_lo"], b["safe_hi"]) == pytest.approx((0.3424, 1.0), abs=5e-5)     # 2 of 2
+    ipopt = rows[("all", "ipopt")]
+    assert (ipopt["safe"], ipopt["clean"], ipopt["rejected_mean"]) == (1, 1, 1.0)
+    # the table prints the three apart, in the header's order
+    header = suite.markdown([every]).splitlines()[0]
+    assert header.index("safe [95 % Wilson]") < header.index("clean [95 % Wilson]") \
+        < header.index("rejected plans per run, mean [95 % bootstrap]") and "success" not in header
+    cells = suite.markdown([every]).splitlines()[2].split(" | ")
+    assert cells[4:7] == ["0.75 [0.30, 0.95]", "0.50 [0.15, 0.85]",
+                          f"1.00 [{every['rejected_lo']:.2f}, {every['rejected_hi']:.2f}]"]
+    assert "0.75 [0.30, 0.95] & 0.50 [0.15, 0.85]" in suite.latex([every])
 
 
 def test_suite_entries_override_their_variants():
@@ -112,24 +174,29 @@ def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
                                store=store, steps=10, progress=False) == runs  # nothing runs again
         assert len(store.runs()) == 3
         records, times = suite.suite_records(runs, store)
-        costs = {suite.planner_label(r["config"]["planner"], r["config"]["planner_options"]): r["total_cost"]
-                 for r in store.runs()}
+        stored = {suite.planner_label(r["config"]["planner"], r["config"]["planner_options"]): r for r in store.runs()}
+        costs = {label: r["total_cost"] for label, r in stored.items()}
     by = {r["planner"]: r for r in records}
     assert by["ipopt"]["ratio"] == 1.0 and by["enks"]["ratio"] == pytest.approx(costs["enks"] / costs["ipopt"])
     assert by["ipopt+slack"]["ratio"] == pytest.approx(costs["ipopt+slack"] / costs["ipopt"])  # paired with the hard form
     assert all(len(t) == 10 for t in times.values())
+    for label, r in by.items():  # each record's verdicts are its stored run's counts
+        row = stored[label]
+        assert r["safe"] == int(row["collisions"] + row["margin_violations"] + row["off_road"] == 0)
+        assert (r["clean"], r["rejected"]) == (int(row["failures"] == 0), row["failures"]) and "success" not in r
     rows = suite.suite_rows(records, times)
     assert [(r["entry"], r["planner"]) for r in rows] == [
         ("cut_in", "ipopt"), ("cut_in", "ipopt+slack"), ("cut_in", "enks[N=20]"),
         ("all", "ipopt"), ("all", "ipopt+slack"), ("all", "enks[N=20]")]
     assert rows[2]["ratio_median"] == pytest.approx(costs["enks"] / costs["ipopt"])
+    assert rows[2]["rejected_mean"] == stored["enks"]["failures"] and rows[2]["clean"] == by["enks"]["clean"]
     md, tex = suite.markdown(rows), suite.latex(rows)
     assert md.count("\n") == 2 + len(rows) and "1 (ref.)" in md and "cut\\_in" in tex and r"\toprule" in tex
 
     from paper_figures.suite import make_figures
 
     written = make_figures(rows, tmp_path / "fig")
-    assert sorted(p.name for p in written) == sorted(f"suite_{n}.{ext}" for n in ("success", "cost_ratio", "pareto")
+    assert sorted(p.name for p in written) == sorted(f"suite_{n}.{ext}" for n in ("safe", "clean", "cost_ratio", "pareto")
                                                      for ext in ("png", "pdf"))
     assert all(p.stat().st_size > 1000 for p in written)
 
