@@ -34,6 +34,11 @@ class Episode:
     solve_time:     (T,) wall-clock seconds of `planner.plan` (s).
     status:         (T,) the plan's status, or "failed: <why>" when the fallback was used.
     obstacle_gap:   (T+1, M) distance between the ego footprint and each obstacle's (m).
+    obstacles:      (T+1, M, 4) the obstacle vehicles' realized states [px, py, psi, v] at
+                    steps 0..T: what the gaps were measured to. For idm vehicles (which react
+                    to the ego) this record is their only trajectory; metrics, the store,
+                    figures, verification and CommonRoad export read it. None for an Episode
+                    built by hand without it (then scripted traffic's closed form stands in).
     road_excess:    (T+1,) how far the ego sticks out beyond the road edge (m).
     failed:         (T,) True where the planner's plan was not applied (`judge`).
     fallback:       (T,) what was applied instead: "" (the plan), "previous" (the last applied
@@ -59,6 +64,7 @@ class Episode:
     failed: np.ndarray
     fallback: tuple
     plan_info: tuple
+    obstacles: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -132,6 +138,12 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     untimed, before the first step; if it raises, that is recorded and every step fails
     the same way unless ``plan`` recovers.
 
+    The scenario's ``reset(seed)`` starts the episode (plant noise, and the traffic back to
+    the file's initial state, so one Scenario object can serve many runs), and after each
+    plant step ``advance(k, x_k)`` moves the traffic to step k + 1: idm vehicles react to
+    the ego's state at step k, as every vehicle in a synchronous update does (scripted ones
+    are closed forms in time and ignore it). The realized obstacle states are recorded.
+
     steps:   episode length (default: the scenario's).
     seed:    passed to ``planner.reset`` before the first step (untimed).
     horizon: H (default: the scenario's).
@@ -143,8 +155,9 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     if not isinstance(H, (int, np.integer)) or H < 1:
         raise ValueError(f"closed_loop: horizon must be an integer >= 1, got {H!r}")
     planner.reset(seed)
-    if hasattr(scenario, "reset"):  # a scenario with random disturbances draws them from the run's seed
+    if hasattr(scenario, "reset"):  # random disturbances from the run's seed; the traffic back to step 0
         scenario.reset(seed)
+    advance = getattr(scenario, "advance", None)
     prepare_error = None
     if hasattr(planner, "prepare"):  # untimed set-up that depends on the problem's structure
         try:
@@ -207,7 +220,10 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
         e = x - problem.reference[0]
         stage_cost[k] = e @ problem.state_weight @ e + u @ problem.input_weight @ u
         controls[k], references[k] = u, problem.reference[0]
-        x = scenario.plant_step(x, u)
+        x_next = scenario.plant_step(x, u)
+        if advance is not None:  # the traffic steps from the same instant as the ego: it sees x_k
+            advance(k, x)
+        x = x_next
         states[k + 1], gaps[k + 1], excess[k + 1] = x, scenario.footprint_gaps(x, k + 1), scenario.road_excess(x)
         if bar is not None:
             bar.update(1)
@@ -215,8 +231,9 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
                             refresh=False)
     if bar is not None:
         bar.close()
+    obstacles = np.asarray(scenario.obstacles_at(np.arange(steps + 1)), dtype=float).reshape(steps + 1, M, 4)
     return Episode(scenario=scenario.name, planner=planner.name, horizon=int(H), seed=int(seed), d_min=scenario.d_min,
                    states=states, controls=controls, references=references, stage_cost=stage_cost,
                    planned_cost=planned_cost, plan_violation=plan_violation, solve_time=solve_time,
                    status=tuple(status), obstacle_gap=gaps, road_excess=excess, failed=failed,
-                   fallback=tuple(fallback), plan_info=tuple(plan_info))
+                   fallback=tuple(fallback), plan_info=tuple(plan_info), obstacles=obstacles)

@@ -62,9 +62,29 @@ def comfort_metrics(states: np.ndarray, dt: float) -> dict:
             "uncomfortable_steps": int(np.sum(uncomfortable(kin)))}
 
 
-def min_time_to_collision(states: np.ndarray, scenario) -> float | None:
+def realized_obstacles(scenario, steps: int, obstacles=None) -> np.ndarray:
+    """(T+1, M, 4) the obstacle vehicles' states over an episode of `steps` + 1 states: the run's
+    record `obstacles` (`Episode.obstacles`, the store's series "obstacles") when given, else
+    the scenario's closed form, which only scripted traffic has: a scenario with idm vehicles,
+    whose motion depended on the ego's, is refused without the record."""
+    if obstacles is not None:
+        obstacles = np.asarray(obstacles, dtype=float)
+        if obstacles.shape != (steps, len(scenario.vehicles), 4):
+            raise ValueError(f"obstacles: shape {obstacles.shape}, expected ({steps}, {len(scenario.vehicles)}, 4) "
+                             "(the run's states x_0..x_T and its M obstacle vehicles)")
+        return obstacles
+    if getattr(scenario, "reactive", False):
+        raise ValueError(f"scenario {scenario.name}: its idm vehicles reacted to the ego, so their trajectory is the "
+                         "run's record, not a function of time: pass the run's obstacles (Episode.obstacles, the "
+                         "results store's series 'obstacles')")
+    return scenario.obstacles_at(np.arange(steps))
+
+
+def min_time_to_collision(states: np.ndarray, scenario, obstacles=None) -> float | None:
     """The smallest constant-velocity time to collision (s) with the vehicle ahead in the
     ego's lane, over the states (T+1, 4) of an episode of `scenario`; None if never closing.
+    obstacles (T+1, M, 4): the run's realized obstacle states (`realized_obstacles`; needed
+    for a scenario with idm vehicles).
 
     At each step, in road coordinates (s along, n across): a vehicle is in the ego's lane
     when its footprint reaches into the lane that holds the ego's centre; the one ahead is
@@ -75,8 +95,7 @@ def min_time_to_collision(states: np.ndarray, scenario) -> float | None:
         return None
     states = np.asarray(states, dtype=float)
     road = scenario.road
-    k = np.arange(len(states))
-    obs = scenario.obstacles_at(k)  # (T+1, M, 4)
+    obs = realized_obstacles(scenario, len(states), obstacles)  # (T+1, M, 4)
     s_ego, n_ego = road.project(states[:, :2])
     s_v, n_v = road.project(obs[..., :2])
     lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
@@ -105,11 +124,12 @@ def progress_metrics(states: np.ndarray, scenario) -> dict:
     return {"progress_m": progress, "progress_ratio": progress / planned if planned > 0 else None}
 
 
-def driving_metrics(states: np.ndarray, scenario) -> dict:
+def driving_metrics(states: np.ndarray, scenario, obstacles=None) -> dict:
     """The driving metrics of a state series (T+1, 4) of `scenario` (plain floats and ints):
-    progress, time to collision and comfort (see the module docstring)."""
+    progress, time to collision and comfort (see the module docstring); obstacles (T+1, M, 4)
+    the run's realized obstacle states (needed for a scenario with idm vehicles)."""
     out = progress_metrics(states, scenario)
-    out["min_ttc_s"] = min_time_to_collision(states, scenario)
+    out["min_ttc_s"] = min_time_to_collision(states, scenario, obstacles)
     out.update(comfort_metrics(states, scenario.dt))
     return out
 
@@ -139,7 +159,8 @@ def summarize(episode: Episode, scenario=None) -> dict:
     mean_abs_du_0, mean_abs_du_1: control smoothness, the mean |u_k - u_{k-1}| of the applied
                              controls per input (for the car: acceleration in m/s^2, steering in rad).
 
-    With the `scenario` the episode ran on, also the driving metrics (`driving_metrics`):
+    With the `scenario` the episode ran on, also the driving metrics (`driving_metrics`, on
+    the episode's recorded obstacle states):
     progress_m, progress_ratio, min_ttc_s (None: never closing on a vehicle ahead),
     max_abs_lon_jerk, max_abs_lat_accel, uncomfortable_steps.
     """
@@ -187,5 +208,5 @@ def summarize(episode: Episode, scenario=None) -> dict:
     out["success"] = int(out["collisions"] == 0 and out["margin_violations"] == 0 and out["off_road"] == 0
                          and out["failures"] == 0)
     if scenario is not None:
-        out.update(driving_metrics(episode.states, scenario))
+        out.update(driving_metrics(episode.states, scenario, getattr(episode, "obstacles", None)))
     return out

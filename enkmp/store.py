@@ -36,7 +36,10 @@ METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
 }
 LOAD_ALONE = 1.2  # the 1-minute load average at or below which a run with one worker counts as timed alone
 SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
-          "obstacle_gap", "road_excess", "failed", "status", "fallback")
+          "obstacle_gap", "road_excess", "failed", "status", "fallback", "obstacles")
+# "obstacles" (T+1, M, 4), the realized obstacle states, came with idm traffic: a run stored before has
+# none (its scripted traffic's closed form stands in, `enkmp.metrics.realized_obstacles`), and a reader
+# of before ignores it. A series is an npz blob of named arrays, so no table changes and SCHEMA stays.
 
 
 class StoreError(ValueError):
@@ -66,7 +69,7 @@ def _plain(value):
 
 
 def _pack(episode) -> bytes:
-    arrays = {name: np.asarray(getattr(episode, name)) for name in SERIES}
+    arrays = {name: np.asarray(getattr(episode, name)) for name in SERIES if getattr(episode, name, None) is not None}
     arrays["status"] = np.asarray(episode.status, dtype=str)
     arrays["fallback"] = np.asarray(episode.fallback, dtype=str)
     buffer = io.BytesIO()
@@ -195,7 +198,8 @@ class ResultsStore:
         return records
 
     def series(self, key: str) -> dict:
-        """The per-step arrays of one run (the `Episode` fields named in `SERIES`)."""
+        """The per-step arrays of one run (the `Episode` fields named in `SERIES`; "obstacles"
+        only for runs stored since it was recorded)."""
         row = self._db.execute("SELECT data FROM series WHERE key = ?", (key,)).fetchone()
         if row is None:
             raise KeyError(f"results store {self.path}: no run {key}")

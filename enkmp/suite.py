@@ -19,7 +19,7 @@ and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs
   (Efron and Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13);
 - time per planning step, median and 95th percentile over all steps of all runs;
 - the medians of the driving metrics (`enkmp.metrics.driving_metrics`), computed here from
-  the stored states so that they need no column in the store.
+  the stored states (and realized obstacle states) so that they need no column in the store.
 
 The default size (`DEFAULT_VARIANTS` = 2 variants x `DEFAULT_SEEDS` = 1 seed x 8 entries x
 `DEFAULT_STEPS` = 150 steps = 2,400 planning steps per planner) is sized from the measured
@@ -269,7 +269,7 @@ def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
                "seed": run.spec.seed, "total_cost": row["total_cost"], **verdicts(row)}
-        rec.update(driving_metrics(series["states"], scenes[run.variant]))
+        rec.update(driving_metrics(series["states"], scenes[run.variant], series.get("obstacles")))
         records.append(rec)
         times[i] = np.asarray(series["solve_time"], dtype=float)
     for rec, ratio in zip(records, paired_ratios(records)):

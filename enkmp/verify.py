@@ -13,6 +13,9 @@
 
 The lanelet network and the obstacles' occupancies are those of the CommonRoad file a
 scenario was imported from, or of `scenarios.commonroad.to_commonroad(scenario)` otherwise.
+A scenario with idm vehicles (which reacted to the ego) is checked against the run's recorded
+obstacle states (``obstacles``, `enkmp.closed_loop.Episode.obstacles`): they are exported as
+the obstacles' trajectories and enkmp's gaps are measured to them; without them it is refused.
 
 Time: enkmp's step k is the time k * dt after the episode's start, the planning problem's
 initial time step t0, so the checker reads the file at time step t0 + k * dt / dt_file
@@ -66,13 +69,13 @@ def _road_polygons(network):
     return pycrcc.Util.lane_polygons_postprocess(group, BUFFER, False)
 
 
-def _commonroad_of(scenario, commonroad, steps: int):
+def _commonroad_of(scenario, commonroad, steps: int, obstacles=None):
     if commonroad is None:
         commonroad = getattr(scenario, "commonroad", None)
     if commonroad is None:
         from scenarios.commonroad import to_commonroad
 
-        commonroad = to_commonroad(scenario, steps=max(steps, 1))
+        commonroad = to_commonroad(scenario, steps=max(steps, 1), obstacles=obstacles)
     return commonroad
 
 
@@ -137,11 +140,13 @@ def footprint_excess(scenario, x) -> float:
     return float(np.max(np.abs(e)) - scenario.road.half_width)
 
 
-def verify_episode(scenario, states, commonroad=None) -> dict:
+def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:
     """Check the ego states (T+1, 4) [px, py, psi, v] of an episode on `scenario`.
 
     commonroad: a (Scenario, PlanningProblemSet) of commonroad-io to check against (default: the
     file the scenario came from, or its export).
+    obstacles: (T+1, M, 4) the run's realized obstacle states (`Episode.obstacles`): needed for a
+    scenario with idm vehicles, whose trajectory is the run's; enkmp's gaps are measured to them.
     Returns {"steps": T+1 states checked, "cr_collisions", "cr_off_road" (the checker's counts),
     "collisions", "off_road" (enkmp's), "agree": bool, "collision_steps" / "off_road_steps":
     the steps where the two disagree beyond the tolerance ("off_road_detail": enkmp's road
@@ -156,7 +161,15 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
     states = np.asarray(states, dtype=float)
     if states.ndim != 2 or states.shape[1] != 4 or not np.all(np.isfinite(states)):
         raise ValueError(f"verify_episode: states must be a finite (T+1, 4) array, got shape {states.shape}")
-    commonroad = _commonroad_of(scenario, commonroad, len(states) - 1)
+    if obstacles is None and getattr(scenario, "reactive", False):
+        raise ValueError(f"verify_episode: scenario {scenario.name} has idm vehicles, which reacted to the ego: "
+                         "pass the run's recorded obstacle states (Episode.obstacles, the results store's series "
+                         "'obstacles')")
+    recorded = None if obstacles is None else np.asarray(obstacles, dtype=float)
+    if recorded is not None and recorded.shape != (len(states), len(scenario.vehicles), 4):
+        raise ValueError(f"verify_episode: obstacles must be ({len(states)}, {len(scenario.vehicles)}, 4), got "
+                         f"shape {recorded.shape}")
+    commonroad = _commonroad_of(scenario, commonroad, len(states) - 1, recorded)
     cr = commonroad[0]
     t0, dt_file = time_base(scenario, commonroad)
     road = _road_polygons(cr.lanelet_network)
@@ -181,7 +194,7 @@ def verify_episode(scenario, states, commonroad=None) -> dict:
     for k, x in enumerate(states):
         step = file_step(scenario, commonroad, k)
         boxes = [box(_rectangle(o, step)) for o in obstacles]
-        gaps = np.asarray(scenario.footprint_gaps(x, k))
+        gaps = np.asarray(scenario.footprint_gaps(x, k) if recorded is None else scenario.gaps_to(x, recorded[k]))
         mine = bool(gaps.size and gaps.min() <= 0.0)
         theirs = hits(boxes, x)
         if mine != theirs:

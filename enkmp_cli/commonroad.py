@@ -87,7 +87,7 @@ def cmd_export_commonroad(args) -> int:
 
     writable_target(args.out, "OUT")
     scenario = _load(args.scenario)
-    states = controls = solution = None
+    states = controls = solution = obstacles = None
     steps = args.steps
     if args.run:
         solution_file = Path(args.solution) if args.solution else _solution_path(args.out)
@@ -98,16 +98,21 @@ def cmd_export_commonroad(args) -> int:
             series = store.series(record["key"])
         states, controls = series["states"], series["controls"]
         steps = len(states) - 1
+        if scenario.reactive:  # idm vehicles reacted to the ego: their trajectory is the run's record
+            if "obstacles" not in series:
+                raise _usage(f"run {args.run[:12]}: stored without its obstacle states, which an export of a scenario "
+                             "with idm vehicles needs (rerun it)")
+            obstacles = series["obstacles"]
         try:  # before anything is written: a run whose solution cannot be written writes nothing
             solution = solution_for(scenario, states, controls)
         except ValueError as exc:
             raise _usage(exc) from None
     try:
-        cr, problems = write_commonroad(scenario, args.out, steps)
+        cr, problems = write_commonroad(scenario, args.out, steps, obstacles)
     except ValueError as exc:
         raise _usage(exc) from None
     side = write_sidecar(scenario, args.out, steps)
-    k_end = (scenario.steps if steps is None else steps) + scenario.horizon
+    k_end = len(obstacles) - 1 if obstacles is not None else (scenario.steps if steps is None else steps) + scenario.horizon
     print(f"wrote {args.out}: {len(cr.lanelet_network.lanelets)} lanelets ({scenario.road.lanes} lanes x "
           f"{len(cr.lanelet_network.lanelets) // scenario.road.lanes} sections), {len(cr.dynamic_obstacles)} dynamic "
           f"obstacles over time steps 0..{k_end}, planning problem {next(iter(problems.planning_problem_dict))} "
@@ -140,8 +145,10 @@ def cmd_verify(args) -> int:
             raise _usage(f"verify: no runs in {args.db}")
         checked = [(r, _scenario_of_run(r, given)) for r in records]  # every run is checkable before one is checked
         for record, scenario in checked:
-            try:
-                report = verify_episode(scenario, store.series(record["key"])["states"])
+            series = store.series(record["key"])
+            try:  # idm vehicles reacted to the ego: they are checked at the run's recorded states
+                report = verify_episode(scenario, series["states"],
+                                        obstacles=series.get("obstacles") if scenario.reactive else None)
             except ValueError as exc:
                 raise _usage(exc) from None
             rows.append((record, report))

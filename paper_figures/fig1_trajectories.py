@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from enkmp.metrics import realized_obstacles
 from paper_figures.common import EV_COLOUR, OV_COLOURS, ensure, pyplot, save, scenario_of, spec, run_main
 
 
@@ -37,8 +38,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     series = store.series(record["key"])
     sc = scenario_of(record)
     X = series["states"]
-    k = np.arange(len(X))
-    obstacles = sc.obstacles_at(k)
+    obstacles = realized_obstacles(sc, len(X), series.get("obstacles"))  # the run's record (idm vehicles reacted)
     s_end, _ = sc.road.project(X[-1, :2])
     fig, ax = plt.subplots(figsize=(10, 6))
     draw_road(ax, sc, min(sc.road.length, s_end + 60))

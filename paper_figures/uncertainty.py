@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from enkmp.metrics import realized_obstacles
 from paper_figures.common import EV_COLOUR, OV_COLOURS, ensure, pyplot, save, scenario_of, spec, run_main
 from paper_figures.fig1_trajectories import draw_road
 
@@ -25,6 +26,8 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     gaps = series["obstacle_gap"].min(axis=1)
     k = int(np.argmin(gaps[:-1])) if step is None else int(step)  # the closest approach, by default
     x = series["states"][k]
+    if sc.reactive:  # idm vehicles: the traffic as the run had it at step k
+        sc.replay_traffic(series["states"][:k + 1])
     problem = sc.problem_at(k, x, horizon)
     planner = solvers.make("enks", ensemble=ensemble, return_covariance=True)
     planner.reset(k)
@@ -49,7 +52,10 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
                              facecolor=EV_COLOUR, alpha=0.15, edgecolor="none"))
     ax.plot(mean[:, 0], mean[:, 1], color=EV_COLOUR, linewidth=1, label="smoothed mean (2 std ellipses)")
     ax.plot(plan.states[:, 0], plan.states[:, 1], "k--", linewidth=0.8, label="plan rolled out through the model")
-    obstacles = sc.obstacles_at(k + np.arange(horizon + 1))
+    if sc.reactive:  # what idm vehicles did over the horizon is the run's record (up to its last step)
+        obstacles = realized_obstacles(sc, len(series["states"]), series.get("obstacles"))[k:k + horizon + 1]
+    else:
+        obstacles = sc.obstacles_at(k + np.arange(horizon + 1))
     for i in range(obstacles.shape[1]):
         ax.plot(obstacles[:, i, 0], obstacles[:, i, 1], ":", color=OV_COLOURS[i % 4], label=f"obstacle vehicle {i + 1}")
     pts = np.concatenate([mean[:, :2], obstacles[..., :2].reshape(-1, 2)])

@@ -5,7 +5,9 @@ CommonRoad scenario: one lanelet per lane and road segment, plus a `LEAD_IN` (10
 before s = 0 under the ego's rear (adjacent lanes linked in the same direction, successors and
 predecessors along the road), every obstacle vehicle a
 `DynamicObstacle` whose trajectory is `scenario.obstacles_at(k)` for k = 0..steps + horizon
-(so that a re-import predicts exactly what the original did), and a planning problem with the
+(so that a re-import predicts exactly what the original did; for idm vehicles, which react to
+the ego, a driven run's realized states k = 0..T instead, and without a run the export is
+refused), and a planning problem with the
 ego's initial state and a goal region over the last 20 m of the road. Arcs are sampled so that
 the chord sagitta stays below `CHORD_TOL` (0.1 mm); coordinates are written with 10 decimals.
 An export's benchmark ID is the made-up ``ZAM_enkmp-1`` (`EXPORT_MAP`), its planning problem PROBLEM_ID.
@@ -148,10 +150,20 @@ def _initial_state(x, time_step: int = 0):
                         velocity=float(x[3]), acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
 
 
-def to_commonroad(scenario, steps: int | None = None):
+def to_commonroad(scenario, steps: int | None = None, obstacles=None):
     """(commonroad Scenario, PlanningProblemSet) for an enkmp scenario; obstacle trajectories
-    cover k = 0..steps + horizon (steps: the scenario's by default)."""
+    cover k = 0..steps + horizon (steps: the scenario's by default).
+
+    obstacles: (K+1, M, 4) realized obstacle states of a run (`Episode.obstacles`) to write
+    instead of the scenario's closed form; their trajectories then cover k = 0..K (the run, not
+    its last horizon). A scenario with idm vehicles has no trajectory but a run's (they reacted
+    to the ego), so it is refused without them."""
     require()
+    if obstacles is None and getattr(scenario, "reactive", False):
+        idm = next(i for i, v in enumerate(scenario.vehicles) if getattr(v, "behaviour", "") == "idm")
+        raise ScenarioError(f"scenario {scenario.source}: field obstacles[{idm}].behaviour = 'idm': the vehicle reacts "
+                            "to the ego, so its trajectory exists only for a driven run: export a stored run's (enkmp "
+                            "export-commonroad SCENARIO OUT --db FILE --run KEY), or pass its Episode.obstacles")
     import shapely
     from commonroad.common.util import Interval
     from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
@@ -165,11 +177,18 @@ def to_commonroad(scenario, steps: int | None = None):
     from commonroad.scenario.trajectory import Trajectory
 
     steps = scenario.steps if steps is None else steps
-    K = steps + scenario.horizon
+    if obstacles is None:
+        K = steps + scenario.horizon
+        track = scenario.obstacles_at(np.arange(K + 1))  # (K+1, M, 4)
+    else:
+        track = np.asarray(obstacles, dtype=float)
+        if track.ndim != 3 or track.shape[1:] != (len(scenario.vehicles), 4) or len(track) < 2:
+            raise ScenarioError(f"scenario {scenario.source}: obstacles must be (K+1, {len(scenario.vehicles)}, 4) "
+                                f"with K >= 1, got shape {track.shape}")
+        K = len(track) - 1
     cr = CRScenario(dt=scenario.dt, scenario_id=ScenarioID(map_name=EXPORT_MAP))
     for lanelet in lanelets_of(scenario.road):
         cr.lanelet_network.add_lanelet(lanelet)
-    track = scenario.obstacles_at(np.arange(K + 1))  # (K+1, M, 4)
     for m, vehicle in enumerate(scenario.vehicles):
         states = [CustomState(time_step=k, position=track[k, m, :2].copy(), orientation=float(track[k, m, 2]),
                               velocity=float(track[k, m, 3])) for k in range(1, K + 1)]
@@ -201,14 +220,14 @@ def _atomic(path: Path, write) -> None:
         os.rmdir(folder)
 
 
-def write_commonroad(scenario, path, steps: int | None = None):
-    """Write `to_commonroad(scenario, steps)` as CommonRoad XML to `path`, atomically; returns it."""
+def write_commonroad(scenario, path, steps: int | None = None, obstacles=None):
+    """Write `to_commonroad(scenario, steps, obstacles)` as CommonRoad XML to `path`, atomically; returns it."""
     require()
     from commonroad.common.file_writer import CommonRoadFileWriter
     from commonroad.common.util import FileFormat
     from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
 
-    cr, problems = to_commonroad(scenario, steps)
+    cr, problems = to_commonroad(scenario, steps, obstacles)
     writer = CommonRoadFileWriter(cr, problems, author="enkmp", affiliation="enkmp",
                                   source=f"enkmp export of {scenario.name} ({scenario.source})", tags=set(),
                                   decimal_precision=DECIMALS, file_format=FileFormat.XML)
@@ -516,9 +535,16 @@ class _TrackTraffic:
     predictions (exact, or constant-velocity from the state at step k)."""
 
     predicted_states = Traffic.predicted_states  # uses only `states` and `dt`
+    reactive = False  # recorded tracks do not react to the ego
 
     def __init__(self, tracks: tuple, road: Road, dt: float):
         self.tracks, self.road, self.dt = tuple(tracks), road, float(dt)
+
+    def reset(self) -> None:
+        """Nothing to restart: the tracks are functions of time."""
+
+    def advance(self, k: int, x, ego_length: float, ego_width: float) -> None:
+        """Nothing to do: the tracks are functions of time."""
 
     def __len__(self):
         return len(self.tracks)

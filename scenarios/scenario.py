@@ -25,10 +25,10 @@ from .errors import ScenarioError
 from .geometry import rectangle_gap
 from .nn_model import NNModel
 from .road import Road
-from .traffic import BEHAVIOURS, PREDICTIONS, Traffic, Vehicle
+from .traffic import BEHAVIOURS, IDM_DEFAULTS, PREDICTIONS, Traffic, Vehicle
 from .vehicle_catalog import vehicle_parameters
 
-BUILTIN = ("overtake", "s_bend", "oncoming", "cut_in", "parked")
+BUILTIN = ("overtake", "s_bend", "oncoming", "cut_in", "parked", "merge", "overtake_rear")
 REQUIRED = object()  # a field without a default: a scenario must say it
 
 def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
@@ -62,6 +62,12 @@ def _choice(*options):
     def check(v):
         return None if v in options else f"must be one of {', '.join(map(repr, options))}"
     return check
+
+
+def _optional(check):
+    def optional(v):
+        return None if v is None else check(v)
+    return optional
 
 
 def _text(v):
@@ -134,6 +140,14 @@ SCHEMA = {
         "start_time": (0.0, _num(0)),
         "duration": (3.5, _num(0.5, 30)),
         "offset": (0.0, _num(-5, 5)),
+        # the IDM's parameters (behaviour = "idm" only; scenarios.traffic, docs/scenarios.md)
+        "desired_speed": (None, _optional(_num(0, 60, lo_open=True))),  # v0; absent: the vehicle's speed
+        "time_headway": (IDM_DEFAULTS["time_headway"], _num(0, 10)),
+        "min_gap": (IDM_DEFAULTS["min_gap"], _num(0, 50)),
+        "max_accel": (IDM_DEFAULTS["max_accel"], _num(0, 10, lo_open=True)),
+        "comfort_decel": (IDM_DEFAULTS["comfort_decel"], _num(0, 20, lo_open=True)),
+        "accel_exponent": (IDM_DEFAULTS["accel_exponent"], _num(0, 20, lo_open=True)),
+        "max_decel": (IDM_DEFAULTS["max_decel"], _num(0, 20, lo_open=True)),
     },
     "weights": {
         "state": ([1.0, 1.0, 5.0, 1.0], _vec(4, 0)),
@@ -175,7 +189,7 @@ def _fill(table: dict, schema: dict, where: str, source: str) -> dict:
             out[key] = REQUIRED  # reported by `parse` once every given value has been checked
             continue
         value = table.get(key, copy.deepcopy(default))
-        if isinstance(value, int) and not isinstance(value, bool) and isinstance(default, float):
+        if isinstance(value, int) and not isinstance(value, bool) and (default is None or isinstance(default, float)):
             value = float(value)
         err = check(value)
         if err:
@@ -207,7 +221,8 @@ def parse(raw: dict, source: str = "<dict>") -> dict:
             if value is REQUIRED:
                 raise ScenarioError(f"scenario {source}: field {table}{key} is required (a scenario must name itself "
                                     "and its road)")
-    only = {"target_lane": "lane_change", "start_time": "lane_change", "duration": "lane_change", "offset": "parked"}
+    only = {"target_lane": "lane_change", "start_time": "lane_change", "duration": "lane_change", "offset": "parked",
+            **{key: "idm" for key in ("desired_speed", *IDM_DEFAULTS)}}
     for i, (o, given) in enumerate(zip(cfg["obstacles"], obstacles)):
         for key, behaviour in only.items():  # a field the behaviour ignores would mislead: refuse it
             if key in given and o["behaviour"] != behaviour and given[key] != SCHEMA["obstacles"][key][0]:
@@ -233,6 +248,16 @@ def _cross_checks(cfg: dict, source: str) -> None:
             (f"obstacles[{i}].target_lane", o["target_lane"]) for i, o in enumerate(cfg["obstacles"])]:
         if value >= lanes:
             fail(field, value, f"must be below road.lanes = {lanes}")
+    idm = [i for i, o in enumerate(cfg["obstacles"]) if o["behaviour"] == "idm"]
+    if idm and cfg["prediction"] == "exact":
+        fail("prediction", "exact", f"cannot be used with obstacles[{idm[0]}].behaviour = 'idm': an idm vehicle reacts "
+             "to the ego, so its future is not known to the planner; use 'constant_velocity' or "
+             "'lane_constant_velocity' (which predict from its realized state)")
+    for i in idm:
+        o = cfg["obstacles"][i]
+        if o["desired_speed"] is None and o["speed"] <= 0:
+            fail(f"obstacles[{i}].speed", o["speed"], "must be > 0 for an idm vehicle without a desired_speed "
+                 "(its desired speed v0 is its speed then)")
     half_lane = cfg["road"]["lane_width"] / 2
     for i, o in enumerate(cfg["obstacles"]):
         if o["behaviour"] == "lane_change" and o["target_lane"] == o["lane"]:
@@ -337,14 +362,19 @@ class Scenario:
     model:      the planner's prediction model (the NN model unless the file says otherwise).
     plant:      the simulated vehicle (the kinematic bicycle, lf and lr scaled by
                 ``disturbance.wheelbase_factor``).
-    traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion.
+    traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion (closed
+                forms in time, and the realized states of idm vehicles in the current run).
     prediction: what the planner is told about it ("exact", "constant_velocity" or
                 "lane_constant_velocity"; `scenarios.traffic`).
     config:     the validated fields, defaults filled in (what makes two scenarios equal).
     vehicle_lengths, vehicle_widths: (M,) the obstacle vehicles' footprints (m).
 
-    ``reset(seed)`` seeds the plant's process noise (``disturbance.process_noise_std``); a
-    closed loop calls it before the first step so that a run is a function of its seed.
+    ``reset(seed)`` starts an episode: it seeds the plant's process noise
+    (``disturbance.process_noise_std``) and returns the traffic to the file's initial state; a
+    closed loop calls it before the first step, so that a run is a function of its seed also
+    when one Scenario object serves many runs. ``advance(k, x)`` moves the traffic from step k
+    to k + 1 with the ego at x (its state at step k); only idm vehicles (`reactive`) need it,
+    scripted ones are closed forms in time.
     """
 
     def __init__(self, config: dict, source: str = "<dict>"):
@@ -389,8 +419,31 @@ class Scenario:
         return f"Scenario({self.name!r}, source={self.source!r})"
 
     def reset(self, seed: int) -> None:
-        """A new episode: the plant's process noise restarts from `seed`."""
+        """A new episode: the plant's process noise restarts from `seed` and the traffic from
+        the file's initial state (step 0)."""
         self._rng = np.random.default_rng(seed)
+        self.traffic.reset()
+
+    @property
+    def reactive(self) -> bool:
+        """Whether some obstacle vehicle reacts to the ego (behaviour "idm"): then its states
+        exist only for the steps a run has driven (`advance`), and whatever reads them after a
+        run reads the run's record (`enkmp.closed_loop.Episode.obstacles`)."""
+        return bool(getattr(self.traffic, "reactive", False))
+
+    def advance(self, k: int, x) -> None:
+        """The traffic moves from step k to k + 1, the idm vehicles reacting to the ego at x
+        (4,), its state at step k (every vehicle steps from the same instant). A no-op for
+        scripted traffic."""
+        self.traffic.advance(k, x, self.ego_length, self.ego_width)
+
+    def replay_traffic(self, states) -> None:
+        """Bring the traffic to where a run left it: reset, then advance through the ego's
+        recorded states x_0..x_{T-1} of states (T+1, 4), so that the traffic is at step T with
+        steps 0..T known (the same numbers the run saw: the traffic is deterministic)."""
+        self.traffic.reset()
+        for k, x in enumerate(np.asarray(states, dtype=float)[:-1]):
+            self.advance(k, x)
 
     # --- traffic --------------------------------------------------------------------------
     def obstacle_arc(self, k) -> np.ndarray:
@@ -398,7 +451,8 @@ class Scenario:
         return self.traffic.road_coordinates(k)[0]
 
     def obstacles_at(self, k) -> np.ndarray:
-        """(..., M, 4) true obstacle vehicle states [px, py, psi, v] at step k (scalar or array)."""
+        """(..., M, 4) true obstacle vehicle states [px, py, psi, v] at step k (scalar or array;
+        with idm vehicles only the whole steps this run has reached, `advance`)."""
         return self.traffic.states(k)
 
     def predicted_obstacles(self, k: int, horizon: int) -> np.ndarray:
@@ -541,9 +595,13 @@ class Scenario:
     def footprint_gaps(self, x, k) -> np.ndarray:
         """(M,) the distance (m) between the ego footprint at state x and each obstacle
         vehicle's true one at step k; 0 when they overlap (a collision)."""
-        obs = self.obstacles_at(k)
+        return self.gaps_to(x, self.obstacles_at(k))
+
+    def gaps_to(self, x, obstacles) -> np.ndarray:
+        """(M,) the footprint distances (m) from the ego at state x to the obstacle vehicles at
+        the states obstacles (M, 4) (e.g. a step of a run's recorded `Episode.obstacles`)."""
         return np.array([rectangle_gap(x[:2], x[2], self.ego_length, self.ego_width,
-                                       o[:2], o[2], v.length, v.width) for o, v in zip(obs, self.vehicles)])
+                                       o[:2], o[2], v.length, v.width) for o, v in zip(obstacles, self.vehicles)])
 
     def road_excess(self, x) -> float:
         """How far (m) the ego's footprint sticks out beyond the road edge: its farthest

@@ -1,6 +1,6 @@
 """The other vehicles: what they do (behaviours) and what the planner is told they will do (predictions).
 
-Every behaviour is a closed form in the vehicle's road coordinates (arc length s along the
+Every scripted behaviour is a closed form in the vehicle's road coordinates (arc length s along the
 centre line, lateral offset n, > 0 left), evaluated for arrays of times at once, and then
 mapped to the plane by the road's exact geometry:
 
@@ -33,6 +33,40 @@ Predictions (what the constraints and the reference see):
                        lane-following form of the constant-velocity baseline: it knows the
                        road, not the manoeuvre). It needs vehicles that drive along the road
                        (a `Traffic`); recorded tracks are refused.
+
+The one behaviour that is not a closed form in time reacts to the ego:
+
+    idm          keeps its lane (n = n_lane) and sets its along-road speed v = ds/dt by the
+                 Intelligent Driver Model (Treiber, Hennecke and Helbing, "Congested traffic
+                 states in empirical observations and microscopic simulations", Phys. Rev. E
+                 62, 1805, 2000) behind its leader:
+                     a = a_max [1 - (v / v0)^delta - (s*(v, dv) / gap)^2],
+                     s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a_max b))),
+                 dv = v - v_leader, gap = s_leader - s - (length + length_leader) / 2 (bumper
+                 to bumper along the road); without a leader the last term is 0. a is then
+                 bounded below by -max_decel (a car brakes no harder than its tyres allow),
+                 and the step is the ballistic update over dt (SUMO's
+                 ``--step-method.ballistic``; recommended by Treiber and Kanagaraj,
+                 "Comparing numerical integration schemes for time-continuous car-following
+                 models", Physica A 419, 2015): v' = max(v + a dt, 0), s' = s + v dt +
+                 a dt^2 / 2, or s' = s - v^2 / (2 a) when the vehicle stops within the step.
+                 v is the along-road rate ds/dt, as `speed` is for lane_keep: an idm vehicle
+                 without a leader at v = v0 drives exactly as a lane_keep one at that speed.
+                 Its leader is the nearest vehicle ahead (larger s) that is in its lane at
+                 step k, the ego included. A vehicle is in a lane when its footprint's
+                 lateral extent overlaps the lane: |n - n_lane| < lane_width / 2 + h, with
+                 h = (length / 2) |sin(psi - theta)| + (width / 2) |cos(psi - theta)| the
+                 half extent across the road of its rectangle (theta the road heading). A
+                 car straddling two lanes is in both, so a cut-in is seen as soon as a wheel
+                 crosses the line (highway-env's `Road.neighbour_vehicles` counts a vehicle
+                 only in the lane nearest its centre). Every idm vehicle steps at once from
+                 the states of step k (the ego's x_k included): the update is synchronous.
+                 Its state at step k exists once the traffic has been advanced there
+                 (`Traffic.advance`); `reset` returns to the file's initial traffic.
+
+An idm vehicle's future depends on what the ego will do, so ``prediction = "exact"`` is
+refused for a scenario that has one; the two constant-velocity predictions start from its
+realized state at step k like every other vehicle's.
 """
 from __future__ import annotations
 
@@ -40,7 +74,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-BEHAVIOURS = ("lane_keep", "lane_change", "oncoming", "parked")
+BEHAVIOURS = ("lane_keep", "lane_change", "oncoming", "parked", "idm")
+IDM_DEFAULTS = {  # an idm vehicle's parameters when its [[obstacles]] table does not set them (docs/scenarios.md)
+    "time_headway": 1.5,    # T (s): highway-env's IDMVehicle.TIME_WANTED
+    "min_gap": 2.0,         # s0 (m): Treiber et al. 2000
+    "max_accel": 1.0,       # a_max (m/s^2): Treiber et al.'s 0.73, rounded up (highway-env: 3)
+    "comfort_decel": 2.0,   # b (m/s^2): Treiber et al.'s 1.67, rounded up (highway-env: 5)
+    "accel_exponent": 4.0,  # delta: Treiber et al. 2000, highway-env
+    "max_decel": 9.0,       # m/s^2: the hardest braking (about 0.9 g, dry asphalt; highway-env clips at 6)
+}
 PREDICTIONS = ("exact", "constant_velocity", "lane_constant_velocity")
 
 
@@ -51,7 +93,10 @@ class Vehicle:
     s: start arc length (m); lane: start lane (0 rightmost); speed: m/s (>= 0; an oncoming
     vehicle drives towards decreasing s); length, width: footprint (m); behaviour: one of
     `BEHAVIOURS`; target_lane, start_time (s), duration (s): the lane change; offset: a
-    parked vehicle's lateral offset (m, > 0 left) from its lane centre.
+    parked vehicle's lateral offset (m, > 0 left) from its lane centre. An idm vehicle's
+    `speed` is its initial one; desired_speed (m/s, v0; None: `speed`), time_headway (s,
+    T), min_gap (m, s0), max_accel (m/s^2, a_max), comfort_decel (m/s^2, b),
+    accel_exponent (delta) and max_decel (m/s^2) are its IDM parameters (module docstring).
     """
 
     s: float
@@ -64,11 +109,44 @@ class Vehicle:
     start_time: float = 0.0
     duration: float = 3.5
     offset: float = 0.0
+    desired_speed: float | None = None
+    time_headway: float = IDM_DEFAULTS["time_headway"]
+    min_gap: float = IDM_DEFAULTS["min_gap"]
+    max_accel: float = IDM_DEFAULTS["max_accel"]
+    comfort_decel: float = IDM_DEFAULTS["comfort_decel"]
+    accel_exponent: float = IDM_DEFAULTS["accel_exponent"]
+    max_decel: float = IDM_DEFAULTS["max_decel"]
 
     @property
     def direction(self) -> float:
         """+1 along the road, -1 against it (oncoming)."""
         return -1.0 if self.behaviour == "oncoming" else 1.0
+
+
+def idm_acceleration(v, v0, v_lead, gap, T, s0, a_max, b, delta):
+    """The Intelligent Driver Model's acceleration (Treiber, Hennecke and Helbing 2000), elementwise:
+
+        a = a_max [1 - (v / v0)^delta - (s* / gap)^2],  s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b))),
+
+    gap the bumper-to-bumper distance to the leader (inf: no leader, then v_lead is ignored);
+    a gap at or below zero (touching or overlapping) counts as 1e-9 m."""
+    free = 1.0 - (v / v0) ** delta
+    led = np.isfinite(gap)
+    dv = np.where(led, v - np.where(led, v_lead, 0.0), 0.0)
+    s_star = s0 + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a_max * b)))
+    interaction = np.where(led, (s_star / np.maximum(np.where(led, gap, 1.0), 1e-9)) ** 2, 0.0)
+    return a_max * (free - interaction)
+
+
+def ballistic(s, v, a, dt):
+    """One ballistic step (SUMO's ``--step-method.ballistic``) at constant acceleration a over
+    dt, the speed held at >= 0: (s', v') with v' = max(v + a dt, 0) and s' = s + v dt + a dt^2 / 2,
+    or s' = s - v^2 / (2 a) where the vehicle comes to a stop within the step."""
+    v_next = v + a * dt
+    stops = v_next < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_next = np.where(stops, s - v * v / (2.0 * np.where(stops, a, -1.0)), s + v * dt + 0.5 * a * dt * dt)
+    return s_next, np.maximum(v_next, 0.0)
 
 
 def quintic(tau):
@@ -81,6 +159,12 @@ class Traffic:
     """The M vehicles on `road`, their true motion and its prediction.
 
     vehicles: tuple of `Vehicle`; road: `scenarios.road.Road`; dt: step (s).
+
+    Scripted vehicles are closed forms in time (any step, fractional ones too). With an idm
+    vehicle among them the traffic is `reactive`: it holds the realized states of steps
+    0..`step` of the current run, `advance(k, x, ...)` moves it from step k to k + 1 reacting
+    to the ego at x, and `reset()` returns it to the file's initial traffic. Asking for an
+    idm vehicle's state at a step not reached yet raises a ValueError.
     """
 
     def __init__(self, vehicles: tuple, road, dt: float):
@@ -93,9 +177,45 @@ class Traffic:
         self._n0 = lane + np.where(kind("parked"), col("offset"), 0.0)
         self._dn = np.where(kind("lane_change"), road.lane_offset(col("target_lane")) - lane, 0.0)
         self._t0, self._T = col("start_time"), np.maximum(col("duration"), 1e-9)
+        self._idm = np.flatnonzero(kind("idm"))
+        self._lengths, self._widths = col("length"), col("width")
+        if self.reactive:
+            idm = [self.vehicles[i] for i in self._idm]
+            p = lambda name: np.array([getattr(v, name) for v in idm], dtype=float)  # noqa: E731
+            self._v0 = np.array([v.speed if v.desired_speed is None else v.desired_speed for v in idm], dtype=float)
+            self._Tgap, self._gap0, self._a = p("time_headway"), p("min_gap"), p("max_accel")
+            self._b, self._delta, self._brake = p("comfort_decel"), p("accel_exponent"), p("max_decel")
+        self.reset()
 
     def __len__(self):
         return len(self.vehicles)
+
+    @property
+    def reactive(self) -> bool:
+        """Whether some vehicle reacts to the ego (behaviour "idm")."""
+        return len(self._idm) > 0
+
+    def reset(self) -> None:
+        """Back to step 0 of a run: the file's initial traffic (a no-op without idm vehicles)."""
+        self.step = 0
+        if self.reactive:
+            # realized along-road position and rate of the idm vehicles, rows = steps 0..step (grown by doubling)
+            self._hist_s = np.empty((64, len(self._idm)))
+            self._hist_v = np.empty((64, len(self._idm)))
+            self._hist_s[0], self._hist_v[0] = self._s0[self._idm], self._v[self._idm]
+
+    def _realized(self, k):
+        """(s, ds/dt) of the idm vehicles at steps k (any shape): two (..., I) arrays."""
+        k = np.asarray(k, dtype=float)
+        j = np.rint(k)
+        if np.any(np.abs(k - j) > 1e-9) or np.any(j < 0) or np.any(j > self.step):
+            bad = k.ravel()[np.flatnonzero((np.abs(k - j) > 1e-9) | (j < 0) | (j > self.step))[0]]
+            raise ValueError(f"step {bad:g}: an idm vehicle (behaviour = 'idm') reacts to the ego, so its state "
+                             f"exists only at the whole steps 0..{self.step} the traffic has been advanced to in "
+                             "this run (Scenario.advance); after a run, read the realized states it recorded "
+                             "(Episode.obstacles, the results store's series 'obstacles')")
+        j = j.astype(int)
+        return self._hist_s[j], self._hist_v[j]
 
     def road_coordinates(self, k):
         """The true (s, n, ds/dt, dn/dt) of every vehicle at step k: four (..., M) arrays."""
@@ -103,7 +223,53 @@ class Traffic:
         s = self._s0 + self._dir * self._v * t
         p, dp = quintic((t - self._t0) / self._T)
         n = self._n0 + self._dn * p
-        return s, n, np.broadcast_to(self._dir * self._v, s.shape), self._dn * dp / self._T
+        ds = np.broadcast_to(self._dir * self._v, s.shape)
+        if self.reactive:  # the idm vehicles' realized s and ds/dt replace the closed form's (their n is the lane's)
+            s_idm, v_idm = self._realized(k)
+            s, ds = s.copy(), ds.copy()
+            s[..., self._idm], ds[..., self._idm] = s_idm, v_idm
+        return s, n, ds, self._dn * dp / self._T
+
+    def advance(self, k: int, x, ego_length: float, ego_width: float) -> None:
+        """Move the traffic from step k to step k + 1, every idm vehicle by the IDM behind its
+        leader among the vehicles and the ego (state x (4,) [px, py, psi, v], footprint
+        ego_length x ego_width m) at step k (see the module docstring). Scripted vehicles
+        need nothing: without idm vehicles this is a no-op. k must be the traffic's `step`."""
+        if not self.reactive:
+            return
+        if k != self.step:
+            raise ValueError(f"Traffic.advance: the traffic is at step {self.step}, not {k}: advance it one step at "
+                             "a time from reset()")
+        x = np.asarray(x, dtype=float)
+        s, n, ds, _ = self.road_coordinates(k)  # (M,) each
+        psi = self.states(k)[:, 2]
+        s_e, n_e = self.road.project(x[:2])
+        _, th_e, kappa_e = self.road.frame(s_e)
+        rel_e = x[2] - th_e
+        ds_e = x[3] * np.cos(rel_e) / (1 - kappa_e * n_e)
+        _, th, _ = self.road.frame(s)
+        # everyone who can lead: the M vehicles, then the ego
+        S, N, V = np.append(s, s_e), np.append(n, n_e), np.append(ds, ds_e)
+        half_len = np.append(self._lengths, ego_length) / 2
+        half_across = np.append(self._lengths / 2 * np.abs(np.sin(psi - th)) + self._widths / 2 * np.abs(np.cos(psi - th)),
+                                ego_length / 2 * abs(np.sin(rel_e)) + ego_width / 2 * abs(np.cos(rel_e)))
+        i = self._idm
+        in_lane = np.abs(N[None, :] - self._n0[i, None]) < self.road.lane_width / 2 + half_across[None, :]  # (I, M+1)
+        ahead = S[None, :] > S[i, None]
+        ahead[np.arange(len(i)), i] = False
+        candidate = in_lane & ahead
+        lead = np.where(candidate, S[None, :], np.inf).argmin(axis=1)
+        has = candidate[np.arange(len(i)), lead]
+        gap = S[lead] - S[i] - half_len[lead] - half_len[i]
+        a = idm_acceleration(V[i], self._v0, np.where(has, V[lead], np.nan), np.where(has, gap, np.inf),
+                             self._Tgap, self._gap0, self._a, self._b, self._delta)
+        a = np.maximum(a, -self._brake)
+        s_next, v_next = ballistic(S[i], V[i], a, self.dt)
+        if self.step + 1 >= len(self._hist_s):
+            self._hist_s = np.concatenate([self._hist_s, np.empty_like(self._hist_s)])
+            self._hist_v = np.concatenate([self._hist_v, np.empty_like(self._hist_v)])
+        self.step += 1
+        self._hist_s[self.step], self._hist_v[self.step] = s_next, v_next
 
     def states(self, k) -> np.ndarray:
         """(..., M, 4) the true [px, py, psi, v] of every vehicle at step k (scalar or array).
@@ -132,6 +298,9 @@ class Traffic:
         along the lane (see the module docstring)."""
         steps = np.asarray(steps)
         if prediction == "exact":
+            if getattr(self, "reactive", False):
+                raise ValueError(f"prediction = {prediction!r}: an idm vehicle reacts to the ego, so its future is not "
+                                 "known to the planner; use 'constant_velocity' or 'lane_constant_velocity'")
             return self.states(k + steps)
         if prediction == "lane_constant_velocity":
             if not isinstance(self, Traffic):  # e.g. CommonRoad tracks, which need not follow the road
