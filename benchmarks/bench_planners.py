@@ -24,7 +24,7 @@ STEPS = 10 if SMOKE else (500 if FULL else 50)
 def _planner(name, horizon, ensemble=None):
     """(planner, problem, scenario): the planner set up and warmed up on the mid-episode
     problem, and the scenario that made it (a next step must come from the same model object)."""
-    planner = solvers.make(name, ensemble=int(ensemble)) if ensemble else solvers.make(name)
+    planner = solvers.make(name, horizon=int(horizon), **({"ensemble": int(ensemble)} if ensemble else {}))
     sc, problem = mid_episode_problem(int(horizon))
     planner.reset(0)
     if hasattr(planner, "prepare"):
@@ -101,7 +101,7 @@ class ClosedLoop:
         takes_ensemble = solvers.takes(planner, "ensemble")
         if not takes_ensemble and ensemble != ENSEMBLES[0]:
             raise NotImplementedError(f"{planner} has no ensemble size: it runs under the first N only")
-        made = solvers.make(planner, ensemble=int(ensemble)) if takes_ensemble else solvers.make(planner)
+        made = solvers.make(planner, horizon=int(horizon), **({"ensemble": int(ensemble)} if takes_ensemble else {}))
         episode = enkmp.closed_loop(scenarios.load("overtake"), made, steps=STEPS, seed=0, horizon=int(horizon))
         self.summary = enkmp.metrics.summarize(episode)
 

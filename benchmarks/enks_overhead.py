@@ -81,7 +81,7 @@ def main(argv=None):
     print(f"{'N':>4} {'H':>3} {'EnKS step (ms)':>15} {'floor (ms)':>11} {'ratio':>6} {'paper (ms)':>11}  [{args.dtype}{',' + args.options if args.options else ''}]")
     for H in (40, 60):
         for N in (50, 100, 200):
-            planner = solvers.make("enks", ensemble=N, dtype=args.dtype, **options)
+            planner = solvers.make("enks", horizon=H, ensemble=N, dtype=args.dtype, **options)
             planner.reset(0)
             _, problem, _ = warm_step_problem(planner, H)
             for _ in range(3):

@@ -108,7 +108,7 @@ def profile(N: int, H: int, repeat: int, dtype: str = "float64", options: dict |
     instrumented total over the same steps; "bare", the median step without timers,
     measured alternately with it)."""
     def warmed():
-        made = solvers.make("enks", ensemble=N, dtype=dtype, **(options or {}))
+        made = solvers.make("enks", horizon=H, ensemble=N, dtype=dtype, **(options or {}))
         made.reset(0)
         return made
 

@@ -37,7 +37,7 @@ def main(argv=None):
           f"[{args.dtype}, {args.threads} thread(s)]")
     for H in args.horizons:
         for N in args.ensembles:
-            planners = [solvers.make(name, ensemble=N, dtype=args.dtype) for name in ("enks", "mppi")]
+            planners = [solvers.make(name, horizon=H, ensemble=N, dtype=args.dtype) for name in ("enks", "mppi")]
             problems = []
             for planner in planners:
                 planner.reset(0)

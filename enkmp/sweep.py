@@ -75,7 +75,8 @@ class RunSpec:
             model = file_digest(weights)
         else:
             model = f"missing: {weights}"
-        options = solvers.key_options(self.planner, solvers.options_of(self.planner, **self.make_options))
+        options = solvers.key_options(self.planner, solvers.options_of(self.planner, horizon=self.horizon,
+                                                                       **self.make_options))
         return {"scenario_name": self.scenario_name, "scenario": self.scenario, "model_weights": model,
                 "planner": self.planner, "planner_options": canonical_options(options, solvers.defaults(self.planner)),
                 "horizon": int(self.horizon),
@@ -112,7 +113,7 @@ def execute(spec: RunSpec):
                 raise ValueError(f"scenario {spec.source}: the file changed since the sweep was planned")
         else:
             scenario = scenarios.Scenario(scenarios.parse(spec.scenario, spec.source), spec.source)
-        planner = solvers.make(spec.planner, **spec.make_options)
+        planner = solvers.make(spec.planner, horizon=spec.horizon, **spec.make_options)
         load_before, cpu, wall = os.getloadavg()[0], time.process_time(), time.perf_counter()
         episode = closed_loop(scenario, planner, steps=spec.steps, seed=spec.seed, horizon=spec.horizon)
         cpu, wall, load_after = time.process_time() - cpu, time.perf_counter() - wall, os.getloadavg()[0]
@@ -228,7 +229,7 @@ def load_sweep(path: str | Path, threads: int | None = None) -> list[RunSpec]:
                                              H, N, seed, steps, threads))
     for spec in specs:  # bad planner options fail here, before anything runs
         try:
-            solvers.make(spec.planner, **spec.make_options)
+            solvers.make(spec.planner, horizon=spec.horizon, **spec.make_options)
         except (ValueError, TypeError) as exc:
             raise SweepError(f"sweep field options.{spec.planner}: {exc}") from None
     return specs

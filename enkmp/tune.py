@@ -300,8 +300,9 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
                          **_entry(summaries), "per_horizon": per_horizon})
     if rescored:
         chosen = _order(rescored, exhaustive)[0]
-        by_horizon = {H: min(rescored, key=lambda r: (rank(r["per_horizon"][H]), r["trial"]))["trial"]
-                      for H in map(str, horizons)}
+        by_horizon = {H: _order([{**r["per_horizon"][H], "trial": r["trial"],
+                                  **({"mean_iterations": r["mean_iterations"]} if "mean_iterations" in r else {})}
+                                 for r in rescored], exhaustive)[0]["trial"] for H in map(str, horizons)}
     else:
         chosen, by_horizon = ordered[0], {}
     return {
@@ -312,6 +313,9 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
                                                     if rescored else "the best search trial (no re-score)")),
         "per_horizon": {"best_trial": by_horizon,
                         "differs": len(set(by_horizon.values())) > 1},
+        # tuned per H where the re-score's best differs by H: `solvers.tuned(..., horizon)` reads these
+        **({"by_horizon": {H: next(r for r in rescored if r["trial"] == t)["options"] for H, t in by_horizon.items()}}
+           if len(set(by_horizon.values())) > 1 else {}),
         "on_edge": on_edge(chosen["options"], space),
         # the variant the search ran (its code defaults): `solvers.tuned` applies the record to it only
         "fixed_options": {k: code[k] for k in VARIANT_KEYS.get(planner, ()) if k in code},

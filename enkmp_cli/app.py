@@ -49,7 +49,8 @@ def cmd_run(args) -> int:
         options["ensemble"] = args.ensemble
     try:  # everything the user chose is checked before the first step runs
         scenario = scenarios.load(args.scenario)
-        planner = solvers.make(args.planner, **options)
+        H = args.horizon if args.horizon is not None else scenario.horizon
+        planner = solvers.make(args.planner, horizon=H, **options)  # tuned settings for this H
         scenario.problem_at(0, scenario.x0, args.horizon)
     except (ValueError, TypeError) as exc:
         raise UsageError(str(exc)) from None

@@ -79,7 +79,7 @@ def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
     shared = sum(not timed_alone(r) for r in timed)
 
     def tuned(r):
-        return solvers.tuned(r["config"]["planner"], r["config"]["planner_options"])
+        return solvers.tuned(r["config"]["planner"], r["config"]["planner_options"], r["horizon"])
 
     untuned = sorted({r["config"]["planner"] for r in records
                       if not tuned(r) or any(r["config"]["planner_options"].get(k) != v for k, v in tuned(r).items())})

@@ -29,7 +29,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     if sc.reactive:  # idm vehicles: the traffic as the run had it at step k
         sc.replay_traffic(series["states"][:k + 1])
     problem = sc.problem_at(k, x, horizon)
-    planner = solvers.make("enks", ensemble=ensemble, return_covariance=True)
+    planner = solvers.make("enks", horizon=horizon, ensemble=ensemble, return_covariance=True)
     planner.reset(k)
     plan = planner.plan(problem)
     P = plan.info["covariance"]

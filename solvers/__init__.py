@@ -25,7 +25,7 @@ from pathlib import Path
 from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
-           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned"]
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned", "tuned_alternatives"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -75,9 +75,10 @@ def _read_record(path: Path) -> dict:
         record = json.loads(path.read_text())
         options = dict(record["options"])
         fixed = dict(record.get("fixed_options", {}))
+        by_horizon = {int(H): dict(o) for H, o in record.get("by_horizon", {}).items()}
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"tuned settings {path}: not an `enkmp tune` record ({exc})") from None
-    return {"options": options, "fixed": fixed, "record": record}
+    return {"options": options, "fixed": fixed, "by_horizon": by_horizon, "record": record}
 
 
 @functools.lru_cache(maxsize=None)
@@ -92,33 +93,59 @@ def _variant_files(name: str) -> tuple:
     return tuple(found)
 
 
-def tuned(name: str, options: dict | None = None) -> dict:
+def _record_for(name: str, options: dict | None) -> dict:
+    """The tuned record (`_read_record`'s entry) that applies to a configuration setting
+    `options`, or {}."""
+    if name not in _REGISTRY:
+        return {}
+    effective = dict(_defaults(_resolve(name)), **(options or {}))
+    for entry in (*_variant_files(name), _tuned_file(name)):
+        if entry and all(k in effective and effective[k] == v for k, v in entry["fixed"].items()):
+            return entry
+    return {}
+
+
+def tuned(name: str, options: dict | None = None, horizon: int | None = None) -> dict:
     """The tuned options of planner `name` for a configuration that sets `options`: those of
     the record whose ``fixed_options`` (the variant its search ran, e.g. ``passes=2``) the
     configuration has, its code defaults filled in: a variant record
     ``solvers/tuned/<name>_<variant>.json`` first, then ``solvers/tuned/<name>.json``; {} if
     none matches. So
     a variant runs with the settings tuned for it, never with another variant's (and a
-    record stops applying if the code's default variant changes under it)."""
-    if name not in _REGISTRY:
+    record stops applying if the code's default variant changes under it).
+
+    A record tuned per horizon (``by_horizon``: the re-score chose different settings at
+    different H, `enkmp.tune`) gives the settings of `horizon` where it has them, else its
+    ``options`` (the choice over every horizon)."""
+    entry = _record_for(name, options)
+    if not entry:
         return {}
-    effective = dict(_defaults(_resolve(name)), **(options or {}))
-    for entry in (*_variant_files(name), _tuned_file(name)):
-        if entry and all(k in effective and effective[k] == v for k, v in entry["fixed"].items()):
-            return dict(entry["options"])
-    return {}
+    if horizon is not None and int(horizon) in entry["by_horizon"]:
+        return dict(entry["by_horizon"][int(horizon)])
+    return dict(entry["options"])
 
 
-def make(name: str, **options) -> Planner:
+def tuned_alternatives(name: str, options: dict | None = None) -> list[dict]:
+    """Every option set the applying record can give (its ``options``, then each horizon's):
+    what a planner's name may leave out as its tuned defaults."""
+    entry = _record_for(name, options)
+    if not entry:
+        return []
+    return [dict(entry["options"]), *(dict(o) for _, o in sorted(entry["by_horizon"].items()))]
+
+
+def make(name: str, horizon: int | None = None, **options) -> Planner:
     """A new planner `name` configured by keyword `options` (the same names across
-    planners), every other option at its tuned default (`defaults`)."""
+    planners), every other option at its tuned default (`defaults`) for `horizon` (the H it
+    will plan over, where its record was tuned per horizon; None: the record's choice over
+    every horizon)."""
     cls = _resolve(name)
     params = inspect.signature(cls).parameters
     for key in options:
         if key not in params:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
-    return cls(**dict(tuned(name, options), **options))
+    return cls(**dict(tuned(name, options, horizon), **options))
 
 
 def code_defaults(name: str) -> dict:
@@ -126,10 +153,10 @@ def code_defaults(name: str) -> dict:
     return _defaults(_resolve(name))
 
 
-def defaults(name: str) -> dict:
-    """The options `make(name)` runs with: the constructor's defaults, tuned ones applied
-    (the default variant's; `options_of` for a variant's)."""
-    return options_of(name)
+def defaults(name: str, horizon: int | None = None) -> dict:
+    """The options `make(name, horizon)` runs with: the constructor's defaults, tuned ones
+    applied (the default variant's; `options_of` for a variant's)."""
+    return options_of(name, horizon=horizon)
 
 
 def stochastic(name: str) -> bool:
@@ -171,7 +198,10 @@ def stable_name(base: str, cls: type, always: tuple[str, ...] = (), **values) ->
     defaults are read from the signature and the tuned file, never copied."""
     reference = _defaults(cls)
     if base in _REGISTRY and _resolve(base) is cls:
-        reference.update(tuned(base, values))
+        # the tuned set these values run (a record tuned per horizon has one per H), else its main one
+        sets = tuned_alternatives(base, values)
+        match = next((o for o in sets if all(k in values and values[k] == v for k, v in o.items())), None)
+        reference.update(match if match is not None else (sets[0] if sets else {}))
     shown = {k: v for k, v in values.items() if k in always or k not in reference or v != reference[k]}
     return planner_id(base, shown, always)
 
@@ -184,8 +214,8 @@ def planner_id(base: str, options: dict, always: tuple[str, ...] = ()) -> str:
     return base + "[" + ",".join(f"{k}={options[k]}" for k in keys) + "]"
 
 
-def options_of(name: str, **options) -> dict:
+def options_of(name: str, horizon: int | None = None, **options) -> dict:
     """Every constructor option of planner `name` with the value it takes given `options`
-    (the defaults filled in): what a results store must key on, so that changing a default
-    never reuses an old result."""
-    return {**_defaults(_resolve(name)), **tuned(name, options), **options}
+    at `horizon` (the defaults filled in, tuned ones for that H): what a results store must
+    key on, so that changing a default never reuses an old result."""
+    return {**_defaults(_resolve(name)), **tuned(name, options, horizon), **options}

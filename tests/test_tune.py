@@ -205,3 +205,46 @@ def test_the_readme_table_shows_code_defaults_and_the_chosen_trial(tmp_path, mon
     record["chosen_trial"] = 0  # a search that kept the defaults says so
     tuning.write_record(record, tmp_path / "random_shooting.json")
     assert "unchanged" in table(tmp_path).splitlines()[2]
+
+
+def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, monkeypatch):
+    """The re-score's best differs by H: the record keeps one setting per H, and make, the
+    planner's name and the store's key follow the H a run plans over."""
+    penalties = itertools.cycle([1e3, 1e4, 1e5])
+    monkeypatch.setattr(tuning.Param, "suggest", lambda self, trial, name: next(penalties))
+    monkeypatch.setattr(solvers, "code_defaults", lambda name: {"penalty": 1e3})
+
+    def episodes(planner, options, training, steps, horizons, ensemble, seeds=(0,)):
+        # penalty 1e4 is best at H = 8, 1e5 at H = 10, 1e3 nowhere
+        cost = {(8, 10000): 1.0, (10, 100000): 1.0}
+        return [{"total_cost": cost.get((H, round(options["penalty"])), 5.0), "collisions": 0, "margin_violations": 0,
+                 "off_road": 0, "failures": 0, "mean_solve_time_s": 0.0, "variant": training[0][0], "horizon": H,
+                 "seed": s} for H in horizons for s in seeds]
+
+    monkeypatch.setattr(tuning, "_episodes", episodes)
+    record = tuning.tune("random_shooting", trials=3, **dict(SMALL, horizons=(8, 10), rescore=3))
+    assert record["per_horizon"] == {"best_trial": {"8": 1, "10": 2}, "differs": True}
+    assert record["by_horizon"] == {"8": {"penalty": 1e4}, "10": {"penalty": 1e5}}
+    monkeypatch.undo()
+
+    tuning.write_record(dict(record, options={"penalty": 1e4}), tmp_path / "random_shooting.json")
+    monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
+    _clear_tuned_caches()
+    try:
+        assert solvers.make("random_shooting", horizon=8).penalty == 1e4
+        assert solvers.make("random_shooting", horizon=10).penalty == 1e5
+        assert solvers.make("random_shooting", horizon=20).penalty == 1e4  # no setting of its own: the main one
+        assert solvers.make("random_shooting").penalty == 1e4
+        assert solvers.make("random_shooting", horizon=10, penalty=7.0).penalty == 7.0  # an explicit option wins
+        # either horizon's tuned setting is a default: the names do not spell it out
+        assert solvers.make("random_shooting", horizon=10, ensemble=8).name == solvers.make("random_shooting", ensemble=8).name
+        from enkmp.sweep import RunSpec
+        import scenarios
+
+        sc = scenarios.load("overtake")
+        keyed = {H: RunSpec(sc.name, sc.config, sc.source, "random_shooting", {}, H, 8).config()["planner_options"]
+                 for H in (8, 10)}
+        assert keyed[8]["penalty"] == 1e4 and keyed[10]["penalty"] == 1e5
+    finally:
+        monkeypatch.undo()
+        _clear_tuned_caches()
