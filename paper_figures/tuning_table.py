@@ -76,6 +76,11 @@ def row(record: dict) -> str:
         re = "not re-scored"
     if record.get("on_edge"):
         tuned += f" (on the edge: {', '.join(record['on_edge'])})"
+    if record.get("by_horizon"):  # tuned per H: what each horizon runs
+        tuned += "; per horizon: " + "; ".join(
+            f"H = {H}: trial {record['per_horizon']['best_trial'][H]}"
+            + (" (the code defaults)" if o == first["options"] else f" ({_settings(o)})")
+            for H, o in record["by_horizon"].items())
     return f"| {name} | {space} | {budget} | {default} | {tuned} | {re} |"
 
 

@@ -228,6 +228,9 @@ def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, mo
     monkeypatch.undo()
 
     tuning.write_record(dict(record, options={"penalty": 1e4}), tmp_path / "random_shooting.json")
+    from paper_figures.tuning_table import table
+
+    assert "per horizon: H = 8: trial 1 (penalty = 1e+04); H = 10: trial 2 (penalty = 1e+05)" in table(tmp_path)
     monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
     _clear_tuned_caches()
     try:
