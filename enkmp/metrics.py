@@ -1,5 +1,8 @@
 """Figures of merit of an `Episode`: what Table I reports, the safety figures beside it, and
-the driving metrics the field reports (progress, time to collision, comfort).
+the driving metrics the field reports (progress, time to collision ahead and behind, comfort),
+and how hard the reacting (idm) traffic had to brake for the ego: a run whose ego cuts in
+so close that the car behind brakes at its limit has no collision and no margin violation,
+and only `traffic_max_decel` and the rear time to collision show what it cost the others.
 
 The comfort bounds are nuPlan's (`ego_is_comfortable`, nuplan-devkit
 ``nuplan/planning/metrics/evaluation_metrics/common/ego_is_comfortable.py`` with the
@@ -62,22 +65,51 @@ def comfort_metrics(states: np.ndarray, dt: float) -> dict:
             "uncomfortable_steps": int(np.sum(uncomfortable(kin)))}
 
 
-def realized_obstacles(scenario, steps: int, obstacles=None) -> np.ndarray:
-    """(T+1, M, 4) the obstacle vehicles' states over an episode of `steps` + 1 states: the run's
-    record `obstacles` (`Episode.obstacles`, the store's series "obstacles") when given, else
-    the scenario's closed form, which only scripted traffic has: a scenario with idm vehicles,
-    whose motion depended on the ego's, is refused without the record."""
+def realized_obstacles(scenario, n_states: int, obstacles=None) -> np.ndarray:
+    """(T+1, M, 4) the obstacle vehicles' states over an episode of `n_states` = T + 1 states
+    (x_0..x_T): the run's record `obstacles` (`Episode.obstacles`, the store's series
+    "obstacles") when given, else the scenario's closed form, which only scripted traffic has:
+    a scenario with idm vehicles, whose motion depended on the ego's, is refused without the record."""
     if obstacles is not None:
         obstacles = np.asarray(obstacles, dtype=float)
-        if obstacles.shape != (steps, len(scenario.vehicles), 4):
-            raise ValueError(f"obstacles: shape {obstacles.shape}, expected ({steps}, {len(scenario.vehicles)}, 4) "
+        if obstacles.shape != (n_states, len(scenario.vehicles), 4):
+            raise ValueError(f"obstacles: shape {obstacles.shape}, expected ({n_states}, {len(scenario.vehicles)}, 4) "
                              "(the run's states x_0..x_T and its M obstacle vehicles)")
         return obstacles
     if getattr(scenario, "reactive", False):
         raise ValueError(f"scenario {scenario.name}: its idm vehicles reacted to the ego, so their trajectory is the "
                          "run's record, not a function of time: pass the run's obstacles (Episode.obstacles, the "
                          "results store's series 'obstacles')")
-    return scenario.obstacles_at(np.arange(steps))
+    return scenario.obstacles_at(np.arange(n_states))
+
+
+def _lane_ttc(states: np.ndarray, scenario, obstacles, behind: bool) -> float | None:
+    """The smallest constant-velocity TTC with the nearest vehicle ahead of the ego (or, when
+    `behind`, behind it) in the ego's lane; None if never closing (see `min_time_to_collision`)."""
+    if not scenario.vehicles:
+        return None
+    states = np.asarray(states, dtype=float)
+    road = scenario.road
+    obs = realized_obstacles(scenario, len(states), obstacles)  # (T+1, M, 4)
+    s_ego, n_ego = road.project(states[:, :2])
+    s_v, n_v = road.project(obs[..., :2])
+    lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
+    in_lane = scenario.occupies(n_v, lane[:, None])
+    near = in_lane & ((s_v < s_ego[:, None]) if behind else (s_v > s_ego[:, None]))
+    if not near.any():
+        return None
+    sign = -1.0 if behind else 1.0  # the gap and the closing speed, measured from the ego towards the vehicle
+    gap = sign * (s_v - s_ego[:, None]) - (scenario.vehicle_lengths + scenario.ego_length) / 2
+    _, th_e, _ = road.frame(s_ego)
+    _, th_v, _ = road.frame(s_v)
+    along_e = states[:, 3:4] * np.cos(states[:, 2:3] - th_e[:, None])  # (T+1, 1) the speeds along the road
+    closing = sign * (along_e - obs[..., 3] * np.cos(obs[..., 2] - th_v))
+    # only the nearest vehicle on that side counts at each step
+    nearest = np.where(near, gap, np.inf).argmin(axis=1)
+    rows = np.flatnonzero(near.any(axis=1))
+    d, c = gap[rows, nearest[rows]], closing[rows, nearest[rows]]
+    ttc = np.where(c > 0, np.maximum(d, 0.0) / np.where(c > 0, c, 1.0), np.inf)
+    return float(ttc.min()) if np.isfinite(ttc).any() else None
 
 
 def min_time_to_collision(states: np.ndarray, scenario, obstacles=None) -> float | None:
@@ -91,28 +123,46 @@ def min_time_to_collision(states: np.ndarray, scenario, obstacles=None) -> float
     the nearest such vehicle with s > s_ego; with the bumper gap d = s_v - s_ego -
     (length_v + length_ego) / 2 and the closing speed c = v_ego cos(psi_ego - theta) -
     v_v cos(psi_v - theta) (theta the road heading), TTC = max(d, 0) / c when c > 0."""
-    if not scenario.vehicles:
-        return None
+    return _lane_ttc(states, scenario, obstacles, behind=False)
+
+
+def min_rear_time_to_collision(states: np.ndarray, scenario, obstacles=None) -> float | None:
+    """The smallest constant-velocity time to collision (s) of the vehicle behind the ego in
+    the ego's lane closing on it; None if none ever closes. As `min_time_to_collision`, seen
+    backwards: the nearest vehicle in the ego's lane with s < s_ego, d = s_ego - s_v -
+    (length_v + length_ego) / 2, c = v_v cos(psi_v - theta) - v_ego cos(psi_ego - theta),
+    TTC = max(d, 0) / c when c > 0 (a car coming up from behind, e.g. one the ego cut in front of)."""
+    return _lane_ttc(states, scenario, obstacles, behind=True)
+
+
+def traffic_max_decel(states: np.ndarray, scenario, obstacles=None) -> float:
+    """The hardest braking (m/s^2, >= 0) any idm vehicle applied in an episode of states
+    (T+1, 4); 0.0 when the scenario has no idm vehicle (scripted traffic does not react).
+
+    Read from the realized obstacle states (T+1, M, 4) (`realized_obstacles`: the run's record):
+    each idm vehicle's along-road rate v = ds/dt = speed cos(psi - theta) / (1 - kappa n), the
+    rate its IDM acceleration a acts on (`scenarios.traffic`), and the ballistic step inverted:
+    a_k = (v_{k+1} - v_k) / dt, or, where it came to a stop within the step (v_{k+1} = 0 < v_k),
+    a_k = -v_k^2 / (2 (s_{k+1} - s_k)); a vehicle standing still (v_k = v_{k+1} = 0) brakes at 0.
+    The result is max(0, -min a_k): up to the vehicle's max_decel (9 m/s^2 by default), the
+    braking the ego forced on the traffic, which no collision or margin count shows."""
+    idm = [i for i, v in enumerate(scenario.vehicles) if getattr(v, "behaviour", "") == "idm"]
+    if not idm:
+        return 0.0
     states = np.asarray(states, dtype=float)
+    obs = realized_obstacles(scenario, len(states), obstacles)[:, idm]  # (T+1, I, 4)
+    if len(obs) < 2:
+        return 0.0
     road = scenario.road
-    obs = realized_obstacles(scenario, len(states), obstacles)  # (T+1, M, 4)
-    s_ego, n_ego = road.project(states[:, :2])
-    s_v, n_v = road.project(obs[..., :2])
-    lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
-    in_lane = scenario.occupies(n_v, lane[:, None])
-    gap = s_v - s_ego[:, None] - (scenario.vehicle_lengths + scenario.ego_length) / 2
-    ahead = in_lane & (s_v > s_ego[:, None])
-    if not ahead.any():
-        return None
-    _, th_e, _ = road.frame(s_ego)
-    _, th_v, _ = road.frame(s_v)
-    closing = states[:, 3:4] * np.cos(states[:, 2:3] - th_e[:, None]) - obs[..., 3] * np.cos(obs[..., 2] - th_v)
-    # only the nearest vehicle ahead counts at each step
-    nearest = np.where(ahead, gap, np.inf).argmin(axis=1)
-    rows = np.flatnonzero(ahead.any(axis=1))
-    d, c = gap[rows, nearest[rows]], closing[rows, nearest[rows]]
-    ttc = np.where(c > 0, np.maximum(d, 0.0) / np.where(c > 0, c, 1.0), np.inf)
-    return float(ttc.min()) if np.isfinite(ttc).any() else None
+    s, n = road.project(obs[..., :2])
+    _, th, kappa = road.frame(s)
+    rate = obs[..., 3] * np.cos(obs[..., 2] - th) / (1 - kappa * n)  # (T+1, I) ds/dt
+    now, then, ds = rate[:-1], rate[1:], np.diff(s, axis=0)
+    stopped = (then <= 0) & (now > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(stopped, -now * now / (2 * np.where(stopped & (ds > 0), ds, np.inf)), (then - now) / scenario.dt)
+    a = np.where((now <= 0) & (then <= 0), 0.0, a)
+    return float(max(0.0, -a.min()))
 
 
 def progress_metrics(states: np.ndarray, scenario) -> dict:
@@ -126,10 +176,13 @@ def progress_metrics(states: np.ndarray, scenario) -> dict:
 
 def driving_metrics(states: np.ndarray, scenario, obstacles=None) -> dict:
     """The driving metrics of a state series (T+1, 4) of `scenario` (plain floats and ints):
-    progress, time to collision and comfort (see the module docstring); obstacles (T+1, M, 4)
-    the run's realized obstacle states (needed for a scenario with idm vehicles)."""
+    progress, time to collision ahead and behind, the traffic's hardest braking and comfort
+    (see the module docstring); obstacles (T+1, M, 4) the run's realized obstacle states
+    (needed for a scenario with idm vehicles)."""
     out = progress_metrics(states, scenario)
     out["min_ttc_s"] = min_time_to_collision(states, scenario, obstacles)
+    out["min_rear_ttc_s"] = min_rear_time_to_collision(states, scenario, obstacles)
+    out["traffic_max_decel"] = traffic_max_decel(states, scenario, obstacles)
     out.update(comfort_metrics(states, scenario.dt))
     return out
 
@@ -162,6 +215,8 @@ def summarize(episode: Episode, scenario=None) -> dict:
     With the `scenario` the episode ran on, also the driving metrics (`driving_metrics`, on
     the episode's recorded obstacle states):
     progress_m, progress_ratio, min_ttc_s (None: never closing on a vehicle ahead),
+    min_rear_ttc_s (None: no vehicle behind in the ego's lane ever closing on it),
+    traffic_max_decel (m/s^2: the hardest braking of an idm vehicle, 0 without one),
     max_abs_lon_jerk, max_abs_lat_accel, uncomfortable_steps.
     """
     t = episode.solve_time

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "enkmp-results"
-SCHEMA = "3"  # 3: timing conditions (CPU time, load) and warm/cold step times; a schema-2 file is upgraded
+SCHEMA = "4"  # 3: timing conditions (CPU time, load) and warm/cold step times; 4: the traffic's braking and the
+# rear time to collision. Each schema since 2 only adds columns: a schema-2 or -3 file is upgraded in place
+UPGRADABLE = ("2", "3")
 METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     "total_cost": "REAL", "mean_solve_time_s": "REAL", "median_solve_time_s": "REAL", "p95_solve_time_s": "REAL",
     "max_solve_time_s": "REAL", "min_obstacle_distance_m": "REAL", "collisions": "INTEGER",
@@ -33,6 +35,9 @@ METRICS = {  # column -> SQL type, from enkmp.metrics.summarize
     "cold_steps": "INTEGER", "cold_solve_time_s": "REAL", "warm_median_solve_time_s": "REAL",
     "warm_p95_solve_time_s": "REAL", "wall_time_s": "REAL", "cpu_time_s": "REAL", "load_before": "REAL",
     "load_after": "REAL",
+    # schema 4: what the ego did to the traffic (enkmp.metrics.driving_metrics): the hardest braking of an idm
+    # vehicle (m/s^2) and the smallest time to collision of a vehicle behind closing on the ego
+    "traffic_max_decel": "REAL", "min_rear_ttc_s": "REAL",
 }
 LOAD_ALONE = 1.2  # the 1-minute load average at or below which a run with one worker counts as timed alone
 SERIES = ("states", "controls", "references", "stage_cost", "planned_cost", "plan_violation", "solve_time",
@@ -107,9 +112,11 @@ class ResultsStore:
         meta = dict(self._db.execute("SELECT key, value FROM meta"))
         if meta.get("format") != FORMAT:
             raise StoreError(f"results store {self.path}: format {meta.get('format')!r} is not {FORMAT!r}")
-        if meta.get("schema") == "2":  # schema 3 only adds columns: add them (NULL for the old rows)
-            present = {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}
+        if meta.get("schema") in UPGRADABLE:  # the later schemas only add columns: add them (NULL for the old rows)
             with self._db:
+                # under the write lock, and looked at again: another process may have upgraded it meanwhile
+                self._db.execute("BEGIN IMMEDIATE")
+                present = {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}
                 for name, kind in METRICS.items():
                     if name not in present:
                         self._db.execute(f"ALTER TABLE runs ADD COLUMN {name} {kind}")

@@ -11,15 +11,20 @@ and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs
   score interval (Wilson, JASA 1927; Brown, Cai and DasGupta, Stat. Sci. 2001): *safe*, no
   collision, margin violation or off-road step (what the plant did), and *clean*, no rejected
   plan (what the planner did: a step whose plan the closed loop did not apply and replaced
-  by a fallback); beside them the mean rejected plans per run with a seeded 95 %
-  percentile-bootstrap interval of the mean. One fallback step in 150 makes a run not clean,
-  not unsafe;
+  by a fallback); and the joint rate *safe and clean* (both in one run) with its own Wilson
+  interval, which the two rates cannot give (it depends on how the two go together over the
+  runs). Beside them the mean rejected plans per run, with a seeded 95 % percentile-bootstrap
+  interval of the mean from `MIN_BOOTSTRAP_RUNS` (10) runs on; a group with fewer shows the
+  mean and the total ("0.50 (1 in 2)"), since a bootstrap of two or three runs resamples
+  almost nothing. One fallback step in 150 makes a run not clean, not unsafe;
 - the paired cost ratio to the reference planner (Ipopt) at the same H on the same variant
   and seed: the median ratio and a seeded 95 % percentile-bootstrap interval of that median
   (Efron and Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13);
 - time per planning step, median and 95th percentile over all steps of all runs;
-- the medians of the driving metrics (`enkmp.metrics.driving_metrics`), computed here from
-  the stored states (and realized obstacle states) so that they need no column in the store.
+- the medians of the driving metrics (`enkmp.metrics.driving_metrics`: progress, time to
+  collision ahead and behind, the idm traffic's hardest braking, comfort), computed here from
+  the stored states (and realized obstacle states) so that runs stored before a metric was
+  added get it too.
 
 The default size (`DEFAULT_VARIANTS` = 2 variants x `DEFAULT_SEEDS` = 1 seed x 8 entries x
 `DEFAULT_STEPS` = 150 steps = 2,400 planning steps per planner) is sized from the measured
@@ -41,7 +46,9 @@ import numpy as np
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 REFERENCE = "ipopt"
 DEFAULT_VARIANTS, DEFAULT_SEEDS, DEFAULT_STEPS = 2, 1, 150
-DRIVING = ("progress_ratio", "min_ttc_s", "max_abs_lon_jerk", "max_abs_lat_accel", "uncomfortable_steps")
+DRIVING = ("progress_ratio", "min_ttc_s", "min_rear_ttc_s", "traffic_max_decel", "max_abs_lon_jerk",
+           "max_abs_lat_accel", "uncomfortable_steps")
+MIN_BOOTSTRAP_RUNS = 10  # fewer runs in a group: the rejected plans show as mean and total, without an interval
 
 
 @dataclass(frozen=True)
@@ -138,17 +145,22 @@ def verdicts(row: dict) -> dict:
 def group_statistics(runs: list[dict], solve_times: list[np.ndarray], seed: int = 0) -> dict:
     """The suite's statistics over one group of runs (dicts with safe, clean, rejected, ratio
     and the driving metrics, see `verdicts`) and their per-step solve times: for each verdict v
-    in (safe, clean) the count ``v``, ``v_rate`` and its Wilson interval ``v_lo``, ``v_hi``;
-    ``rejected_mean`` with its bootstrap interval ``rejected_lo``, ``rejected_hi``."""
+    in (safe, clean, safe_and_clean: both in the same run) the count ``v``, ``v_rate`` and its
+    Wilson interval ``v_lo``, ``v_hi``; ``rejected_mean`` and ``rejected_total``, with the
+    bootstrap interval of the mean ``rejected_lo``, ``rejected_hi`` from `MIN_BOOTSTRAP_RUNS`
+    runs on (None below)."""
     n = len(runs)
     out = {"runs": n}
-    for verdict in ("safe", "clean"):
-        k = int(sum(r[verdict] for r in runs))
+    joint = [dict(r, safe_and_clean=int(bool(r["safe"]) and bool(r["clean"]))) for r in runs]
+    for verdict in ("safe", "clean", "safe_and_clean"):
+        k = int(sum(r[verdict] for r in joint))
         lo, hi = wilson_interval(k, n)
         out.update({verdict: k, f"{verdict}_rate": k / n, f"{verdict}_lo": lo, f"{verdict}_hi": hi})
     rejected = np.array([r["rejected"] for r in runs], dtype=float)
-    out["rejected_mean"] = float(np.mean(rejected))
-    out["rejected_lo"], out["rejected_hi"] = bootstrap_interval(rejected, np.mean, seed)
+    out["rejected_mean"], out["rejected_total"] = float(np.mean(rejected)), int(rejected.sum())
+    out["rejected_lo"] = out["rejected_hi"] = None
+    if n >= MIN_BOOTSTRAP_RUNS:
+        out["rejected_lo"], out["rejected_hi"] = bootstrap_interval(rejected, np.mean, seed)
     ratios = np.array([r["ratio"] for r in runs if r.get("ratio") is not None], dtype=float)
     times = np.concatenate(solve_times) if solve_times else np.zeros(0)
     out.update({"ratio_median": float(np.median(ratios)) if len(ratios) else None,
@@ -302,21 +314,31 @@ def _fmt(value, spec: str, none: str = "---") -> str:
     return format(value, spec)
 
 
+def _rejected_cell(r: dict) -> str:
+    """The mean rejected plans per run with its bootstrap interval, or, in a group too small
+    for one (`MIN_BOOTSTRAP_RUNS`), with the total: "0.50 (1 in 2)"."""
+    if r["rejected_lo"] is None:
+        return f"{r['rejected_mean']:.2f} ({r['rejected_total']} in {r['runs']})"
+    return f"{r['rejected_mean']:.2f} [{r['rejected_lo']:.2f}, {r['rejected_hi']:.2f}]"
+
+
 def _cells(r: dict) -> list[str]:
     ratio = "1 (ref.)" if r["planner"] == REFERENCE else (
         "---" if r["ratio_median"] is None else f"{r['ratio_median']:.3f} [{r['ratio_lo']:.3f}, {r['ratio_hi']:.3f}]")
-    return [r["entry"], r["planner"], str(r["horizon"]), str(r["runs"]),
-            f"{r['safe_rate']:.2f} [{r['safe_lo']:.2f}, {r['safe_hi']:.2f}]",
-            f"{r['clean_rate']:.2f} [{r['clean_lo']:.2f}, {r['clean_hi']:.2f}]",
-            f"{r['rejected_mean']:.2f} [{r['rejected_lo']:.2f}, {r['rejected_hi']:.2f}]", ratio,
+    rate = lambda v: f"{r[f'{v}_rate']:.2f} [{r[f'{v}_lo']:.2f}, {r[f'{v}_hi']:.2f}]"  # noqa: E731
+    return [r["entry"], r["planner"], str(r["horizon"]), str(r["runs"]), rate("safe"), rate("clean"),
+            rate("safe_and_clean"), _rejected_cell(r), ratio,
             f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / {_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}",
-            _fmt(r["progress_ratio"], ".3f"), _fmt(r["min_ttc_s"], ".2f"), _fmt(r["max_abs_lon_jerk"], ".2f"),
+            _fmt(r["progress_ratio"], ".3f"), _fmt(r["min_ttc_s"], ".2f"), _fmt(r["min_rear_ttc_s"], ".2f"),
+            _fmt(r["traffic_max_decel"], ".2f"), _fmt(r["max_abs_lon_jerk"], ".2f"),
             _fmt(r["max_abs_lat_accel"], ".2f"), _fmt(r["uncomfortable_steps"], ".0f")]
 
 
 HEADER = ["family", "planner", "H", "runs", "safe [95 % Wilson]", "clean [95 % Wilson]",
-          "rejected plans per run, mean [95 % bootstrap]", "cost ratio to Ipopt, median [95 % bootstrap]",
-          "time/step median / p95 (ms)", "progress ratio", "min TTC (s)", "max |lon. jerk| (m/s^3)",
+          "safe and clean [95 % Wilson]",
+          f"rejected plans per run, mean [95 % bootstrap] (under {MIN_BOOTSTRAP_RUNS} runs: (total in runs))",
+          "cost ratio to Ipopt, median [95 % bootstrap]", "time/step median / p95 (ms)", "progress ratio",
+          "min TTC (s)", "min rear TTC (s)", "traffic max decel. (m/s^2)", "max |lon. jerk| (m/s^3)",
           "max |lat. acc.| (m/s^2)", "uncomfortable steps"]
 
 

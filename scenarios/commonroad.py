@@ -7,7 +7,10 @@ predecessors along the road), every obstacle vehicle a
 `DynamicObstacle` whose trajectory is `scenario.obstacles_at(k)` for k = 0..steps + horizon
 (so that a re-import predicts exactly what the original did; for idm vehicles, which react to
 the ego, a driven run's realized states k = 0..T instead, and without a run the export is
-refused), and a planning problem with the
+refused; such an export's sidecar says ``prediction = "constant_velocity"`` where the run had
+"lane_constant_velocity", which the import refuses, and its tracks end at T: a re-import
+runs the run's T steps (the sidecar's `steps`), and past T its obstacles are absent, so
+``prediction = "exact"`` would show an empty road over the last H steps), and a planning problem with the
 ego's initial state and a goal region over the last 20 m of the road. Arcs are sampled so that
 the chord sagitta stays below `CHORD_TOL` (0.1 mm); coordinates are written with 10 decimals.
 An export's benchmark ID is the made-up ``ZAM_enkmp-1`` (`EXPORT_MAP`), its planning problem PROBLEM_ID.
@@ -274,6 +277,15 @@ def sidecar_text(scenario, steps: int | None = None) -> str:
                 value = int(steps)
             if table == "" and name == "model" and value not in ("nn", "bicycle"):
                 value = str((Path(scenario.source).parent / value).resolve())
+            if table == "" and name == "prediction" and value == "lane_constant_velocity" and scenario.reactive:
+                # An idm scenario's export holds the run's recorded tracks, which the import takes as
+                # recorded tracks: it refuses the lane prediction for them (they need not follow the
+                # fitted road), and "exact" would tell the planner the recorded future, which reacted to
+                # another ego. The straight-line constant-velocity prediction from each vehicle's state
+                # at step k is what is left, so the re-import runs (with another prediction than the run's).
+                lines.append('# the run predicted "lane_constant_velocity", which a CommonRoad import refuses for '
+                             "recorded tracks; this is its nearest accepted prediction")
+                value = "constant_velocity"
             lines.append(f"{name} = {_toml_value(value)}")
     return "\n".join(lines) + "\n"
 

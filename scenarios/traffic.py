@@ -52,14 +52,27 @@ The one behaviour that is not a closed form in time reacts to the ego:
                  a dt^2 / 2, or s' = s - v^2 / (2 a) when the vehicle stops within the step.
                  v is the along-road rate ds/dt, as `speed` is for lane_keep: an idm vehicle
                  without a leader at v = v0 drives exactly as a lane_keep one at that speed.
+                 The gap, v and v0 are centre-line (arc-length) quantities: in a lane at
+                 offset n on a curve the physical gap and speed are (1 - kappa n) times them.
                  Its leader is the nearest vehicle ahead (larger s) that is in its lane at
-                 step k, the ego included. A vehicle is in a lane when its footprint's
-                 lateral extent overlaps the lane: |n - n_lane| < lane_width / 2 + h, with
+                 step k and not moving against the road (ds/dt >= 0), the ego included. A
+                 vehicle is in a lane when its footprint's lateral extent overlaps the lane:
+                 |n - n_lane| < lane_width / 2 + h, with
                  h = (length / 2) |sin(psi - theta)| + (width / 2) |cos(psi - theta)| the
                  half extent across the road of its rectangle (theta the road heading). A
-                 car straddling two lanes is in both, so a cut-in is seen as soon as a wheel
-                 crosses the line (highway-env's `Road.neighbour_vehicles` counts a vehicle
-                 only in the lane nearest its centre). Every idm vehicle steps at once from
+                 car straddling two lanes is in both, so a cut-in is seen as soon as its
+                 side crosses the line. (highway-env's `Road.neighbour_vehicles` takes a
+                 vehicle whose centre is in the lane with a fixed margin,
+                 `lane.on_lane(position, margin=1)`: |n - n_lane| <= lane_width / 2 + 1 m,
+                 so a car within 1 m of the line is in both lanes there too; here the
+                 margin is the footprint's own half extent, which grows with the car's width
+                 and its yaw to the road.) A vehicle moving against the road (an oncoming
+                 one, ds/dt < 0) is never a leader: the IDM's s*(v, dv) is a following
+                 distance behind a car going the same way (v_leader >= 0), and with a
+                 negative v_leader it is no model of anything. The idm vehicle ignores it
+                 and, as every vehicle here, may drive through it (the traffic does not
+                 avoid collisions among the obstacle vehicles: keep oncoming traffic out
+                 of an idm vehicle's lane). Every idm vehicle steps at once from
                  the states of step k (the ego's x_k included): the update is synchronous.
                  Its state at step k exists once the traffic has been advanced there
                  (`Traffic.advance`); `reset` returns to the file's initial traffic.
@@ -257,7 +270,8 @@ class Traffic:
         in_lane = np.abs(N[None, :] - self._n0[i, None]) < self.road.lane_width / 2 + half_across[None, :]  # (I, M+1)
         ahead = S[None, :] > S[i, None]
         ahead[np.arange(len(i)), i] = False
-        candidate = in_lane & ahead
+        # a vehicle moving against the road is outside the IDM's domain (v_leader < 0): not a leader
+        candidate = in_lane & ahead & (V >= 0)[None, :]
         lead = np.where(candidate, S[None, :], np.inf).argmin(axis=1)
         has = candidate[np.arange(len(i)), lead]
         gap = S[lead] - S[i] - half_len[lead] - half_len[i]

@@ -15,13 +15,14 @@ DT = 0.1
 LANE0, LANE1 = -1.85, 1.85  # lane centres of the two-lane straight road (lateral offset = y)
 
 
-def _straight(obstacles, ego="s = 0.0\nlane = 1\nspeed = 12.0", prediction="lane_constant_velocity", steps=40):
+def _straight(obstacles, ego="s = 0.0\nlane = 1\nspeed = 12.0", prediction="lane_constant_velocity", steps=40,
+              segments="[[3000.0, 0.0]]"):
     text = f"""name = "straight"
 steps = {steps}
 model = "bicycle"
 {'' if prediction is None else f'prediction = "{prediction}"'}
 [road]
-segments = [[3000.0, 0.0]]
+segments = {segments}
 [ego]
 reference_speed = 12.0
 {ego}
@@ -92,7 +93,10 @@ def test_behind_a_leader_at_constant_speed_the_gap_settles_at_s0_plus_v_t():
         assert bumper[-1] == pytest.approx(equilibrium, abs=1e-3)
         assert bumper[-1] == pytest.approx(s0_ + v * T_, rel=1e-3)
         assert obs[-1, 1, 3] == pytest.approx(v, abs=1e-4)
-        assert np.all(gaps[:, 0] >= 0)  # the gaps to the ego (lane 1, behind) are nobody's concern
+        # coming up from 55.5 m behind at v0 = 60 m/s, it never closes in to under 99 % of the
+        # equilibrium gap (the IDM's v dv / (2 sqrt(a b)) term brakes it in time): a model without
+        # that term, or without its interaction term, runs far below it or into the leader
+        assert bumper.min() > 0.99 * (s0_ + v * T_)
 
 
 def _cut_in(behaviour):
@@ -118,6 +122,99 @@ def test_the_ego_cutting_in_makes_an_idm_vehicle_brake_and_a_lane_keep_one_does_
     _, _, obs_keep, gaps_keep = _cut_in("lane_keep")
     np.testing.assert_array_equal(obs_keep[:, 0, 3], 12.0)  # a scripted vehicle does not react
     assert gaps_keep[:, 0].min() == 0.0  # and runs into the ego
+
+
+def test_a_vehicle_moving_against_the_road_is_never_an_idm_vehicles_leader():
+    # an oncoming car in the idm car's lane: outside the IDM's domain (v_leader < 0), so ignored
+    oncoming = _straight(_vehicle(20.0, 0, 12.0) + _vehicle(150.0, 0, 10.0, behaviour="oncoming"))
+    ego = _ego_line(100, 0.0, LANE1, 1.0)  # behind, in the other lane: nobody's leader
+    obs, _ = _drive(oncoming, ego)
+    s = oncoming.obstacle_arc(np.arange(101))
+    assert s[0, 1] > s[0, 0] and s[-1, 1] < s[-1, 0]  # it was ahead in the lane, and they met
+    np.testing.assert_array_equal(obs[:, 0, 3], 12.0)  # at v0 without a leader: a = 0 exactly, throughout
+    # a standing car (ds/dt = 0) in the lane is still a leader: the idm car stops behind it
+    parked = _straight(_vehicle(20.0, 0, 12.0) + _vehicle(150.0, 0, 0.0, behaviour="parked"))
+    obs, _ = _drive(parked, _ego_line(300, 0.0, LANE1, 1.0))
+    s = parked.obstacle_arc(np.arange(301))
+    assert obs[-1, 0, 3] < 0.1 and 0.0 < (s[:, 1] - s[:, 0] - 4.5).min() < 5.0
+
+
+def _close_cut_in(behaviour, ahead=2.0):
+    """The ego alongside a car in the next lane, its rear bumper `ahead` m in front of the car's
+    front bumper at the car's speed (12 m/s), pulling into the car's lane over 1 s."""
+    T = 40
+    sc = _straight(_vehicle(50.0, 0, 12.0, behaviour=behaviour),
+                   ego=f"s = {50.0 + 4.5 + ahead}\nlane = 1\nspeed = 12.0", steps=T)
+    p, _ = quintic(np.clip(np.arange(T + 1) * DT / 1.0, 0, 1))
+    ego = _ego_line(T, 50.0 + 4.5 + ahead, LANE1 + (LANE0 - LANE1) * p, 12.0)
+    obs, gaps = _drive(sc, ego)
+    return sc, ego, obs, gaps
+
+
+def test_the_traffics_hardest_braking_is_recorded_and_a_close_cut_in_shows_it():
+    from enkmp.metrics import driving_metrics, traffic_max_decel
+
+    sc, ego, obs, gaps = _close_cut_in("idm")
+    assert gaps[:, 0].min() > 1.0  # never within d_min = 1 m: no collision, no margin violation ...
+    fresh = _close_cut_in("idm")[0]
+    fresh.reset(0)  # back at step 0: the idm car's motion exists in the run's record alone
+    m = driving_metrics(ego, fresh, obs)
+    # ... but the car behind brakes at its limit, max_decel = 9 m/s^2 (s* ~ 20 m against a 2 m gap)
+    assert m["traffic_max_decel"] == pytest.approx(9.0, abs=1e-6)
+    v = obs[:, 0, 3]
+    assert np.max(-np.diff(v)) / DT == pytest.approx(9.0, abs=1e-6)  # what the record shows on this straight
+    with pytest.raises(ValueError, match="Episode.obstacles"):  # it is the run's, and read from its record
+        traffic_max_decel(ego, fresh)
+    # scripted traffic does not brake for anyone: 0, from its closed form
+    keep, ego_k, obs_k, _ = _close_cut_in("lane_keep")
+    assert driving_metrics(ego_k, keep)["traffic_max_decel"] == 0.0
+    assert traffic_max_decel(ego_k, keep, obs_k) == 0.0
+
+
+def test_the_braking_is_read_along_the_road_not_from_the_plane_speed():
+    from enkmp.metrics import traffic_max_decel
+
+    # an idm car at v0 without a leader, in the left lane through a left bend of R = 60 m: its
+    # along-road rate ds/dt is constant, its plane speed (1 - kappa n) ds/dt drops by 3 % at the
+    # bend's start and rises back at its end; neither is braking
+    sc = _straight(_vehicle(20.0, 1, 12.0), ego="s = 0.0\nlane = 0\nspeed = 1.0",
+                   segments="[[40.0, 0.0], [60.0, 60.0], [3000.0, 0.0]]", steps=100)
+    pts, th = sc.road.point(0.1 * np.arange(101), LANE0)  # the ego behind, in the other lane, at 1 m/s
+    ego = np.column_stack([pts, th, np.ones(101)])
+    obs, _ = _drive(sc, ego)
+    np.testing.assert_allclose(np.diff(sc.obstacle_arc(np.arange(101))[:, 0]), 12.0 * DT, rtol=1e-12)
+    assert np.max(np.abs(np.diff(obs[:, 0, 3]))) / DT > 1.0  # the plane speed's jumps, in m/s^2
+    assert traffic_max_decel(ego, sc, obs) < 1e-6
+
+
+def test_a_stop_within_a_step_counts_at_its_own_deceleration():
+    from enkmp.metrics import traffic_max_decel
+
+    # an idm car at 0.5 m/s, 0.3 m behind a parked car: it stops within the first step, where
+    # (v' - v) / dt = -5 m/s^2 would undercount the 9 m/s^2 it braked at
+    sc = _straight(_vehicle(30.0, 0, 0.5, desired_speed=12.0) + _vehicle(34.8, 0, 0.0, behaviour="parked"))
+    ego = _ego_line(3, 0.0, LANE1, 1.0)
+    obs, _ = _drive(sc, ego)
+    np.testing.assert_array_equal(obs[1:, 0, 3], 0.0)  # stopped, and standing: braking at 0 from then on
+    s = sc.obstacle_arc(np.arange(2))[:, 0]
+    assert s[1] - s[0] == pytest.approx(0.5 ** 2 / (2 * 9.0), rel=1e-9)  # the ballistic stop at -max_decel
+    assert traffic_max_decel(ego, sc, obs) == pytest.approx(9.0, rel=1e-6)
+
+
+def test_the_rear_time_to_collision_of_an_idm_car_closing_on_the_ego():
+    from enkmp.metrics import min_rear_time_to_collision, summarize
+
+    sc = _follower()  # 12 m behind the ego's centre, 7.5 m bumper to bumper, at 14 m/s against its 12
+    ep = enkmp.closed_loop(sc, Coast(), seed=0)
+    rear = min_rear_time_to_collision(ep.states, _follower(), ep.obstacles)
+    assert rear == pytest.approx(7.5 / 2.0, rel=1e-9)  # at step 0, before it brakes
+    summary = summarize(ep, _follower())
+    assert summary["min_rear_ttc_s"] == rear and summary["min_ttc_s"] is None  # nobody ahead
+    assert summary["traffic_max_decel"] > 5.0  # it brakes hard to keep off the ego
+    # the ego in the other lane: the car behind is in no lane of the ego's
+    other = _straight(_vehicle(18.0, 0, 14.0), ego="s = 30.0\nlane = 1\nspeed = 12.0", steps=40)
+    ep = enkmp.closed_loop(other, Coast(), seed=0)
+    assert min_rear_time_to_collision(ep.states, other, ep.obstacles) is None
 
 
 def test_exact_prediction_is_refused_and_the_constant_velocity_ones_start_from_the_realized_state():
@@ -208,6 +305,9 @@ def test_the_recorded_obstacle_trajectory_is_what_every_consumer_reads(tmp_path)
         key = store.put({"scenario_name": "straight", "horizon": 40, "seed": 0, "steps": 40, "version": "t"},
                         summary, ep)
         np.testing.assert_array_equal(store.series(key)["obstacles"], ep.obstacles)
+        (row,) = store.runs()  # the traffic's braking and the rear TTC are columns of the run
+        assert row["traffic_max_decel"] == summary["traffic_max_decel"] > 5.0
+        assert row["min_rear_ttc_s"] == summary["min_rear_ttc_s"] == pytest.approx(3.75)
 
 
 def test_commonroad_export_and_verify_use_the_recorded_obstacles():
@@ -227,6 +327,34 @@ def test_commonroad_export_and_verify_use_the_recorded_obstacles():
         np.testing.assert_allclose(checker_obstacles(fresh, k, cr)[:, :3], ep.obstacles[k, :, :3], atol=1e-9)
     report = verify_episode(fresh, ep.states, obstacles=ep.obstacles)
     assert report["agree"] and report["collisions"] == int(np.sum(ep.obstacle_gap.min(axis=1) <= 0))
+
+
+def test_an_exported_idm_run_loads_back_and_runs(tmp_path):
+    pytest.importorskip("commonroad_dc", reason="needs the commonroad extra: pip install -e '.[commonroad]'")
+    import tomllib as toml
+
+    from scenarios.commonroad import sidecar_of, write_commonroad, write_sidecar
+
+    sc = _follower()
+    ep = enkmp.closed_loop(sc, Coast(), seed=0)
+    path = tmp_path / "follower.xml"
+    write_commonroad(sc, path, steps=40, obstacles=ep.obstacles)
+    write_sidecar(sc, path, steps=40)
+    side = sidecar_of(path).read_text()
+    # the run's lane prediction, which the import refuses for recorded tracks, goes out as the straight-line one
+    assert toml.loads(side)["prediction"] == "constant_velocity" and "lane_constant_velocity" in side
+    back = scenarios.load(str(path))
+    assert (back.prediction, back.steps, back.reactive) == ("constant_velocity", 40, False)
+    # the recorded tracks of k = 0..T come back, and end there (absent after T)
+    np.testing.assert_allclose(back.obstacles_at(np.arange(41)), ep.obstacles, atol=1e-6)
+    assert back.obstacles_at(41)[0, 0] > 1e5
+    again = enkmp.closed_loop(back, Coast(), seed=0)  # it runs: the same ego, the same (now scripted) traffic
+    np.testing.assert_allclose(again.states, ep.states, atol=1e-6)
+    np.testing.assert_allclose(again.obstacle_gap, ep.obstacle_gap, atol=1e-5)
+    # a scripted scenario keeps the prediction it names (the import refuses that one: tests/test_prediction.py)
+    keep = _straight(_vehicle(18.0, 0, 14.0, behaviour="lane_keep"), ego="s = 30.0\nlane = 0\nspeed = 12.0")
+    write_sidecar(keep, tmp_path / "keep.xml", steps=40)
+    assert toml.loads(sidecar_of(tmp_path / "keep.xml").read_text())["prediction"] == "lane_constant_velocity"
 
 
 def test_the_idm_families_set_up_their_interaction():

@@ -4,7 +4,8 @@ import pytest
 
 import scenarios
 from enkmp.closed_loop import Episode
-from enkmp.metrics import COMFORT, comfort_metrics, driving_metrics, kinematics, min_time_to_collision, summarize
+from enkmp.metrics import (COMFORT, comfort_metrics, driving_metrics, kinematics, min_rear_time_to_collision,
+                           min_time_to_collision, summarize)
 
 DT = 0.1
 
@@ -99,6 +100,24 @@ def test_time_to_collision_with_the_vehicle_ahead_in_the_lane():
     two = _straight("[[obstacles]]\ns = 30.0\nlane = 0\nspeed = 9.0\n"
                     '[[obstacles]]\ns = 60.0\nlane = 0\nbehaviour = "parked"\n')
     assert min_time_to_collision(states, two) == pytest.approx((25.5 - 0.1 * 10) / 1.0)
+
+
+def test_rear_time_to_collision_with_the_vehicle_behind_in_the_lane():
+    # ego from x = 30 at 10 m/s; a vehicle at s = 0 at 15 m/s behind it in its lane, both 4.5 m long:
+    # bumper gap at step k: 30 + 1.0 k - 1.5 k - 4.5 = 25.5 - 0.5 k, closing 5 m/s -> TTC 5.1 - 0.1 k
+    sc = _straight("[[obstacles]]\ns = 0.0\nlane = 0\nspeed = 15.0\n")
+    states = _states(np.full(11, 10.0), x0=30.0)
+    assert min_rear_time_to_collision(states, sc) == pytest.approx((25.5 - 0.5 * 10) / 5.0)
+    assert min_time_to_collision(states, sc) is None  # it is behind, not ahead
+    # a slower vehicle behind never closes; one behind in the other lane is not in the ego's lane
+    assert min_rear_time_to_collision(states, _straight("[[obstacles]]\ns = 0.0\nlane = 0\nspeed = 8.0\n")) is None
+    assert min_rear_time_to_collision(states, _straight("[[obstacles]]\ns = 0.0\nlane = 1\nspeed = 15.0\n")) is None
+    # only the nearest vehicle behind counts: a far, faster one behind a near, slower one does not
+    two = _straight("[[obstacles]]\ns = 40.0\nlane = 0\nspeed = 11.0\n[[obstacles]]\ns = 0.0\nlane = 0\nspeed = 30.0\n")
+    ahead_of_both = _states(np.full(11, 10.0), x0=60.0)  # gap to the near one 15.5 - 0.1 k, closing 1 m/s
+    assert min_rear_time_to_collision(ahead_of_both, two) == pytest.approx((15.5 - 0.1 * 10) / 1.0)
+    m = driving_metrics(states, sc)
+    assert m["min_rear_ttc_s"] == pytest.approx(4.1) and m["traffic_max_decel"] == 0.0  # scripted: nobody brakes
 
 
 def _episode(states, gaps, failed=None, controls=None):

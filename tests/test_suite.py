@@ -92,8 +92,11 @@ def test_group_statistics():
     assert st["runs"] == 3 and st["safe"] == 2 and st["clean"] == 2 and "success_rate" not in st
     assert st["safe_rate"] == pytest.approx(2 / 3) and st["clean_rate"] == pytest.approx(2 / 3)
     assert (st["safe_lo"], st["safe_hi"]) == wilson_interval(2, 3) == (st["clean_lo"], st["clean_hi"])
-    assert st["rejected_mean"] == pytest.approx(1 / 3)
-    assert (st["rejected_lo"], st["rejected_hi"]) == bootstrap_interval([1.0, 0.0, 0.0], np.mean, seed=3)
+    # safe and clean in one run: only the second
+    assert st["safe_and_clean"] == 1 and st["safe_and_clean_rate"] == pytest.approx(1 / 3)
+    assert (st["safe_and_clean_lo"], st["safe_and_clean_hi"]) == wilson_interval(1, 3)
+    assert st["rejected_mean"] == pytest.approx(1 / 3) and st["rejected_total"] == 1
+    assert st["rejected_lo"] is None and st["rejected_hi"] is None  # 3 runs: no interval
     assert st["ratio_median"] == pytest.approx(1.2)
     assert (st["ratio_lo"], st["ratio_hi"]) == bootstrap_median_interval([1.1, 1.3, 1.2], seed=3)
     assert st["time_median_s"] == pytest.approx(0.04)  # over all 7 steps, not per run
@@ -122,11 +125,11 @@ def test_suite_rows_report_safe_clean_and_rejected_plans_apart():
     # Wilson by hand, z = 1.96: 3 of 4 -> [0.3006, 0.9544], 2 of 4 -> [0.1500, 0.8500]
     assert (every["safe_lo"], every["safe_hi"]) == pytest.approx((0.3006, 0.9544), abs=5e-5)
     assert (every["clean_lo"], every["clean_hi"]) == pytest.approx((0.1500, 0.8500), abs=5e-5)
-    # the mean's bootstrap: the same seeded resamples, one at a time
-    draws = np.random.default_rng(5).integers(0, 4, (2000, 4))
-    means = [float(np.mean(np.array([1.0, 0.0, 0.0, 3.0])[row])) for row in draws]
-    assert (every["rejected_lo"], every["rejected_hi"]) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
-    assert 0.0 <= every["rejected_lo"] < 1.0 < every["rejected_hi"] <= 3.0
+    # both at once: one run of the four (1 of 4 -> [0.0456, 0.6994])
+    assert (every["safe_and_clean"], every["safe_and_clean_rate"]) == (1, 0.25)
+    assert (every["safe_and_clean_lo"], every["safe_and_clean_hi"]) == pytest.approx((0.0456, 0.6994), abs=5e-5)
+    # 4 runs: too few for a bootstrap interval of the rejected plans' mean, which shows with its total
+    assert (every["rejected_total"], every["rejected_lo"], every["rejected_hi"]) == (4, None, None)
     # per entry: a has one unsafe run and one with a rejected plan, b two safe runs, one not clean
     a, b = rows[("a", "enks")], rows[("b", "enks")]
     assert (a["safe"], a["clean"], a["rejected_mean"]) == (1, 1, 0.5)
@@ -135,14 +138,49 @@ def test_suite_rows_report_safe_clean_and_rejected_plans_apart():
     assert (b["safe_lo"], b["safe_hi"]) == pytest.approx((0.3424, 1.0), abs=5e-5)     # 2 of 2
     ipopt = rows[("all", "ipopt")]
     assert (ipopt["safe"], ipopt["clean"], ipopt["rejected_mean"]) == (1, 1, 1.0)
-    # the table prints the three apart, in the header's order
+    # the table prints the four apart, in the header's order
     header = suite.markdown([every]).splitlines()[0]
     assert header.index("safe [95 % Wilson]") < header.index("clean [95 % Wilson]") \
-        < header.index("rejected plans per run, mean [95 % bootstrap]") and "success" not in header
+        < header.index("safe and clean [95 % Wilson]") < header.index("rejected plans per run") \
+        and "success" not in header
     cells = suite.markdown([every]).splitlines()[2].split(" | ")
-    assert cells[4:7] == ["0.75 [0.30, 0.95]", "0.50 [0.15, 0.85]",
-                          f"1.00 [{every['rejected_lo']:.2f}, {every['rejected_hi']:.2f}]"]
-    assert "0.75 [0.30, 0.95] & 0.50 [0.15, 0.85]" in suite.latex([every])
+    assert cells[4:8] == ["0.75 [0.30, 0.95]", "0.50 [0.15, 0.85]", "0.25 [0.05, 0.70]", "1.00 (4 in 4)"]
+    assert suite.markdown([a]).splitlines()[2].split(" | ")[7] == "0.50 (1 in 2)"
+    assert "0.75 [0.30, 0.95] & 0.50 [0.15, 0.85] & 0.25 [0.05, 0.70] & 1.00 (4 in 4)" in suite.latex([every])
+
+
+def _runs(rejected, safe=None):
+    safe = [1] * len(rejected) if safe is None else safe
+    return [dict(safe=s, clean=int(k == 0), rejected=k, ratio=None, **{m: 1.0 for m in suite.DRIVING})
+            for s, k in zip(safe, rejected)]
+
+
+def test_rejected_plans_get_a_bootstrap_interval_from_ten_runs_on():
+    rejected = [0, 0, 1, 0, 3, 0, 0, 0, 2, 0]
+    ten = group_statistics(_runs(rejected), [np.array([0.01])] * 10, seed=5)
+    assert ten["runs"] == 10
+    # the mean's bootstrap: the same seeded resamples, one at a time
+    draws = np.random.default_rng(5).integers(0, 10, (2000, 10))
+    means = [float(np.mean(np.array(rejected, dtype=float)[row])) for row in draws]
+    assert (ten["rejected_lo"], ten["rejected_hi"]) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+    assert 0.0 <= ten["rejected_lo"] < 0.6 < ten["rejected_hi"] <= 3.0
+    row = dict(entry="e", planner="enks", horizon=40, **ten)
+    assert suite.markdown([row]).splitlines()[2].split(" | ")[7] == \
+        f"0.60 [{ten['rejected_lo']:.2f}, {ten['rejected_hi']:.2f}]"
+    nine = group_statistics(_runs(rejected[:9]), [np.array([0.01])] * 9, seed=5)
+    assert (nine["rejected_mean"], nine["rejected_total"], nine["rejected_lo"]) == (pytest.approx(6 / 9), 6, None)
+    row = dict(entry="e", planner="enks", horizon=40, **nine)
+    assert suite.markdown([row]).splitlines()[2].split(" | ")[7] == "0.67 (6 in 9)"
+
+
+def test_the_joint_rate_is_not_made_of_the_two_rates():
+    # two groups, each half safe and half clean: the same halves (joint 1/2) or the other halves (joint 0)
+    same = group_statistics(_runs([0, 0, 1, 1], safe=[1, 1, 0, 0]), [np.array([0.01])] * 4)
+    other = group_statistics(_runs([0, 0, 1, 1], safe=[0, 0, 1, 1]), [np.array([0.01])] * 4)
+    for st in (same, other):
+        assert (st["safe_rate"], st["clean_rate"]) == (0.5, 0.5)
+    assert (same["safe_and_clean"], other["safe_and_clean"]) == (2, 0)
+    assert (other["safe_and_clean_lo"], other["safe_and_clean_hi"]) == wilson_interval(0, 4)
 
 
 def test_suite_entries_override_their_variants():

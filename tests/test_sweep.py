@@ -93,6 +93,45 @@ def test_store_rejects_corrupt_and_foreign_files(tmp_path):
     assert garbage.read_bytes().startswith(b"this is not")  # untouched
 
 
+SCHEMA_3 = ("cold_steps", "cold_solve_time_s", "warm_median_solve_time_s", "warm_p95_solve_time_s", "wall_time_s",
+            "cpu_time_s", "load_before", "load_after")  # the columns schema 3 added
+SCHEMA_4 = ("traffic_max_decel", "min_rear_ttc_s")  # and schema 4
+
+
+@pytest.mark.parametrize("schema, missing", [("2", SCHEMA_3 + SCHEMA_4), ("3", SCHEMA_4)])
+def test_an_older_store_is_upgraded_in_place(tmp_path, monkeypatch, schema, missing):
+    from types import SimpleNamespace
+
+    from enkmp import store as store_module
+
+    metrics = dict(store_module.METRICS)
+    db = tmp_path / "old.db"
+    config = {"scenario_name": "s", "horizon": 5, "seed": 0, "steps": 1, "version": "t"}
+    episode = SimpleNamespace(states=np.zeros((2, 4)), status=("ok",), fallback=("",))
+    with monkeypatch.context() as old:  # a store as that schema's enkmp wrote it
+        old.setattr(store_module, "SCHEMA", schema)
+        old.setattr(store_module, "METRICS", {k: v for k, v in metrics.items() if k not in missing})
+        with ResultsStore(db) as store:
+            key = store.put(config, {"planner": "p", "steps": 1, "total_cost": 3.0}, episode)
+    with sqlite3.connect(db) as raw:
+        assert not set(missing) & {row[1] for row in raw.execute("PRAGMA table_info(runs)")}
+    with ResultsStore(db) as store:  # today's enkmp opens it, adding the columns, empty for the old run
+        (record,) = store.runs()
+        assert record["key"] == key and record["total_cost"] == 3.0
+        assert all(name in record and record[name] is None for name in missing)
+        new = store.put(dict(config, seed=1), {"planner": "p", "steps": 1, "total_cost": 4.0, "traffic_max_decel": 9.0,
+                                               "min_rear_ttc_s": 1.5}, episode)
+        assert [r["key"] for r in store.runs(traffic_max_decel=9.0)] == [new]
+    with sqlite3.connect(db) as raw:
+        assert dict(raw.execute("SELECT key, value FROM meta"))["schema"] == store_module.SCHEMA == "4"
+    with ResultsStore(db) as store:  # and opens it again, now of today's schema
+        assert len(store.runs()) == 2
+    with sqlite3.connect(db) as raw:
+        raw.execute("UPDATE meta SET value = '5' WHERE key = 'schema'")
+    with pytest.raises(StoreError, match="schema '5'"):  # a newer one is refused, not guessed at
+        ResultsStore(db)
+
+
 def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     path = _sweep_file(tmp_path, steps=150)
     db = tmp_path / "kill.db"
