@@ -47,6 +47,7 @@ import numpy as np
 # [family].ranges), which `scenarios.variants` draws from a seed stream that evaluated
 # variants never use; the suite evaluates the "eval" split only.
 TRAINING_FAMILY = "overtake"
+PER_HORIZON_GAIN = 0.01  # a tuned setting replaces the code defaults, or a horizon gets its own, only with this gain
 EDGE = 0.05  # a chosen value this close to a bound (as a fraction of the range, on its scale) is on the edge
 
 
@@ -201,6 +202,26 @@ def _order(entries: list[dict], exhaustive: bool) -> list[dict]:
     return ordered
 
 
+def _beats(a: dict, b: dict) -> bool:
+    """Whether score `a` is really better than `b`: fewer unsafe steps, or as safe and cheaper
+    by more than `PER_HORIZON_GAIN`."""
+    return a["unsafe"] < b["unsafe"] or (a["unsafe"] == b["unsafe"] and a["cost"] < b["cost"] * (1 - PER_HORIZON_GAIN))
+
+
+def per_horizon_choice(rescored: list[dict], chosen: dict, exhaustive: bool) -> dict:
+    """{H: trial} the re-score's choice per horizon: the best candidate at H (`_order` on its
+    per-horizon score) where it is safer than the overall `chosen` there, or cheaper by more
+    than `PER_HORIZON_GAIN`; else `chosen` (a split on equal scores, as a Gauss-Newton
+    smoother's flat search gives to 1e-9, would be noise)."""
+    out = {}
+    for H in chosen["per_horizon"]:
+        best = _order([{**r["per_horizon"][H], "trial": r["trial"],
+                        **({"mean_iterations": r["mean_iterations"]} if "mean_iterations" in r else {})}
+                       for r in rescored], exhaustive)[0]
+        out[H] = best["trial"] if _beats(best, chosen["per_horizon"][H]) else chosen["trial"]
+    return out
+
+
 def _plain(value):
     return value.item() if isinstance(value, np.generic) else value
 
@@ -300,9 +321,10 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
                          **_entry(summaries), "per_horizon": per_horizon})
     if rescored:
         chosen = _order(rescored, exhaustive)[0]
-        by_horizon = {H: _order([{**r["per_horizon"][H], "trial": r["trial"],
-                                  **({"mean_iterations": r["mean_iterations"]} if "mean_iterations" in r else {})}
-                                 for r in rescored], exhaustive)[0]["trial"] for H in map(str, horizons)}
+        kept = next((r for r in rescored if defaults_trial is not None and r["trial"] == defaults_trial["trial"]), None)
+        if kept is not None and not _beats(chosen, kept):
+            chosen = kept  # no real gain over the code defaults on held-out data: keep them
+        by_horizon = per_horizon_choice(rescored, chosen, exhaustive)
     else:
         chosen, by_horizon = ordered[0], {}
     return {
@@ -311,8 +333,9 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         "selection": ("lexicographic: fewest unsafe steps (collision, margin violation, off-road, rejected plan), "
                       "then least summed cost; " + ("the best of the re-scored trials on held-out variants and fresh seeds"
                                                     if rescored else "the best search trial (no re-score)")),
-        "per_horizon": {"best_trial": by_horizon,
-                        "differs": len(set(by_horizon.values())) > 1},
+        "per_horizon": {"best_trial": by_horizon, "differs": len(set(by_horizon.values())) > 1,
+                        "rule": f"a horizon keeps its own best only if it is safer, or cheaper by more than "
+                                f"{100 * PER_HORIZON_GAIN:g} %, than the overall choice there"},
         # tuned per H where the re-score's best differs by H: `solvers.tuned(..., horizon)` reads these
         **({"by_horizon": {H: next(r for r in rescored if r["trial"] == t)["options"] for H, t in by_horizon.items()}}
            if len(set(by_horizon.values())) > 1 else {}),

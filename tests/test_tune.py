@@ -93,6 +93,9 @@ def test_the_choice_is_the_best_safe_trial_on_the_re_score(monkeypatch):
     assert record["score"] == {"cost": 40.0 * 2, "unsafe": 0}
     without = tuning.tune("random_shooting", trials=5, **dict(SMALL, rescore=0))
     assert without["chosen_trial"] == 2  # no re-score: the search's best safe trial
+    # a candidate under 1 % cheaper than the code defaults on the re-score does not replace them
+    costs.update({1000: ((50.0, 0), (40.2, 0))})
+    assert tuning.tune("random_shooting", trials=5, **dict(SMALL, rescore=2))["chosen_trial"] == 0
 
 
 def test_a_grid_of_solver_options_keeps_the_fewest_iterations_among_equal_costs(monkeypatch):
@@ -223,8 +226,15 @@ def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, mo
 
     monkeypatch.setattr(tuning, "_episodes", episodes)
     record = tuning.tune("random_shooting", trials=3, **dict(SMALL, horizons=(8, 10), rescore=3))
-    assert record["per_horizon"] == {"best_trial": {"8": 1, "10": 2}, "differs": True}
+    assert record["per_horizon"]["best_trial"] == {"8": 1, "10": 2} and record["per_horizon"]["differs"]
     assert record["by_horizon"] == {"8": {"penalty": 1e4}, "10": {"penalty": 1e5}}
+    # a gain under PER_HORIZON_GAIN is no reason for settings of its own (a flat search's 1e-9 noise)
+    flat = [dict(r, per_horizon={"8": {"cost": 10.0, "unsafe": 0}, "10": {"cost": 10.0 - 1e-9 * r["trial"], "unsafe": 0}})
+            for r in record["rescore"]["candidates"]]
+    assert tuning.per_horizon_choice(flat, flat[0], False) == {"8": flat[0]["trial"], "10": flat[0]["trial"]}
+    safer = [dict(r, per_horizon={"8": {"cost": 10.0, "unsafe": 1 if r is flat[0] else 0}, "10": {"cost": 1.0, "unsafe": 0}})
+             for r in flat]
+    assert tuning.per_horizon_choice(safer, safer[0], False)["8"] != safer[0]["trial"]  # fewer unsafe steps always count
     monkeypatch.undo()
 
     tuning.write_record(dict(record, options={"penalty": 1e4}), tmp_path / "random_shooting.json")
