@@ -21,9 +21,11 @@ by cost. The TPE sampler is told the same through Optuna's trial constraints
 The search's best trials are then re-scored on what they were not chosen on (`rescore`):
 the best `rescore` distinct trials and the code defaults, on `rescore_variants` training
 variants the search never ran, at every horizon, over seeds S..2S-1. The chosen settings
-are the best there (by `rank` again), so a setting that only fits its training episodes
-is not kept. The re-score also ranks the candidates per horizon; the record says whether
-one horizon would choose differently (``per_horizon``).
+are the best there (by `rank` again) unless they beat the code defaults by less than
+`PER_HORIZON_GAIN` (then the defaults stay), so a setting that only fits its training
+episodes is not kept. The re-score also ranks the candidates per horizon: a horizon whose
+best beats the overall choice and the code defaults there by that gain gets settings of
+its own (``by_horizon``, `per_horizon_choice`), which `solvers.make(..., horizon=H)` runs.
 
 The result is a JSON record (`solvers/tuned/<planner>.json`) that `solvers.make` reads as
 the planner's defaults, so `compare`, `sweep` and asv all use tuned settings. It holds the
@@ -202,23 +204,35 @@ def _order(entries: list[dict], exhaustive: bool) -> list[dict]:
     return ordered
 
 
-def _beats(a: dict, b: dict) -> bool:
+def _beats(a: dict, b: dict, exhaustive: bool = False) -> bool:
     """Whether score `a` is really better than `b`: fewer unsafe steps, or as safe and cheaper
-    by more than `PER_HORIZON_GAIN`."""
-    return a["unsafe"] < b["unsafe"] or (a["unsafe"] == b["unsafe"] and a["cost"] < b["cost"] * (1 - PER_HORIZON_GAIN))
+    by more than `PER_HORIZON_GAIN`; for a grid of solver options also as safe, within 0.1 %
+    of the cost, with fewer iterations per step (`_order`'s rule)."""
+    if a["unsafe"] != b["unsafe"]:
+        return a["unsafe"] < b["unsafe"]
+    if a["cost"] < b["cost"] * (1 - PER_HORIZON_GAIN):
+        return True
+    return (exhaustive and "mean_iterations" in a and "mean_iterations" in b and a["cost"] <= b["cost"] * 1.001
+            and a["mean_iterations"] < b["mean_iterations"])
 
 
-def per_horizon_choice(rescored: list[dict], chosen: dict, exhaustive: bool) -> dict:
+def per_horizon_choice(rescored: list[dict], chosen: dict, exhaustive: bool, defaults: dict | None = None) -> dict:
     """{H: trial} the re-score's choice per horizon: the best candidate at H (`_order` on its
-    per-horizon score) where it is safer than the overall `chosen` there, or cheaper by more
-    than `PER_HORIZON_GAIN`; else `chosen` (a split on equal scores, as a Gauss-Newton
-    smoother's flat search gives to 1e-9, would be noise)."""
+    per-horizon score) where it really beats (`_beats`) the overall `chosen` there and the
+    code defaults (`defaults`, a re-scored entry) too; else `chosen`, or the code defaults
+    where they are as good as the H's best (a split on equal scores, as a flat search gives,
+    would be noise)."""
+    def at(r, H):
+        return {**r["per_horizon"][H], "trial": r["trial"],
+                **({"mean_iterations": r["mean_iterations"]} if "mean_iterations" in r else {})}
+
     out = {}
     for H in chosen["per_horizon"]:
-        best = _order([{**r["per_horizon"][H], "trial": r["trial"],
-                        **({"mean_iterations": r["mean_iterations"]} if "mean_iterations" in r else {})}
-                       for r in rescored], exhaustive)[0]
-        out[H] = best["trial"] if _beats(best, chosen["per_horizon"][H]) else chosen["trial"]
+        best = _order([at(r, H) for r in rescored], exhaustive)[0]
+        pick = best["trial"] if _beats(best, at(chosen, H), exhaustive) else chosen["trial"]
+        if defaults is not None and pick != chosen["trial"] and not _beats(best, at(defaults, H), exhaustive):
+            pick = defaults["trial"]
+        out[H] = pick
     return out
 
 
@@ -322,20 +336,22 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     if rescored:
         chosen = _order(rescored, exhaustive)[0]
         kept = next((r for r in rescored if defaults_trial is not None and r["trial"] == defaults_trial["trial"]), None)
-        if kept is not None and not _beats(chosen, kept):
+        if kept is not None and not _beats(chosen, kept, exhaustive):
             chosen = kept  # no real gain over the code defaults on held-out data: keep them
-        by_horizon = per_horizon_choice(rescored, chosen, exhaustive)
+        by_horizon = per_horizon_choice(rescored, chosen, exhaustive, kept)
     else:
         chosen, by_horizon = ordered[0], {}
     return {
         "planner": planner, "options": chosen["options"], "chosen_trial": chosen["trial"],
         "score": {"cost": chosen["cost"], "unsafe": chosen["unsafe"]},
         "selection": ("lexicographic: fewest unsafe steps (collision, margin violation, off-road, rejected plan), "
-                      "then least summed cost; " + ("the best of the re-scored trials on held-out variants and fresh seeds"
+                      "then least summed cost; " + (f"the best of the re-scored trials on held-out variants and fresh "
+                                                    f"seeds, unless it beats the code defaults there by less than "
+                                                    f"{100 * PER_HORIZON_GAIN:g} % (then the defaults)"
                                                     if rescored else "the best search trial (no re-score)")),
         "per_horizon": {"best_trial": by_horizon, "differs": len(set(by_horizon.values())) > 1,
                         "rule": f"a horizon keeps its own best only if it is safer, or cheaper by more than "
-                                f"{100 * PER_HORIZON_GAIN:g} %, than the overall choice there"},
+                                f"{100 * PER_HORIZON_GAIN:g} %, than the overall choice and the code defaults there"},
         # tuned per H where the re-score's best differs by H: `solvers.tuned(..., horizon)` reads these
         **({"by_horizon": {H: next(r for r in rescored if r["trial"] == t)["options"] for H, t in by_horizon.items()}}
            if len(set(by_horizon.values())) > 1 else {}),

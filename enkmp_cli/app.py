@@ -145,7 +145,7 @@ def cmd_tune(args) -> int:
         print(f"warning: {', '.join(record['on_edge'])} chosen at the edge of the search space: widen it",
               file=sys.stderr)
     if record["per_horizon"]["differs"]:
-        print("note: the re-score's best trial differs by horizon: "
+        print("note: tuned per horizon (a horizon's best beat the overall choice there by 1 %): "
               + ", ".join(f"H = {H}: trial {t}" for H, t in record["per_horizon"]["best_trial"].items()))
     print("options: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                   for k, v in record["options"].items()))

@@ -71,13 +71,15 @@ def rows(entries: list[tuple], records: list[dict]) -> list[dict]:
         tuned = sorted(by["tuned"], key=lambda r: r["seed"])
         code = {r["seed"]: r for r in by["code"]}
         pairs = [(r["total_cost"], code[r["seed"]]["total_cost"]) for r in tuned if r["seed"] in code]
+        same = all(r["key"] == code[r["seed"]]["key"] for r in tuned if r["seed"] in code)  # tuned = code defaults here
         out.append({"planner": planner, "horizon": H, "ensemble": tuned[0]["ensemble"], "seeds": len(tuned),
                     "tuned_cost": _interval([r["total_cost"] for r in tuned]),
                     "code_cost": _interval([r["total_cost"] for r in by["code"]]),
                     "tuned_rejected": _interval([r["failures"] for r in tuned]),
                     "code_rejected": _interval([r["failures"] for r in by["code"]]),
-                    "change": _interval([100 * (t / c - 1) for t, c in pairs]) if pairs and all(c > 0 for _, c in pairs)
-                    else None})
+                    "same": same,
+                    "change": None if same else _interval([100 * (t / c - 1) for t, c in pairs])
+                    if pairs and all(c > 0 for _, c in pairs) else None})
     return out
 
 
@@ -87,7 +89,8 @@ def markdown(table: list[dict], made: str = "") -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| `{r['planner']}` | {r['horizon']} | {r['ensemble'] or '---'} | {r['seeds']} | "
-                     f"{_cell(r['code_cost'])} | {_cell(r['tuned_cost'])} | {_cell(r['change'], '.1f', signed=True)} | "
+                     f"{_cell(r['code_cost'])} | {_cell(r['tuned_cost'])} | "
+                     f"{'same settings' if r['same'] else _cell(r['change'], '.1f', signed=True)} | "
                      f"{_cell(r['code_rejected'], '.1f')} | {_cell(r['tuned_rejected'], '.1f')} |")
     if made:
         lines += ["", f"_{made}_"]

@@ -65,7 +65,7 @@ def row(record: dict) -> str:
     budget = f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seeds {seeds[0]}-{seeds[-1]}" \
         if len(seeds) > 1 else f"{b['trials']} x {b['episodes_per_trial']} x {b['steps']}, seed {seeds[0]}"
     default = f"{_settings(first['options'])}: {_score(first)}"
-    tuned = ("unchanged (the code defaults won)" if chosen is first else f"{_settings(chosen['options'])}: {_score(chosen)}")
+    tuned = ("the code defaults kept (no trial beat them by 1 % on the re-score)" if chosen is first else f"{_settings(chosen['options'])}: {_score(chosen)}")
     rescored = {c["trial"]: c for c in record["rescore"]["candidates"]}
     if rescored:
         parts = [f"defaults {_score(rescored[first['trial']])}" if first["trial"] in rescored else "defaults not re-scored"]

@@ -16,6 +16,7 @@ every option that differs from the tuned ones, so two configurations never share
 """
 from __future__ import annotations
 
+import contextvars
 import functools
 import importlib
 import inspect
@@ -25,7 +26,7 @@ from pathlib import Path
 from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
 
 __all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
-           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned", "tuned_alternatives"]
+           "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.
 _REGISTRY: dict[str, str] = {
@@ -60,6 +61,9 @@ def _resolve(name: str) -> type:
 
 
 TUNED_DIR = Path(__file__).parent / "tuned"
+# The horizon `make` builds a planner for, so that `stable_name` measures its options against
+# that H's tuned set: one name per option set at each H (unset: the record's main set).
+_NAMING_HORIZON: contextvars.ContextVar = contextvars.ContextVar("naming_horizon", default=None)
 
 
 @functools.lru_cache(maxsize=None)
@@ -125,15 +129,6 @@ def tuned(name: str, options: dict | None = None, horizon: int | None = None) ->
     return dict(entry["options"])
 
 
-def tuned_alternatives(name: str, options: dict | None = None) -> list[dict]:
-    """Every option set the applying record can give (its ``options``, then each horizon's):
-    what a planner's name may leave out as its tuned defaults."""
-    entry = _record_for(name, options)
-    if not entry:
-        return []
-    return [dict(entry["options"]), *(dict(o) for _, o in sorted(entry["by_horizon"].items()))]
-
-
 def make(name: str, horizon: int | None = None, **options) -> Planner:
     """A new planner `name` configured by keyword `options` (the same names across
     planners), every other option at its tuned default (`defaults`) for `horizon` (the H it
@@ -145,7 +140,11 @@ def make(name: str, horizon: int | None = None, **options) -> Planner:
         if key not in params:
             known = ", ".join(p for p in params if p != "self")
             raise ValueError(f"planner {name}: unknown option {key!r}; options are: {known}")
-    return cls(**dict(tuned(name, options, horizon), **options))
+    token = _NAMING_HORIZON.set(horizon)
+    try:
+        return cls(**dict(tuned(name, options, horizon), **options))
+    finally:
+        _NAMING_HORIZON.reset(token)
 
 
 def code_defaults(name: str) -> dict:
@@ -194,14 +193,13 @@ def _defaults(cls: type) -> dict:
 
 def stable_name(base: str, cls: type, always: tuple[str, ...] = (), **values) -> str:
     """`planner_id` over the `always` keys of `values` and every other one that differs from
-    the default of `cls`'s constructor (its tuned default, when `base` is its registry name):
-    defaults are read from the signature and the tuned file, never copied."""
+    the default of `cls`'s constructor (its tuned default, when `base` is its registry name,
+    for the horizon `make` builds it for): defaults are read from the signature and the tuned
+    file, never copied. So at one H, one option set has one name."""
     reference = _defaults(cls)
     if base in _REGISTRY and _resolve(base) is cls:
-        # the tuned set these values run (a record tuned per horizon has one per H), else its main one
-        sets = tuned_alternatives(base, values)
-        match = next((o for o in sets if all(k in values and values[k] == v for k, v in o.items())), None)
-        reference.update(match if match is not None else (sets[0] if sets else {}))
+        # the tuned set of the H `make` builds for (a record tuned per horizon has one per H)
+        reference.update(tuned(base, values, _NAMING_HORIZON.get()))
     shown = {k: v for k, v in values.items() if k in always or k not in reference or v != reference[k]}
     return planner_id(base, shown, always)
 

@@ -106,3 +106,5 @@ def test_tuning_eval_pairs_tuned_and_code_defaults_per_seed(store, tmp_path, mon
     change = [100 * (costs["enks", "tuned", k] / costs["enks", "code", k] - 1) for k in (0, 1)]
     assert row[4].strip() == "2" and row[7].strip().startswith(f"{np.mean(change):+.1f} [")
     assert row[6].strip().startswith(f"{np.mean([costs['enks', 'tuned', k] for k in (0, 1)]):,.1f} [")
+    ieks = next(line for line in path.read_text().splitlines() if line.startswith("| `ieks` | 10 |")).split("|")
+    assert ieks[7].strip() == "same settings"  # its record keeps the code defaults: one run, not a measured +0.0

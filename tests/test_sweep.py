@@ -372,7 +372,7 @@ def test_the_key_covers_every_effective_option():
     from paper_figures.common import spec
 
     base = spec("enks", 40, 200, 10)
-    default_beta = solvers.options_of("enks")["beta"]
+    default_beta = solvers.options_of("enks", horizon=40)["beta"]
     same = dataclasses.replace(base, options={"beta": default_beta})
     other = dataclasses.replace(base, options={"beta": default_beta / 2})
     assert base.config()["planner_options"]["beta"] == default_beta

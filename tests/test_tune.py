@@ -207,7 +207,7 @@ def test_the_readme_table_shows_code_defaults_and_the_chosen_trial(tmp_path, mon
     assert "defaults 120.0 (2 unsafe); chosen 60.0 (0 unsafe)" in cells[6]  # both on the re-score
     record["chosen_trial"] = 0  # a search that kept the defaults says so
     tuning.write_record(record, tmp_path / "random_shooting.json")
-    assert "unchanged" in table(tmp_path).splitlines()[2]
+    assert "the code defaults kept" in table(tmp_path).splitlines()[2]
 
 
 def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, monkeypatch):
@@ -237,7 +237,7 @@ def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, mo
     assert tuning.per_horizon_choice(safer, safer[0], False)["8"] != safer[0]["trial"]  # fewer unsafe steps always count
     monkeypatch.undo()
 
-    tuning.write_record(dict(record, options={"penalty": 1e4}), tmp_path / "random_shooting.json")
+    tuning.write_record(dict(record, options={"penalty": 3e4}), tmp_path / "random_shooting.json")  # main: neither H's
     from paper_figures.tuning_table import table
 
     assert "per horizon: H = 8: trial 1 (penalty = 1e+04); H = 10: trial 2 (penalty = 1e+05)" in table(tmp_path)
@@ -246,11 +246,14 @@ def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, mo
     try:
         assert solvers.make("random_shooting", horizon=8).penalty == 1e4
         assert solvers.make("random_shooting", horizon=10).penalty == 1e5
-        assert solvers.make("random_shooting", horizon=20).penalty == 1e4  # no setting of its own: the main one
-        assert solvers.make("random_shooting").penalty == 1e4
+        assert solvers.make("random_shooting", horizon=20).penalty == 3e4  # no setting of its own: the main one
+        assert solvers.make("random_shooting").penalty == 3e4
         assert solvers.make("random_shooting", horizon=10, penalty=7.0).penalty == 7.0  # an explicit option wins
-        # either horizon's tuned setting is a default: the names do not spell it out
-        assert solvers.make("random_shooting", horizon=10, ensemble=8).name == solvers.make("random_shooting", ensemble=8).name
+        # at each H its own tuned set is the default (unnamed); another set at that H is named: one name per set
+        assert solvers.make("random_shooting", horizon=10, ensemble=8).name == "random_shooting[ensemble=8]"
+        assert solvers.make("random_shooting", horizon=8, ensemble=8).name == "random_shooting[ensemble=8]"
+        assert solvers.make("random_shooting", horizon=8, ensemble=8, penalty=1e5).name == \
+            "random_shooting[ensemble=8,penalty=100000.0]"
         from enkmp.sweep import RunSpec
         import scenarios
 
