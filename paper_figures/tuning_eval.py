@@ -61,7 +61,7 @@ def specs(records: list[dict], steps: int, horizons=PAPER_HORIZONS, seeds=range(
     return out
 
 
-def rows(entries: list[tuple], records: list[dict]) -> list[dict]:
+def rows(entries: list[tuple]) -> list[dict]:
     """entries: (planner, H, setting, store record). One row per planner and H."""
     groups: dict = {}
     for planner, H, setting, r in entries:
@@ -107,7 +107,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     tuned_runs = [r for (_, _, setting, _), r in zip(planned, found) if setting == "tuned"]
     made = conditions(tuned_runs, timed=[]).split("; times")[0]
     made += "; code defaults: the searched options at the constructor's defaults, every other option as tuned"
-    text = markdown(rows(entries, records), made)
+    text = markdown(rows(entries), made)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "tuning_eval.md"
