@@ -12,6 +12,10 @@ import numpy as np
 
 from solvers import Plan, Planner, Problem, shift
 
+RATE_TOLERANCE = 0.05
+"""How far past a rate limit (`solvers.Problem.du_max`) a plan's change of an input may go, as
+a fraction of that limit, and still be applied: rounding of a soft barrier, not a second
+limit (ACCEPT_VIOLATION is in the constraints' units, which a rate per step is not)."""
 ACCEPT_VIOLATION = 0.05
 """The largest predicted constraint violation a plan may have and still be applied. The
 collision and road constraints change by about 1 per metre (`scenarios.constraints`), so
@@ -90,6 +94,9 @@ def judge(problem: Problem, controls: np.ndarray, tolerance: float = ACCEPT_VIOL
     """The one rule by which every plan is judged: (clipped controls, predicted states,
     violation, why not or None).
 
+    Rate limits (`Problem.du_max`, u_0 against u_prev) are judged apart, within
+    RATE_TOLERANCE of each limit.
+
     The controls are clipped to the bounds (as the actuator will), rolled out from x_0
     under the planner's own model (``problem.model``, whatever the planner says it
     predicted) and the prediction's violation is `Problem.violation`: every constraint at
@@ -117,6 +124,12 @@ def judge(problem: Problem, controls: np.ndarray, tolerance: float = ACCEPT_VIOL
         if excess[worst] > 0:
             return controls, states, violation, (f"predicted violation {g[:, worst][problem.binding[:, worst]].max():.3g}"
                                                  f" > {allowed[worst]:.3g} (constraint output {worst})")
+    if problem.du_max is not None:
+        excess = problem.rate_excess(controls) / np.where(np.isinf(problem.du_max), 1.0, problem.du_max)  # fractions; -inf where free
+        t, i = np.unravel_index(int(np.argmax(excess)), excess.shape)
+        if excess[t, i] > RATE_TOLERANCE:
+            return controls, states, violation, (f"input {i} changes by {excess[t, i] + 1:.3g} x its rate limit "
+                                                 f"{problem.du_max[i]:.3g} per step at t = {t}")
     return controls, states, violation, None
 
 
@@ -172,6 +185,7 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
     status, failed, fallback, plan_info = [], np.zeros(steps, dtype=bool), [], []
 
     x, warm, applied = np.array(scenario.x0, dtype=float), None, None
+    u_prev = getattr(scenario, "u_initial", None)  # the control in force before step 0
     states[0], gaps[0], excess[0] = x, scenario.footprint_gaps(x, 0), scenario.road_excess(x)
     bar = None
     if progress:
@@ -179,7 +193,9 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
 
         bar = tqdm(total=steps, desc=planner.name, unit="step", leave=False, dynamic_ncols=True)
     for k in range(steps):
-        problem = scenario.problem_at(k, x, H, warm)
+        # a scenario with u_initial takes the last applied control (its rate limits bind u_0 to it)
+        problem = scenario.problem_at(k, x, H, warm, u_prev=u_prev) if u_prev is not None else \
+            scenario.problem_at(k, x, H, warm)
         start = time.perf_counter()
         try:
             plan = planner.plan(problem)
@@ -216,10 +232,11 @@ def closed_loop(scenario, planner: Planner, steps: int | None = None, seed: int 
         if applied is not None:
             u, warm = applied[0].copy(), shift(applied)
         else:
-            u, warm = scenario.fallback(x), None
+            u, warm = (scenario.fallback(x, u_prev) if u_prev is not None else scenario.fallback(x)), None
         e = x - problem.reference[0]
         stage_cost[k] = e @ problem.state_weight @ e + u @ problem.input_weight @ u
         controls[k], references[k] = u, problem.reference[0]
+        u_prev = None if u_prev is None else u
         x_next = scenario.plant_step(x, u)
         if advance is not None:  # the traffic steps from the same instant as the ego: it sees x_k
             advance(k, x)

@@ -97,3 +97,35 @@ class RoadBoundaryConstraint(AffineFeatureConstraint):
     def from_features(self, q, xp):
         e = offset_from_local(xp.part(q, 0, 1), xp.part(q, 1, 2), xp.part(q, 2, 3), xp)
         return xp.join([e - self.e_max, -self.e_max - e])
+
+
+class LateralAccelerationConstraint(AffineFeatureConstraint):
+    """A comfort limit, |a_lat| <= a_max, with a_lat = v psi' the kinematic bicycle's lateral
+    acceleration (`scenarios.bicycle.BicycleModel`: psi' = v sin(beta) / lr,
+    tan(beta) = lr tan(delta) / (lf + lr)), so
+
+        a_lat = v^2 z / (lr sqrt(1 + z^2)),   z = lr tan(delta) / (lf + lr),
+
+    in m/s^2. Two outputs, a_lat - a_max and -a_max - a_lat, at every step t = 0..H (it
+    depends on the input delta_t, so it binds at t = 0 too). The features are [v, delta],
+    the same at every step. What the plant's tyres do beyond this model (the dynamic plant
+    of issue 21) the metrics measure on the plant.
+
+    horizon: H; lf, lr: the axle distances (m); a_max: the limit (m/s^2).
+    """
+
+    ng = 2
+    baked = ("a_max", "lf", "lr")  # what from_features reads besides F, f (structure_token)
+
+    def __init__(self, horizon: int, lf: float, lr: float, a_max: float):
+        F = np.zeros((horizon + 1, NX + NU, 2))
+        F[:, 3, 0] = 1.0  # v
+        F[:, NX + 1, 1] = 1.0  # delta
+        super().__init__(F, np.zeros((horizon + 1, 2)), nx=NX)
+        self.lf, self.lr, self.a_max = float(lf), float(lr), float(a_max)
+
+    def from_features(self, q, xp):
+        v, delta = xp.part(q, 0, 1), xp.part(q, 1, 2)
+        z = xp.tan(delta) * (self.lr / (self.lf + self.lr))
+        a_lat = v * v * z / (self.lr * xp.sqrt(1.0 + z * z))
+        return xp.join([a_lat - self.a_max, -self.a_max - a_lat])

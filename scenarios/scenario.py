@@ -20,7 +20,7 @@ import numpy as np
 from solvers import Problem
 
 from .bicycle import BicycleModel
-from .constraints import CollisionConstraint, RoadBoundaryConstraint, superellipse_axes
+from .constraints import CollisionConstraint, LateralAccelerationConstraint, RoadBoundaryConstraint, superellipse_axes
 from .errors import ScenarioError
 from .geometry import rectangle_gap
 from .nn_model import NNModel
@@ -159,6 +159,12 @@ SCHEMA = {
     },
     "safety": {
         "d_min": (1.0, _num(0, 20)),
+    },
+    # comfort and actuator limits every planner is held to (absent: none); docs/scenarios.md
+    "comfort": {
+        "lat_accel_max": (None, _optional(_num(0, 30, lo_open=True))),  # |v psi'| (m/s^2) of the planning model
+        "steer_rate_max": (None, _optional(_num(0, 10, lo_open=True))),  # |delta'| (rad/s): |delta_t - delta_{t-1}| <= it dt
+        "jerk_max": (None, _optional(_num(0, 100, lo_open=True))),  # |a'| (m/s^3): |a_t - a_{t-1}| <= it dt
     },
     "lane_change": {
         "home_lane": (0, _num(0, integer=True)),
@@ -397,6 +403,7 @@ class Scenario:
                                 "drive along the road's lanes, which a CommonRoad file's obstacles need not; "
                                 "use 'exact' or 'constant_velocity'")
         self.ego_length, self.ego_width = e["length"], e["width"]
+        self._axles = (e["lf"], e["lr"])  # the nominal geometry the lateral-acceleration limit reads
         self.reference_speed = e["reference_speed"]
         self.vehicles = tuple(Vehicle(**o) for o in config["obstacles"])
         self.traffic = Traffic(self.vehicles, self.road, self.dt)
@@ -404,6 +411,13 @@ class Scenario:
         self.state_weight, self.input_weight = np.diag(w["state"]), np.diag(w["input"])
         self.u_min, self.u_max = np.array(config["bounds"]["u_min"]), np.array(config["bounds"]["u_max"])
         self.d_min = config["safety"]["d_min"]
+        comfort = config.get("comfort") or {}
+        self.lat_accel_max = comfort.get("lat_accel_max")
+        rates = [comfort.get("jerk_max"), comfort.get("steer_rate_max")]
+        # per step, for Problem.du_max: None when both rates are free
+        self.du_max = None if rates == [None, None] else np.array([np.inf if r is None else r * self.dt for r in rates])
+        # the control in force before step 0: no acceleration, the wheel straight
+        self.u_initial = np.zeros(2)
         self.lane_change = config["lane_change"]
         p, th = self.road.point(e["s"], self.road.lane_offset(e["lane"]))
         self.x0 = np.array([p[0], p[1], th, e["speed"]])
@@ -552,12 +566,16 @@ class Scenario:
         H = reference.shape[0] - 1
         s_ref, _ = self.road.project(reference[:, :2])
         road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
+        comfort = () if self.lat_accel_max is None else (
+            LateralAccelerationConstraint(H, *self._axles, self.lat_accel_max),)
         if not self.vehicles:
-            return (road,)
-        return (CollisionConstraint(self.predicted_obstacles(k, H)[..., :3], self._axes), road)
+            return (road,) + comfort
+        return (CollisionConstraint(self.predicted_obstacles(k, H)[..., :3], self._axes), road) + comfort
 
-    def problem_at(self, k: int, x, horizon: int | None = None, warm_start=None) -> Problem:
-        """The NMPC instance (paper eq. 7) at step k from ego state x (4,)."""
+    def problem_at(self, k: int, x, horizon: int | None = None, warm_start=None, u_prev=None) -> Problem:
+        """The NMPC instance (paper eq. 7) at step k from ego state x (4,). `u_prev`: the
+        control applied at step k - 1 (default: `u_initial`, the one in force before the
+        episode), which the rate limits of [comfort] bind u_0 to."""
         x = np.asarray(x, dtype=float)
         if x.shape != (4,) or not np.all(np.isfinite(x)):
             raise ValueError(f"Scenario.problem_at: x must be a finite (4,) state, got {x!r}")
@@ -566,7 +584,8 @@ class Scenario:
         reference = self.reference_at(k, x, horizon)
         return Problem(model=self.model, x0=x, reference=reference, state_weight=self.state_weight,
                        input_weight=self.input_weight, u_min=self.u_min, u_max=self.u_max,
-                       constraints=self.constraints_at(k, reference), warm_start=warm_start)
+                       constraints=self.constraints_at(k, reference), warm_start=warm_start,
+                       u_prev=self.u_initial if u_prev is None else u_prev, du_max=self.du_max)
 
     # --- simulation and safety figures ----------------------------------------------------
     def plant_step(self, x, u) -> np.ndarray:
@@ -587,10 +606,16 @@ class Scenario:
             x_next = x_next + self._rng.normal(0.0, 1.0, 4) * self.noise_std
         return x_next
 
-    def fallback(self, x) -> np.ndarray:
-        """The safe control when a planner fails: brake (no further than to a stop), wheel straight."""
+    def fallback(self, x, u_prev=None) -> np.ndarray:
+        """The safe control when a planner fails: brake (no further than to a stop), wheel
+        straight, each as far as the rate limits of [comfort] allow from `u_prev` (the control
+        of the step before; default `u_initial`)."""
         a = max(self.u_min[0], -float(x[3]) / self.dt)
-        return np.array([min(a, 0.0), 0.0])
+        u = np.array([min(a, 0.0), 0.0])
+        if self.du_max is not None:
+            u_prev = self.u_initial if u_prev is None else np.asarray(u_prev, dtype=float)
+            u = np.clip(np.clip(u, u_prev - self.du_max, u_prev + self.du_max), self.u_min, self.u_max)
+        return u
 
     def footprint_gaps(self, x, k) -> np.ndarray:
         """(M,) the distance (m) between the ego footprint at state x and each obstacle

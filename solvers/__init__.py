@@ -23,9 +23,9 @@ import inspect
 import json
 from pathlib import Path
 
-from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, shift
+from .base import Constraint, Model, Plan, Planner, Problem, depends_on_input, limit_rates, shift
 
-__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "make", "available",
+__all__ = ["Constraint", "Model", "Plan", "Planner", "Problem", "shift", "depends_on_input", "limit_rates", "make", "available",
            "register", "planner_id", "stable_name", "options_of", "option_names", "takes", "stochastic", "key_options", "defaults", "code_defaults", "tuned"]
 
 # name -> "module:Class". A planner that does not work yet is not listed here.

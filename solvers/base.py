@@ -91,6 +91,11 @@ class Problem:
     u_min, u_max: (nu,) control bounds, u_min <= u_max.
     constraints:  `Constraint` objects, each evaluated at t = 0..H.
     warm_start:   (H+1, nu) the previous plan shifted by one step, or None.
+    u_prev:       (nu,) the control applied at the step before this one, or None (none known).
+    du_max:       (nu,) the largest change of each input from one step to the next,
+                  |u_t - u_{t-1}| <= du_max for t = 1..H, and at t = 0 against u_prev when
+                  it is given (an actuator's rate limit times dt: steering rate, jerk);
+                  inf where an input's rate is free, None (the default) when every one is.
     """
 
     model: Model
@@ -102,6 +107,8 @@ class Problem:
     u_max: np.ndarray
     constraints: tuple = ()
     warm_start: np.ndarray | None = None
+    u_prev: np.ndarray | None = None
+    du_max: np.ndarray | None = None
 
     def __post_init__(self):
         model = self.model
@@ -128,6 +135,21 @@ class Problem:
             raise ValueError(f"Problem.u_min: u_min[{i}] = {self.u_min[i]} > u_max[{i}] = {self.u_max[i]}")
         if self.warm_start is not None:
             set_("warm_start", _as_array("warm_start", self.warm_start, (horizon + 1, nu)))
+        if self.u_prev is not None:
+            set_("u_prev", _as_array("u_prev", self.u_prev, (nu,)))
+        if self.du_max is not None:
+            try:
+                du = np.array(self.du_max, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"Problem.du_max: not a numeric array ({exc})") from None
+            if du.shape != (nu,):
+                raise ValueError(f"Problem.du_max: shape {du.shape}, expected ({nu},)")
+            bad = np.flatnonzero(~(du > 0))  # NaN and <= 0; inf is allowed (a free rate)
+            if bad.size:
+                i = int(bad[0])
+                raise ValueError(f"Problem.du_max: du_max[{i}] = {du[i]}, expected > 0 (inf for a free rate)")
+            du.setflags(write=False)
+            set_("du_max", None if np.all(np.isinf(du)) else du)
         constraints = tuple(self.constraints)
         for i, c in enumerate(constraints):
             if not callable(c) or not isinstance(getattr(c, "ng", None), int):
@@ -169,6 +191,32 @@ class Problem:
             col += c.ng
         return mask
 
+    @property
+    def rate_limited(self) -> bool:
+        """Whether some input's step-to-step change is bounded (`du_max`)."""
+        return self.du_max is not None
+
+    def control_changes(self, controls: np.ndarray) -> np.ndarray:
+        """u_t - u_{t-1} for t = 0..H, with u_{-1} = u_prev (row 0 is 0 when u_prev is None):
+        (..., H+1, nu) -> (..., H+1, nu)."""
+        controls = np.asarray(controls)
+        before = controls[..., :1, :] if self.u_prev is None else self.u_prev
+        return np.concatenate([controls[..., :1, :] - before, np.diff(controls, axis=-2)], axis=-2)
+
+    def rate_excess(self, controls: np.ndarray) -> np.ndarray:
+        """|u_t - u_{t-1}| - du_max for t = 0..H ((..., H+1, nu) -> (..., H+1, nu)), feasible
+        where <= 0; -inf where the rate is free and, without u_prev, at t = 0. An all -inf
+        array when the problem has no rate limit."""
+        controls = np.asarray(controls)
+        if self.du_max is None:
+            return np.full(controls.shape, -np.inf)
+        with np.errstate(invalid="ignore"):  # inf - inf where a rate is free
+            excess = np.abs(self.control_changes(controls)) - self.du_max
+        excess = np.where(np.isinf(self.du_max), -np.inf, excess)
+        if self.u_prev is None:
+            excess[..., 0, :] = -np.inf
+        return excess
+
     def rollout(self, controls: np.ndarray) -> np.ndarray:
         """States predicted by `model` from `x0`: controls (..., H+1, nu) -> states (..., H+1, nx).
 
@@ -201,11 +249,14 @@ class Problem:
         return np.concatenate(parts, axis=-1)
 
     def violation(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """The largest positive part of every control bound and every `binding` constraint
-        output (state-only constraints are not counted at t = 0): -> (...), >= 0."""
+        """The largest positive part of every control bound, every rate limit (`du_max`) and
+        every `binding` constraint output (state-only constraints are not counted at t = 0):
+        -> (...), >= 0."""
         controls = np.asarray(controls)
         bounds = np.maximum(controls - self.u_max, self.u_min - controls).max(axis=(-1, -2))
         worst = np.maximum(bounds, 0.0)
+        if self.du_max is not None:
+            worst = np.maximum(worst, self.rate_excess(controls).max(axis=(-1, -2)))
         g = self.constraint_values(states, controls)
         if g.shape[-1]:
             g = np.where(self.binding, g, -np.inf)
@@ -288,6 +339,27 @@ def check_number(planner: str, key: str, value, strict: bool = True) -> float:
     if bad or (value <= 0 if strict else value < 0):
         raise ValueError(f"{planner}: {key} must be a finite number {'>' if strict else '>='} 0, got {value!r}")
     return float(value)
+
+
+def limit_rates(problem: Problem, controls: np.ndarray) -> np.ndarray:
+    """`controls` (..., H+1, nu) made to honour the bounds and the rate limits: each u_t is
+    clipped to [u_{t-1} - du_max, u_{t-1} + du_max] (u_{-1} = u_prev; at t = 0 without it,
+    no rate limit) and then to [u_min, u_max], in order along t. The nearest such sequence
+    step by step, not in norm; the identity (bar the bounds) without `du_max`. A sampling
+    planner applies it to its samples, so that each one is a control sequence the car can
+    follow. Feasible whenever u_prev lies within the bounds.
+    """
+    controls = np.clip(np.asarray(controls, dtype=np.float64), problem.u_min, problem.u_max)
+    if problem.du_max is None:
+        return controls
+    out = controls.copy()
+    du = problem.du_max
+    previous = problem.u_prev
+    for t in range(out.shape[-2]):
+        if previous is not None:
+            out[..., t, :] = np.clip(np.clip(out[..., t, :], previous - du, previous + du), problem.u_min, problem.u_max)
+        previous = out[..., t, :]
+    return out
 
 
 def shift(controls: np.ndarray) -> np.ndarray:
