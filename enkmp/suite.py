@@ -220,10 +220,9 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
     """One `SuiteRun` per planner x form (`forms`) x H x N (for planners that take an ensemble)
     x variant x seed (seed 0 alone for a deterministic planner, `solvers.stochastic`, on a
     scenario without random disturbances, `scenarios.is_random`)."""
-    import scenarios
     import solvers
 
-    from .sweep import RunSpec
+    from .sweep import RunSpec, seeds_to_run
 
     runs = []
     for entry, name, config, source in suite_variants(entries, variants):
@@ -231,9 +230,7 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
             for options in forms(planner, slacked):
                 for H in horizons:
                     for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
-                        # a deterministic planner once, unless the scenario itself draws from the seed
-                        once = not solvers.stochastic(planner) and not scenarios.is_random(config)
-                        for seed in range(1 if once else seeds):
+                        for seed in seeds_to_run(planner, config, range(seeds)):
                             runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner, dict(options),
                                                                       int(H), None if N is None else int(N), seed,
                                                                       steps)))

@@ -7,7 +7,6 @@ started again skips every run already stored: at most the runs in flight are los
 """
 from __future__ import annotations
 
-import copy
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -22,6 +21,18 @@ def _requested_threads() -> int:
     from .threads import requested
 
     return requested()
+
+
+def seeds_to_run(planner: str, config: dict, seeds) -> tuple:
+    """The seeds a planner's runs on a scenario need: all of `seeds` when its plans depend on
+    the seed (`solvers.stochastic`) or the scenario draws from it (`scenarios.is_random`),
+    else the first alone (every seed would give the same run). One rule for tuning, Table I,
+    the suite and the tuning evaluation."""
+    import scenarios
+    import solvers
+
+    seeds = tuple(seeds)
+    return seeds if solvers.stochastic(planner) or scenarios.is_random(config) else seeds[:1]
 
 
 class SweepError(ValueError):

@@ -37,7 +37,6 @@ Needs the `tune` extra (Optuna): ``pip install -e '.[tune]'``.
 from __future__ import annotations
 
 import datetime
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -145,16 +144,6 @@ def on_edge(options: dict, space: dict) -> list[str]:
     return out
 
 
-def _seeds_for(planner: str, config: dict, seeds) -> tuple:
-    """The seeds an episode runs: all of them for a stochastic planner or a scenario with
-    random disturbances, else the first alone (every seed gives the same run)."""
-    import scenarios
-    import solvers
-
-    seeds = tuple(seeds)
-    return seeds if solvers.stochastic(planner) or scenarios.is_random(config) else seeds[:1]
-
-
 def _episodes(planner: str, options: dict, training: list, steps: int, horizons: tuple, ensemble: int | None,
               seeds=(0,)) -> list:
     import scenarios
@@ -162,13 +151,14 @@ def _episodes(planner: str, options: dict, training: list, steps: int, horizons:
 
     from .closed_loop import closed_loop
     from .metrics import summarize
+    from .sweep import seeds_to_run
 
     made = dict(options, **({"ensemble": ensemble} if ensemble is not None else {}))
     out = []
     for name, config, source in training:
         scenario = scenarios.Scenario(scenarios.parse(config, source), source)
         for horizon in horizons:
-            for seed in _seeds_for(planner, config, seeds):
+            for seed in seeds_to_run(planner, config, seeds):
                 episode = closed_loop(scenario, solvers.make(planner, **made), steps=steps, seed=seed, horizon=horizon)
                 summary = summarize(episode, scenario)
                 iterations = [info["iterations"] for info in episode.plan_info if "iterations" in info]
@@ -251,6 +241,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     import solvers
 
     from .provenance import code_digest, library_versions, machine
+    from .sweep import seeds_to_run
     from .threads import requested
 
     if planner not in SPACES:
@@ -364,10 +355,10 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
                    "horizons": list(horizons), "ensemble": N, "seeds": list(search_seeds), "variants": variants},
         "space": {name: p.describe() for name, p in space.items()},
         "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
-                     "seeds": list(_seeds_for(planner, training[0][1], search_seeds)),
+                     "seeds": list(seeds_to_run(planner, training[0][1], search_seeds)),
                      "safety": "constraint (unsafe steps <= 0), ranked lexicographically"},
         "rescore": {"variants": [name for name, _, _ in held_out],
-                    "seeds": list(_seeds_for(planner, held_out[0][1], fresh_seeds)) if held_out else [],
+                    "seeds": list(seeds_to_run(planner, held_out[0][1], fresh_seeds)) if held_out else [],
                     "candidates": rescored},
         "history": history, "code": digest, "libraries": library_versions(), "threads": requested(),
         "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

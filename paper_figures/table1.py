@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-import scenarios
 import solvers
 from enkmp.suite import bootstrap_interval
+from enkmp.sweep import seeds_to_run
 
 from paper_figures.common import (EXTRA_PLANNERS, LEADING_PLANNERS, PAPER_ENSEMBLES, PAPER_HORIZONS, conditions,
                                   ensure, label, parser, spec)
@@ -32,8 +32,7 @@ def specs(steps: int, horizons=PAPER_HORIZONS, ensembles=PAPER_ENSEMBLES, planne
         for planner in planners:
             for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                 run = spec(planner, H, N, steps)
-                once = not solvers.stochastic(planner) and not scenarios.is_random(run.scenario)
-                for seed in (seeds[:1] if once else seeds):
+                for seed in seeds_to_run(planner, run.scenario, seeds):
                     out.append(spec(planner, H, N, steps, seed=seed))
     return out
 

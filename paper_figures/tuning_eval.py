@@ -17,10 +17,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
 import scenarios
 import solvers
+from enkmp.sweep import seeds_to_run
 
 from paper_figures.common import PAPER_HORIZONS, conditions, ensure, parser, spec
 from paper_figures.table1 import _cell, _interval
@@ -52,10 +51,9 @@ def specs(records: list[dict], steps: int, horizons=PAPER_HORIZONS, seeds=range(
     for record in records:
         planner = record["planner"]
         N = record["budget"].get("ensemble")
-        once = not solvers.stochastic(planner) and not scenarios.is_random(base.config)
         for H in horizons:
             for setting, options in (("tuned", {}), ("code", code_options(record))):
-                for seed in (seeds[:1] if once else seeds):
+                for seed in seeds_to_run(planner, base.config, seeds):
                     out.append((planner, int(H), setting, spec(planner, H, N, steps, seed=seed, scenario=scenario,
                                                                options=options)))
     return out
