@@ -1,8 +1,10 @@
 """The scenario suite: every planner on evaluation variants of every family, and the statistics.
 
-`run_suite` draws K evaluation variants of each suite entry (`SUITE`: the five families,
-`cut_in` and `oncoming` once more with constant-velocity prediction, and `overtake` with
-plant disturbances), builds one `enkmp.sweep.RunSpec` per planner x form (`forms`: ipopt and
+`run_suite` draws K evaluation variants of each suite entry (`SUITE`: the five scripted
+families, `cut_in` and `oncoming` once more with constant-velocity prediction, `overtake` with
+plant disturbances, and the two families with reacting traffic, `merge` and `overtake_rear`),
+holds every variant to the `COMFORT` limits (lateral acceleration, steering rate, jerk,
+acceleration bounds in nuPlan's spirit; `comfort=False` leaves them out), builds one `enkmp.sweep.RunSpec` per planner x form (`forms`: ipopt and
 sqp_rti hard and L1-slacked) x H x N x variant x seed
 and runs them with `enkmp.sweep.run_sweep` (so nothing already in the store runs again).
 `suite_rows` turns the stored runs into the statistics, per entry and over all:
@@ -84,7 +86,15 @@ SUITE = (
     SuiteEntry("cut_in/cv", "cut_in", CV),
     SuiteEntry("parked", "parked"),
     SuiteEntry("overtake/disturbed", "overtake", DISTURBED),
+    SuiteEntry("merge", "merge"),  # a follower that reacts (idm) to the ego merging in front of it
+    SuiteEntry("overtake_rear", "overtake_rear"),  # an idm car closing in the passing lane
 )
+# Comfort and actuator limits in nuPlan's spirit on every suite variant ([comfort],
+# docs/scenarios.md): nuPlan's ego_is_comfortable bounds are |a_lat| <= 4.89 m/s^2,
+# a in [-4.05, 2.40] m/s^2, |lon jerk| <= 4.13 m/s^3; the steering rate is the BMW 320i's
+# (commonroad-vehicle-models parameter set 2, +-0.4 rad/s). `comfort=False` runs without them.
+COMFORT = {"comfort.lat_accel_max": 4.0, "comfort.steer_rate_max": 0.4, "comfort.jerk_max": 4.0,
+           "bounds.u_min": [-4.0, -0.5], "bounds.u_max": [2.4, 0.5]}
 
 
 # --- statistics --------------------------------------------------------------------------------
@@ -185,14 +195,20 @@ class SuiteRun:
     spec: object  # enkmp.sweep.RunSpec
 
 
-def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS) -> list[tuple[str, str, dict, str]]:
-    """[(entry, variant name, config, source)]: K eval variants of each entry, overrides applied."""
+def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS,
+                   comfort: bool = True) -> list[tuple[str, str, dict, str]]:
+    """[(entry, variant name, config, source)]: K eval variants of each entry, with the
+    `COMFORT` limits (when `comfort`) and then the entry's overrides applied."""
     import scenarios
     from scenarios.scenario import set_path
 
     out = []
     for entry in entries:
         for name, config, source in scenarios.variants(entry.family, variants, seed=0, split="eval"):
+            if comfort:
+                for path, value in COMFORT.items():
+                    set_path(config, path, value)
+                config = scenarios.parse(config, f"{source} (suite comfort limits)")
             if entry.overrides:
                 for path, value in entry.overrides.items():
                     set_path(config, path, value)
@@ -216,16 +232,18 @@ def planner_label(planner: str, options: dict) -> str:
 
 
 def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
-                horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS, slacked: bool = True) -> list[SuiteRun]:
+                horizons=(40,), ensembles=(200,), steps: int | None = DEFAULT_STEPS, slacked: bool = True,
+                comfort: bool = True) -> list[SuiteRun]:
     """One `SuiteRun` per planner x form (`forms`) x H x N (for planners that take an ensemble)
-    x variant x seed (seed 0 alone for a deterministic planner, `solvers.stochastic`, on a
-    scenario without random disturbances, `scenarios.is_random`)."""
+    x variant (`suite_variants`, with the `COMFORT` limits when `comfort`) x seed (seed 0
+    alone for a deterministic planner, `solvers.stochastic`, on a scenario without random
+    disturbances, `scenarios.is_random`)."""
     import solvers
 
     from .sweep import RunSpec, seeds_to_run
 
     runs = []
-    for entry, name, config, source in suite_variants(entries, variants):
+    for entry, name, config, source in suite_variants(entries, variants, comfort):
         for planner in planners:
             for options in forms(planner, slacked):
                 for H in horizons:
@@ -239,13 +257,14 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
 
 def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
               horizons=(40,), ensembles=(200,), store=None, workers: int = 1, steps: int | None = DEFAULT_STEPS,
-              progress: bool = True, slacked: bool = True) -> list[SuiteRun]:
+              progress: bool = True, slacked: bool = True, comfort: bool = True) -> list[SuiteRun]:
     """Run (through `store`, skipping what is there) every planner on K eval variants of every
     entry with `seeds` seeds; returns the `SuiteRun`s. H and N are given by `horizons` and
-    `ensembles`; `steps` per run (None: each family file's own)."""
+    `ensembles`; `steps` per run (None: each family file's own); `comfort`: the `COMFORT`
+    limits on every variant."""
     from .sweep import run_sweep
 
-    runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps, slacked)
+    runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps, slacked, comfort)
     run_sweep([r.spec for r in runs], store, workers=workers, progress=progress)
     # the suite reports times: any run timed beside others is rerun alone before it counts
     run_sweep([r.spec for r in runs], store, workers=1, progress=progress, alone=True)

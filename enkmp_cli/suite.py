@@ -24,7 +24,7 @@ class _DefaultList(list):
 
 
 def add_suite_options(parser: argparse.ArgumentParser) -> None:
-    """Add --suite, --variants, --seeds, --families and --hard-only to the `compare` parser."""
+    """Add --suite, --variants, --seeds, --families, --hard-only and --no-comfort to the `compare` parser."""
     parser.add_argument("--suite", action="store_true",
                         help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
                              "every family; prints safe and clean rates, rejected plans, paired cost ratio, time and driving metrics")
@@ -38,6 +38,9 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hard-only", action="store_true",
                         help="with --suite: run ipopt and sqp_rti with hard state constraints only (default: both "
                              "hard and L1-slacked, rows <planner>+slack)")
+    parser.add_argument("--no-comfort", action="store_true",
+                        help="with --suite: leave out the comfort and actuator limits every suite variant is held to "
+                             "(enkmp.suite.COMFORT: lateral acceleration, steering rate, jerk, acceleration bounds)")
     for action in parser._actions:  # mark the shared defaults, see the module docstring
         if action.dest == "steps" and isinstance(action.default, int):
             action.default = _DefaultInt(action.default)
@@ -73,7 +76,8 @@ def cmd_compare_suite(args) -> int:
         raise UsageError(str(exc)) from None
     with store:
         runs = suite.run_suite(planners, entries, args.variants, args.seeds, horizons, ensembles, store,
-                               workers=args.workers, steps=steps, progress=not args.quiet, slacked=not args.hard_only)
+                               workers=args.workers, steps=steps, progress=not args.quiet, slacked=not args.hard_only,
+                               comfort=not args.no_comfort)
         records, times = suite.suite_records(runs, store)
     rows = suite.suite_rows(records, times)
     out = Path(args.out)

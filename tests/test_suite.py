@@ -256,3 +256,23 @@ def test_the_suite_gives_ipopt_a_real_time_budget_and_no_one_else_options():
     assert [r.spec.options for r in hard_only] == [{"max_cpu_time": 1.0}, {}]
     # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
     assert solvers.make("ipopt", **options["ipopt"]).max_cpu_time == 1.0
+
+
+def test_every_suite_variant_is_held_to_the_comfort_limits():
+    entries = [e for e in suite.SUITE if e.name in ("merge", "overtake_rear", "cut_in/cv")]
+    assert len(entries) == 3  # the families with reacting traffic are suite entries
+    held = suite.suite_variants(entries, 1)
+    free = suite.suite_variants(entries, 1, comfort=False)
+    for (_, name, config, _), (_, same, bare, _) in zip(held, free):
+        assert name == same
+        assert config["comfort"] == {"lat_accel_max": 4.0, "steer_rate_max": 0.4, "jerk_max": 4.0}
+        assert config["bounds"] == {"u_min": [-4.0, -0.5], "u_max": [2.4, 0.5]}
+        assert bare["comfort"] == {"lat_accel_max": None, "steer_rate_max": None, "jerk_max": None}
+        # nothing else differs: the limits are the only change
+        assert {k: v for k, v in config.items() if k not in ("comfort", "bounds")} == \
+            {k: v for k, v in bare.items() if k not in ("comfort", "bounds")}
+    by_entry = {entry: config for entry, _, config, _ in held}
+    assert by_entry["cut_in/cv"]["prediction"] == "constant_velocity"  # an entry's override still applies
+    specs = suite.suite_specs(["sqp_rti"], entries=entries[:1], variants=1, steps=3, slacked=False)
+    off = suite.suite_specs(["sqp_rti"], entries=entries[:1], variants=1, steps=3, slacked=False, comfort=False)
+    assert specs[0].spec.key != off[0].spec.key  # one key per condition
