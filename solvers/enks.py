@@ -52,6 +52,14 @@ class EnKS:
     6-10): u_0's members are the previous solve's smoothed u_1 members, re-centred on
     ``problem.warm_start[0]``; the other blocks are drawn from the prior.
 
+    Rate limits (`Problem.du_max`) are the virtual system's barrier measurements of
+    u_t - u_{t-1}: at step t each member's predicted measurement uses its own u_{t-1} as it
+    stands after the update at t-1 (u_prev at t = 0), and the update at t, like every
+    update, corrects the whole stacked trajectory, u_{t-1} included, with sample statistics
+    alone. The plan is clipped to the bounds only; nothing projects it onto the rate
+    limits, so a plan may break them where the barrier does not hold (one pass at a small
+    N often does; ES-MDA passes help).
+
     Two exact shortcuts keep the default path at a few small matrix products per step:
     past blocks never feed the future, so only the newest [x_t; u_t] is updated in full
     and every older control's final mean is accumulated in ensemble space (the plan is
@@ -189,7 +197,9 @@ class EnKS:
         block with `keep`) are updated in full; every other control block is stored as it
         stood after its own update, and its final mean is v_s u_s with
         v_s = 1'/N T_H ... T_{s+1} = v_{s+1} + (v_{s+1} D_{s+1}) G_{s+1}, accumulated
-        backwards in O(N m) per step.
+        backwards in O(N m) per step. The rate rows at t read u_{t-1} as stored after T_{t-1}
+        (stored[t-1], the members the literal update holds at that point); that T_t then
+        moves u_{t-1} as well is what v_{t-1} = v_t T_t accounts for, as for every block.
         """
         N, H, nx, nu = self.ensemble, problem.horizon, problem.nx, problem.nu
         m = vs.size
@@ -212,7 +222,11 @@ class EnKS:
                 u[:] = U[t]
             # the backward pass needs D_t, G_t for t >= 1 only (and m_0 may be smaller than m)
             ht = D[t] if t > 0 else np.empty((N, vs.size_at(0)), dtype=dtype)
-            vs.predict(Z[:, :nx + nu], t, out=ht)
+            # the rate rows read u_{t-1} as it stood after its own update T_{t-1}: stored[t-1];
+            # T_t below then corrects u_{t-1} too, through the backward accumulation. Without
+            # rate rows the call is the one it always was.
+            before = {"u_before": stored[t - 1]} if vs.rate_size and t > 0 else {}
+            vs.predict(Z[:, :nx + nu], t, out=ht, **before)
             Dt, Gt = self._gain(vs, t, ht, YV, average)
             if t > 0:
                 if Dt is not ht:
@@ -253,7 +267,9 @@ class EnKS:
                 blocks[:, t, :nx] = model.step(blocks[:, t - 1, :nx], blocks[:, t - 1, nx:])
                 blocks[:, t, nx:] = U[t]
             prior_cov[t] = np.cov(blocks[:, t], rowvar=False)  # eq. (18b)
-            predicted = vs.predict(blocks[:, t], t)
+            # the rate rows read u_{t-1} as updated so far (through step t-1)
+            before = {"u_before": blocks[:, t - 1, nx:]} if vs.rate_size and t > 0 else {}
+            predicted = vs.predict(blocks[:, t], t, **before)
             predicted += V[t][:, vs.rows(t)]  # eq. (20)
             ensemble_update(B[:, :(t + 1) * block], predicted, vs.observation(t))
         controls = blocks[..., nx:].astype(np.float64)

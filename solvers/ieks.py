@@ -57,6 +57,12 @@ class IEKS:
     `overtake`'s first step 20 iterations left a projected gradient of 0.25 (H = 40).
     Deterministic: no ensemble, no random numbers; `reset`'s seed changes nothing.
 
+    Rate limits (`Problem.du_max`) are the virtual system's rate rows, barriers of
+    u_t - u_{t-1}: a measurement of two consecutive controls, which the per-step linear-
+    quadratic problem of `lq.solve` has no place for. The smoother's state is then
+    augmented with the previous control, s_t = [x_t; u_{t-1}] (`_linearise`), so that the
+    step is the same banded KKT solve, only wider; without a rate limit nothing changes.
+
     alpha, beta:   the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 11).
     r_eta:         the barrier measurements' noise variance (R_eta = r_eta I, eq. 10).
     bound_barrier: also measure the control bounds as barriers (the projection holds
@@ -139,21 +145,37 @@ class IEKS:
         return ((U <= lo + eps) & (grad > 0)) | ((U >= hi - eps) & (grad < 0))
 
     def _linearise(self, problem: Problem, vs: VirtualSystem, X: np.ndarray, U: np.ndarray):
-        """At the iterate (X (H+1, nx), U (H+1, nu)): AB (H, k, nx), the stacked [A_t B_t]' of
+        """At the iterate (X (H+1, nx), U (H+1, nu)): AB (H, k, n), the stacked [A_t B_t]' of
         the model, and (HtH (H+1, k, k), g (H+1, k)), the Gauss-Newton blocks H_t' H_t and
-        H_t' e_t of the whitened measurements, H_t = de_t/d[x_t; u_t]; all by central
-        differences of one batched call each."""
-        nx, k = problem.nx, problem.nx + problem.nu
-        z0 = np.concatenate([X, U], axis=-1)  # (H+1, k)
+        H_t' e_t of the whitened measurements, H_t = de_t/d[s_t; u_t]; all by central
+        differences of one batched call each. The smoother's state s_t is x_t (n = nx,
+        k = nx + nu), or, when the problem is rate-limited, [x_t; u_{t-1}] (n = nx + nu,
+        k = nx + 2 nu), whose second block is carried by s_{t+1} = [f(x_t, u_t); u_t]
+        (A_t = [[df/dx, 0], [0, 0]], B_t = [df/du; I]) and fixed at t = 0 (u_{-1} = u_prev):
+        the rate rows at t read u_{t-1} and u_t, and with u_{t-1} in the state they are
+        again a measurement of [s_t; u_t] alone, the per-step structure `lq.solve` needs."""
+        nx, nu = problem.nx, problem.nu
+        rated = vs.rate_size > 0
+        if rated:  # z = [x_t, u_{t-1}, u_t]; u_{-1} = u_prev (or u_0 without one: its rows are not measured)
+            first = U[:1] if problem.u_prev is None else problem.u_prev[None]
+            z0 = np.concatenate([X, np.concatenate([first, U[:-1]]), U], axis=-1)
+        else:
+            z0 = np.concatenate([X, U], axis=-1)  # (H+1, k)
+        k = z0.shape[1]
         j = np.arange(k)
         Z = np.repeat(z0[:, None, :], 2 * k + 1, axis=1)  # (H+1, 2k+1, k): z, z + d e_j, z - d e_j
         delta = FD_STEP * np.maximum(1.0, np.abs(z0))
         Z[:, 1 + j, j] += delta
         Z[:, 1 + k + j, j] -= delta
         width = (Z[:, 1 + j, j] - Z[:, 1 + k + j, j])[:, :, None]  # the steps actually applied, (H+1, k, 1)
-        F = np.asarray(problem.model.step(Z[:-1, 1:, :nx], Z[:-1, 1:, nx:]), dtype=np.float64)  # (H, 2k, nx)
+        F = np.asarray(problem.model.step(Z[:-1, 1:, :nx], Z[:-1, 1:, k - nu:]), dtype=np.float64)  # (H, 2k, nx)
         AB = (F[:, :k] - F[:, k:]) / width[:-1]
-        e = vs.predict_all(Z[..., :nx], Z[..., nx:], whitened=True)  # (H+1, 2k+1, m)
+        if rated:  # the carried u_t: d u_t / d u_t = I, into the state's second block
+            AB = np.concatenate([AB, np.zeros((len(AB), k, nu))], axis=2)
+            AB[:, k - nu:, nx:] = np.eye(nu)
+            e = vs.predict_all(Z[..., :nx], Z[..., k - nu:], whitened=True, u_before=Z[..., nx:nx + nu])
+        else:
+            e = vs.predict_all(Z[..., :nx], Z[..., nx:], whitened=True)  # (H+1, 2k+1, m)
         Hz = (e[:, 1:k + 1] - e[:, k + 1:]) / width  # (H+1, k, m): the Jacobians' transposes
         e0 = e[:, 0]
         _require_finite("linearisation", AB, Hz, e0)

@@ -38,7 +38,9 @@ def structure_key(problem: Problem) -> tuple:
     class and the attributes it declares baked: cheap, computed inside the timed step), else by its
     symbolic graph (so constants baked into it, such as a safety margin, are part of the key);
     any other constraint by its identity, since its numeric per-step `casadi` form carries
-    its data."""
+    its data. With rate limits (`Problem.du_max`) also which inputs are limited and whether
+    u_0 is bound to u_prev: those decide the rate rows (`Shooting`), whose limits and u_prev
+    are data. Without them the key is the one it was before rate limits existed."""
     import casadi as ca
 
     parts = []
@@ -51,7 +53,17 @@ def structure_key(problem: Problem) -> tuple:
             parts.append(("param", c.ng, c.param_size, str(c.casadi_param(xs, us, ca.SX.sym("theta", c.param_size)))))
         else:
             parts.append(("fixed", id(c)))
-    return (id(problem.model), problem.horizon, tuple(parts))
+    key = (id(problem.model), problem.horizon, tuple(parts))
+    if problem.du_max is None:
+        return key
+    return key + (("rates", tuple(rate_inputs(problem).tolist()), problem.u_prev is not None),)
+
+
+def rate_inputs(problem: Problem) -> np.ndarray:
+    """The indices of the inputs whose step-to-step change `problem.du_max` bounds (finite)."""
+    if problem.du_max is None:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.isfinite(problem.du_max))
 
 
 class BuildCache:
@@ -85,6 +97,15 @@ class Shooting:
         x0 row        X_0 - x0                              (nx)
         dynamics rows f(X_t, U_t) - X_{t+1}, t = 0..H-1     (nx H)
         constraint c  vec(G_c), G_c[:, t] = g_c(X_t, U_t)   (ng_c (H+1)) for each c
+
+    and, where the problem limits rates (`Problem.du_max`), the rate rows, which the NLP and
+    the QP place after these (`_NLP`, `solvers.sqp_rti._QP`):
+
+        rate rows     U_t[i] - U_{t-1}[i] in [-du_max[i], du_max[i]]   (n_rate)
+
+    for each limited input i (`rate_inputs`, finite du_max), step-major (t, then i), at
+    t = 1..H, and at t = 0 against U_{-1} = u_prev when the problem gives u_prev
+    (``rate_first``). ``n_rate`` = len(rate_inputs) (H + rate_first), 0 without du_max.
 
     step:        Function (nx, 1), (nu, 1) -> (nx, 1), the model's ``casadi_step``, built from
                  SX symbols (`build` "sx": every matrix product unrolled into scalar
@@ -164,6 +185,9 @@ class Shooting:
             self.constraint_sizes.append(c.ng)
         self.n_eq = nx * (H + 1)
         self.n_ineq = sum(self.constraint_sizes) * (H + 1)
+        self.rate_inputs = rate_inputs(problem)
+        self.rate_first = bool(self.rate_inputs.size) and problem.u_prev is not None
+        self.n_rate = self.rate_inputs.size * (H + self.rate_first)
 
     # --- numeric data ---------------------------------------------------------------------
     def theta(self, problem: Problem) -> list[np.ndarray]:
@@ -195,6 +219,22 @@ class Shooting:
         g <= s, s >= 0: max(g, 0) on binding rows, 0 on the others (their slacks are pinned)."""
         return np.where(np.isinf(self.constraint_upper(problem)), 0.0,
                         np.maximum(self.constraint_rows(problem, states, controls), 0.0))
+
+    def rate_limits(self, problem: Problem) -> np.ndarray:
+        """(n_rate,) du_max of each rate row, in the rows' layout."""
+        return np.tile(problem.du_max[self.rate_inputs], self.H + self.rate_first) if self.n_rate else np.zeros(0)
+
+    def rate_changes(self, problem: Problem, controls: np.ndarray) -> np.ndarray:
+        """(n_rate,) each rate row's value U_t[i] - U_{t-1}[i] at controls (H+1, nu)
+        (U_{-1} = ``problem.u_prev``), in the rows' layout."""
+        if not self.n_rate:
+            return np.zeros(0)
+        return problem.control_changes(controls)[0 if self.rate_first else 1:, self.rate_inputs].ravel()
+
+    def shift_rate_rows(self, values: np.ndarray) -> np.ndarray:
+        """(n_rate,) per-row values of the rate rows of the last solve (their multipliers)
+        moved one step earlier, the last step repeated."""
+        return shift(values.reshape(-1, self.rate_inputs.size)).ravel() if self.n_rate else np.zeros(0)
 
     def shift_rows(self, values: np.ndarray, problem: Problem) -> np.ndarray:
         """(n_ineq,) per-row values of the last solve (constraint multipliers, slacks and their
@@ -261,13 +301,19 @@ class Shooting:
         and the next problem's mu'_t = mu_{t+1}: its x0 row gets -mu_1 (minus the old first
         dynamics row), its dynamics row t the old row t+1, the last repeated. Constraint
         rows shift per step, the last repeated; rows not `binding` in the next problem get 0.
+        `lam_g` may end with the rate rows' multipliers (`_NLP`'s layout): those shift per
+        step too (`shift_rate_rows`).
         """
         nx, H = self.nx, self.H
         mu = lam_g[:self.n_eq].reshape(H + 1, nx).copy()
         mu[0] = -mu[0]
         mu = shift(mu)
         mu[0] = -mu[0]
-        return np.concatenate([mu.ravel(), self.shift_rows(lam_g[self.n_eq:], problem)])
+        split = self.n_eq + self.n_ineq
+        parts = [mu.ravel(), self.shift_rows(lam_g[self.n_eq:split], problem)]
+        if lam_g.size > split:
+            parts.append(self.shift_rate_rows(lam_g[split:]))
+        return np.concatenate(parts)
 
     def shift_control_duals(self, lam_u: np.ndarray) -> np.ndarray:
         """The multipliers of the control bounds, (nu (H+1),), moved one step earlier."""
@@ -338,8 +384,18 @@ class _NLP:
              u_min <= u_t <= u_max
 
     w and the rows as in `Shooting`; parameters p = [x0; vec(ref); vec(R); vec(Q);
-    vec(Theta_1); ...]. `build` as `Ipopt`'s; ``self.build`` is the one made ("mx" where
-    "codegen" could not compile).
+    vec(Theta_1); ...; u_prev (with rate limits, below); w (with slacks, below)]. `build` as
+    `Ipopt`'s; ``self.build`` is the one made ("mx" where "codegen" could not compile).
+
+    With rate limits (`Problem.du_max`), the rate rows of `Shooting` come last in g, hard
+    (never slacked):
+
+        -du_max[i] <= u_t[i] - u_{t-1}[i] <= du_max[i]   (t = 1..H; t = 0 with u_{-1} = u_prev)
+
+    du_max enters through their bounds lbg, ubg (`bounds`, per solve) and u_prev, of the
+    limited inputs, as the parameter after the constraints' (before the slack weight), so
+    one build serves every step of an episode. Without du_max: no rate rows, no u_prev
+    parameter, the NLP of before.
 
     With `slack` = w > 0 (and constraints), the L1 exact penalty
 
@@ -382,6 +438,14 @@ class _NLP:
                 rows = rows - slacks[-1] / weight
             g.append(rows)
             params.append(ca.vec(theta))
+        if sh.n_rate:  # linear rows, never slacked: with u_prev within the bounds, u_t = u_prev meets them
+            Ur = U[sh.rate_inputs.tolist(), :]
+            changes = Ur[:, 1:] - Ur[:, :-1]
+            if sh.rate_first:
+                u_prev = ca.MX.sym("u_prev", sh.rate_inputs.size)
+                changes = ca.horzcat(Ur[:, 0] - u_prev, changes)
+                params.append(u_prev)
+            g.append(ca.vec(changes))
         if self.n_s:
             cost = cost + ca.sum1(ca.vertcat(*slacks))
             w += slacks
@@ -402,14 +466,21 @@ class _NLP:
         self.lbg = np.concatenate([np.zeros(sh.n_eq), np.full(sh.n_ineq, -np.inf)])
 
     def parameters(self, problem: Problem) -> np.ndarray:
+        """p for `problem`, in the order of the class's docstring."""
+        sh = self.shooting
         parts = [problem.x0, problem.reference.ravel(), problem.state_weight.ravel(order="F"),
                  problem.input_weight.ravel(order="F")]
-        parts += [th.ravel(order="F") for th in self.shooting.theta(problem)]
+        parts += [th.ravel(order="F") for th in sh.theta(problem)]
+        if sh.rate_first:
+            parts.append(problem.u_prev[sh.rate_inputs])
         if self.n_s:
             parts.append(np.array([self.slack]))
         return np.concatenate(parts)
 
     def bounds(self, problem: Problem) -> dict:
+        """lbx, ubx, lbg, ubg for `problem`: the control bounds, the slacks' (with `slack`),
+        0 on the equality rows, the constraint rows' `Shooting.constraint_upper` and the rate
+        rows' -du_max, du_max."""
         sh = self.shooting
         n_x = sh.nx * (sh.H + 1)
         upper = sh.constraint_upper(problem)
@@ -418,8 +489,11 @@ class _NLP:
         if self.n_s:  # sigma >= 0; pinned to 0 on the rows not binding (their rows are free anyway)
             lbx.append(np.zeros(self.n_s))
             ubx.append(np.where(np.isinf(upper), 0.0, np.inf))
-        return dict(lbx=np.concatenate(lbx), ubx=np.concatenate(ubx), lbg=self.lbg,
-                    ubg=np.concatenate([np.zeros(sh.n_eq), upper]))
+        lbg, ubg = self.lbg, np.concatenate([np.zeros(sh.n_eq), upper])
+        if sh.n_rate:
+            du = sh.rate_limits(problem)
+            lbg, ubg = np.concatenate([lbg, -du]), np.concatenate([ubg, du])
+        return dict(lbx=np.concatenate(lbx), ubx=np.concatenate(ubx), lbg=lbg, ubg=ubg)
 
     def initial_point(self, problem: Problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """The decision vector at (states, controls): with slacks, s = max(g, 0) on binding rows
@@ -444,6 +518,12 @@ class Ipopt:
     built into the NLP with its data, so a problem with a new such constraint object costs
     a new NLP build (~0.5 s with the NN model; the last few are cached by identity).
 
+    Rate limits (`Problem.du_max`) are hard linear rows -du_max <= u_t - u_{t-1} <= du_max
+    of the inputs they limit, at t = 1..H and, when the problem gives u_prev, at t = 0
+    against it (`_NLP`, as acados' and CasADi users write them); du_max and u_prev are data
+    of the solve, while which inputs are limited and whether u_prev is given are part of
+    the structure. ``slack`` leaves them hard.
+
     Each solve starts from the previous solution shifted by one step (x_0 the measured
     state; `Shooting.initial_guess`) when the problem's warm start is that solution's plan
     shifted (`Shooting.continues`: the plan was applied), otherwise from the problem's warm
@@ -462,11 +542,11 @@ class Ipopt:
 
     With ``slack`` = w > 0 the constraints are softened by the L1 exact penalty (as acados'
     slacks with linear weights zl = zu = w): every binding output becomes g <= s, s >= 0,
-    with w sum(s) added to the objective (`_NLP`); the control bounds stay hard. For w above
-    the constraints' largest multiplier the solution is the hard one wherever that is
-    feasible (Han and Mangasarian, Math. Prog., 1979); where it is not, the minimiser of
-    cost + w sum(s) (close to the least violation for w large against the cost's pull)
-    instead of a failed solve.
+    with w sum(s) added to the objective (`_NLP`); the control bounds and the rate limits
+    stay hard. For w above the constraints' largest multiplier the solution is the hard one
+    wherever that is feasible (Han and Mangasarian, Math. Prog., 1979); where it is not, the
+    minimiser of cost + w sum(s) (close to the least violation for w large against the
+    cost's pull) instead of a failed solve.
 
     max_iter:      Ipopt iteration limit.
     max_cpu_time:  Ipopt's CPU-time limit (s); CPU, not wall-clock, time.
@@ -604,8 +684,9 @@ class Ipopt:
         solver = nlp.warm_solver if "lam_g0" in start else nlp.solver
         bounds, free_iterations = nlp.bounds(problem), 0
         cold = "lam_g0" not in start and not self._continuing(problem, key, sh)
-        if cold and self.free_start and sh.n_ineq:
-            free = dict(bounds, ubg=np.concatenate([bounds["ubg"][:sh.n_eq], np.full(sh.n_ineq, np.inf)]))
+        if cold and self.free_start and sh.n_ineq:  # the rate rows stay: feasible with u_prev in the bounds
+            free = dict(bounds, ubg=np.concatenate([bounds["ubg"][:sh.n_eq], np.full(sh.n_ineq, np.inf),
+                                                    bounds["ubg"][sh.n_eq + sh.n_ineq:]]))
             if nlp.n_s:  # the slacks pinned to 0: the hard NLP's free solve
                 free["ubx"] = np.concatenate([bounds["ubx"][:nlp.n_w], np.zeros(nlp.n_s)])
                 start = dict(start, x0=np.concatenate([start["x0"][:nlp.n_w], np.zeros(nlp.n_s)]))

@@ -1,10 +1,58 @@
 """MPPI through the pytorch_mppi package: a thin adapter, the library does the algorithm."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number
+from .base import Plan, Problem, check_integer, check_number, limit_rates
+
+
+def limit_rates_torch(actions, u_min, u_max, du_max=None, u_prev=None):
+    """`solvers.base.limit_rates` in torch: `actions` (..., T, nu) clamped to [u_min, u_max]
+    and, with `du_max` (nu,), each u_t then clamped to [u_{t-1} - du_max, u_{t-1} + du_max]
+    and again to the bounds, in order along t (u_{-1} = `u_prev`; at t = 0 without it, no
+    rate limit). Without `du_max`, only the clamp to the bounds. Every tensor in the
+    actions' dtype; returns a new tensor of their shape.
+    """
+    import torch
+
+    out = torch.clamp(actions, u_min, u_max)
+    if du_max is None:
+        return out
+    steps, previous = [], u_prev
+    for t in range(out.shape[-2]):
+        u = out[..., t, :]
+        if previous is not None:
+            u = torch.clamp(torch.clamp(u, previous - du_max, previous + du_max), u_min, u_max)
+        steps.append(u)
+        previous = u
+    return torch.stack(steps, dim=-2)
+
+
+@functools.lru_cache(maxsize=None)
+def _library_class():
+    """pytorch_mppi's MPPI with its action bound (`_bound_action`) made the rate-limit
+    projection `limit_rates_torch` against the `du_max` and `u_prev` tensors the planner
+    sets on it before each solve (None for either: as `limit_rates`)."""
+    from pytorch_mppi import MPPI as Library
+
+    class RateLimitedMPPI(Library):
+        du_max = None
+        u_prev = None
+
+        def _bound_action(self, action):
+            # pytorch_mppi 0.9.1 calls this once per solve, in _compute_perturbed_action_and_noise,
+            # on the K perturbed sequences U + noise (K, T, nu); what it returns is what the
+            # rollouts cost (perturbed_action) and what the update averages: it sets
+            # noise = perturbed_action - U and U += sum_k omega_k noise_k, so the new U is
+            # sum_k omega_k perturbed_action_k (the omegas sum to 1). The box and the rate
+            # limits (u_prev fixed) are convex, so that average of projected samples stays
+            # within them, up to rounding.
+            return limit_rates_torch(action, self.u_min, self.u_max, self.du_max, self.u_prev)
+
+    return RateLimitedMPPI
 
 
 class MPPI:
@@ -15,11 +63,19 @@ class MPPI:
 
     The running cost of the step into x_{t+1} under u_t is the problem's stage cost
     (x_{t+1} - r_{t+1})' R (x_{t+1} - r_{t+1}) + u_t' Q u_t plus `penalty` times the sum of
-    the positive parts of every constraint at t+1; the library clamps the controls to the
-    bounds and adds its own control-perturbation cost. The plan's u_H (which only the cost
-    sees) is 0, and its states and cost come from ``problem.rollout`` and ``problem.cost``
-    like every other planner's. Consecutive solves keep the library's controller, so its
-    own shift warm-starts them; a problem without a warm start starts from zero controls.
+    the positive parts of every constraint at t+1; the library adds its own
+    control-perturbation cost. Each perturbed sample is projected onto the bounds and the
+    rate limits (``problem.du_max``, u_0 against ``problem.u_prev``) before it is rolled out
+    (`limit_rates_torch`, in the library's action-bounding hook): the library's update
+    averages the projected samples, so with rate limits its nominal sequence stays within
+    them (without, the projection is the library's own clamp to the bounds). The plan is
+    the nominal sequence with u_H = 0 appended (only the cost sees u_H), passed through
+    `limit_rates` (the bounds; with rate limits u_H goes towards 0 as far as they let it,
+    and rounding is cleaned up); its states and cost come from ``problem.rollout`` and
+    ``problem.cost`` like every other planner's. Consecutive solves keep the library's
+    controller, so its own shift warm-starts them; a problem without a warm start starts
+    from zero controls. With rate limits, the nominal sequence a solve starts from (shifted,
+    the problem's warm start, or zeros) is first projected against this problem's u_prev.
     pytorch_mppi draws from torch's global generator: each solve runs inside
     ``torch.random.fork_rng`` seeded from this planner's numpy generator, so it is
     deterministic for a seed and leaves the caller's torch state alone.
@@ -65,8 +121,7 @@ class MPPI:
         self._ctrl, self._key, self._fresh = None, None, True
 
     def _controller(self, problem: Problem, torch):
-        from pytorch_mppi import MPPI as Library
-
+        Library = _library_class()
         dtype = getattr(torch, self.dtype)
         H, nu = problem.horizon, problem.nu
         span = problem.u_max - problem.u_min
@@ -124,14 +179,27 @@ class MPPI:
         state["tensors"] = {"reference": torch.tensor(problem.reference, dtype=dtype),  # copies: the problem's
                             "R": torch.tensor(problem.state_weight, dtype=dtype),   # arrays are read-only
                             "Q": torch.tensor(problem.input_weight, dtype=dtype)}
-        shift = problem.warm_start is not None and not fresh
+        # this problem's limits, read afresh each solve: the controller outlives the problem,
+        # and u_prev is the control last applied, which need not be the last plan's u_0
+        # (a fallback, a rejected plan)
+        ctrl.du_max = None if problem.du_max is None else torch.tensor(problem.du_max, dtype=dtype)
+        ctrl.u_prev = None if problem.u_prev is None else torch.tensor(problem.u_prev, dtype=dtype)
         if problem.warm_start is None:
             ctrl.U = torch.zeros(problem.horizon, problem.nu, dtype=dtype)
         elif fresh:
             ctrl.U = torch.tensor(problem.warm_start[:problem.horizon], dtype=dtype)
+        else:
+            ctrl.shift_nominal_trajectory()  # the library's shift: drop u_0, u_init (0) at the end
+        if problem.du_max is not None:
+            # centre the samples on a sequence that starts from this u_prev and keeps the rates
+            # (the shifted one ends in 0 and was planned from the last plan's u_0, which a
+            # fallback may not have applied), not one that the projection would cut at t = 0
+            # for most samples; the update's feasibility does not need it (it averages
+            # projected samples)
+            ctrl.U = limit_rates_torch(ctrl.U, ctrl.u_min, ctrl.u_max, ctrl.du_max, ctrl.u_prev)
         with torch.random.fork_rng(), torch.no_grad():
             torch.manual_seed(int(self._rng.integers(2 ** 62)))
-            ctrl.command(torch.tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=shift)
+            ctrl.command(torch.tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=False)
         U = ctrl.U.detach().to(torch.float64).numpy()
-        controls = np.clip(np.vstack([U, np.zeros((1, problem.nu))]), problem.u_min, problem.u_max)
+        controls = limit_rates(problem, np.vstack([U, np.zeros((1, problem.nu))]))
         return Plan.from_controls(problem, controls, samples=self.ensemble)

@@ -55,6 +55,19 @@ class ParticlePlanner:
     defined; as the width shrinks both reduce to tracing each particle's ancestry. The
     plan is the smoothed mean of the controls, and the states it gives under the model.
 
+    Rate limits (`Problem.du_max`): the virtual system's rate rows at t measure
+    u_t - u_{t-1}, a function of two consecutive states, so the joint posterior is
+    prod_t p(z_t | z_{t-1}) l_t(z_t) r_t(u_{t-1}, u_t) with z_t = [x_t; u_t], l_t the other
+    rows' likelihood and r_t the rate rows' (`VirtualSystem.rate_log_likelihood`; at t = 0,
+    against u_prev). Forward, particle i at t is weighted by r_t(u_{t-1}^{a(i)}, u_t^i) with
+    a(i) its ancestor (the particle its state was propagated from). Backward, since
+    p(z_t | z_{t+1:H}, y_{0:H}) is proportional to p(z_t | y_{0:t}) p(z_{t+1} | z_t)
+    r_{t+1}(u_t, u_{t+1}) (l_{t+1} and the control prior do not depend on z_t), the rate term is
+    a pairwise factor beside the transition kernel: FFBS uses
+    w_{t|H}^i = w_t^i sum_j w_{t+1|H}^j K_ij r_ij / sum_k w_t^k K_kj r_kj with
+    r_ij = r_{t+1}(u_t^i, u_{t+1}^j), and backward simulation draws the ancestor of the
+    chosen j with probability proportional to w_t^i K_ij r_ij. Without a rate limit r = 1.
+
     ensemble:           N, the number of particles (>= 2).
     resample_threshold: resample when ESS < threshold x N (0 never, 1 always).
     smoother:           "ffbs" (marginal reweighting) or "backward_simulation".
@@ -123,7 +136,9 @@ class ParticlePlanner:
                         parents, base = np.arange(N), np.log(W[t - 1])
                     xu[t, :, :nx] = predicted[t][parents]
                 xu[t, :, nx:] = controls[t]
-                W[t] = normalise_log(base + vs.log_likelihood(xu[t], t) + correction[t])
+                # the rate rows at t weigh u_t^i against its ancestor's u_{t-1}
+                before = xu[t - 1, parents, nx:] if t > 0 and vs.rate_size else None
+                W[t] = normalise_log(base + vs.log_likelihood(xu[t], t, u_before=before) + correction[t])
             if not (np.all(np.isfinite(xu)) and np.all(np.isfinite(W))):
                 raise FloatingPointError("particle: non-finite particles or weights "
                                          "(the model or a constraint returned NaN or inf)")
@@ -143,6 +158,17 @@ class ParticlePlanner:
         d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
         return -0.5 * np.maximum(d2, 0.0) / h2
 
+    def _log_pairwise(self, vs, xu, predicted, t, later):
+        """The backward pass's log pairwise factor between particle i at t and particle j at
+        t+1 (j over the indices `later`): the transition kernel (`_log_kernel`) plus the rate
+        rows' log-likelihood of the change from u_t^i to u_{t+1}^j (none without a rate
+        limit). (N, len(later))."""
+        nx = vs.problem.nx
+        logK = self._log_kernel(vs, xu[t + 1, later, :nx], predicted[t + 1])
+        if vs.rate_size:
+            logK += vs.rate_log_likelihood(xu[t, :, None, nx:], xu[t + 1, later, nx:][None])
+        return logK
+
     def _ffbs(self, vs, xu, predicted, W):
         """Marginal smoothed weights w_{t|H}, backwards; the smoothed control means (H+1, nu)."""
         H, nx = xu.shape[0] - 1, vs.problem.nx
@@ -150,7 +176,7 @@ class ParticlePlanner:
         means = np.empty((H + 1, xu.shape[2] - nx))
         means[H] = np.exp(logs) @ xu[H, :, nx:]
         for t in range(H - 1, -1, -1):
-            logK = self._log_kernel(vs, xu[t + 1, :, :nx], predicted[t + 1])  # (i at t, j at t+1)
+            logK = self._log_pairwise(vs, xu, predicted, t, slice(None))  # (i at t, j at t+1)
             logw = np.log(W[t])
             denominator = logsumexp(logw[:, None] + logK, axis=0)  # (j,)
             logs = logw + logsumexp(logK + (logs - denominator)[None, :], axis=1)
@@ -165,7 +191,7 @@ class ParticlePlanner:
         means = np.empty((H + 1, xu.shape[2] - nx))
         means[H] = xu[H, j, nx:].mean(axis=0)
         for t in range(H - 1, -1, -1):
-            logK = self._log_kernel(vs, xu[t + 1, j, :nx], predicted[t + 1])  # (i, m)
+            logK = self._log_pairwise(vs, xu, predicted, t, j)  # (i, m)
             p = normalise_log((np.log(W[t])[:, None] + logK).T)  # (m, i)
             cumulative = np.cumsum(p, axis=1)
             j = (cumulative < rng.random(M)[:, None]).sum(axis=1).clip(max=W.shape[1] - 1)

@@ -4,18 +4,27 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number
+from .base import Plan, Problem, check_integer, check_number, limit_rates
+
+RATE_ROUNDING = 1e-12
+"""What `limit_rates` leaves past a rate limit: it sets u_t to u_{t-1} +- du_max, whose
+difference can round a few ulps above du_max. Ignored in the violation of a rate-limited
+problem (in the units of the inputs and of the constraints: far below either's tolerance)."""
 
 
 class RandomShooting:
     """Random-shooting MPC (Nagabandi, Kahn, Fearing and Levine, ICRA 2018, sec. IV-C).
 
     Draws `ensemble` control sequences uniformly within the bounds, adds the shifted
-    previous plan (``problem.warm_start``) as one more candidate, rolls them all out
-    through ``problem.model`` in one batch and returns the one with the lowest
+    previous plan (``problem.warm_start``) as one more candidate, and, when the problem is
+    rate-limited (``problem.du_max``), projects every candidate onto the bounds and the rate
+    limits (`limit_rates`, u_0 against ``problem.u_prev``), so each is a sequence the car
+    can follow. It rolls them all out through ``problem.model`` in one batch and returns
+    the one with the lowest
 
-        score = problem.cost(states, controls) + penalty * problem.violation(states, controls).
+        score = problem.cost(states, controls) + penalty * problem.violation(states, controls),
 
+    the violation of a rate-limited problem taken as 0 where it is at most RATE_ROUNDING.
     The status is "infeasible" when even the best candidate violates a constraint.
 
     ensemble: N, the number of random sequences (>= 1).
@@ -39,8 +48,14 @@ class RandomShooting:
         controls = self._rng.uniform(problem.u_min, problem.u_max, size=(self.ensemble, H + 1, nu))
         if problem.warm_start is not None:
             controls = np.concatenate([problem.warm_start[None], controls], axis=0)
+        if problem.rate_limited:
+            # only then: without rate limits limit_rates would clip a warm start that leaves
+            # the bounds, which this planner has always scored as it was given
+            controls = limit_rates(problem, controls)
         states = problem.rollout(controls)
         violation = problem.violation(states, controls)
+        if problem.rate_limited:
+            violation = np.where(violation <= RATE_ROUNDING, 0.0, violation)
         score = problem.cost(states, controls) + self.penalty * violation
         score = np.where(np.isfinite(score), score, np.inf)
         best = int(np.argmin(score))

@@ -51,7 +51,15 @@ class _QP:
     with [A_t B_t] and G_c,t the Jacobians at w_bar. The cost is quadratic, so P is its
     exact Hessian; the Gauss-Newton step leaves out the constraints' curvature. The
     pattern (dense stage blocks) is fixed, so between solves only values change
-    (OSQP ``update``); rows: those of `Shooting`, then the control bounds (nu (H+1)).
+    (OSQP ``update``); rows: those of `Shooting`, then the control bounds (nu (H+1)), then,
+    where the problem limits rates (`Problem.du_max`), `Shooting`'s rate rows in the step,
+
+             -du_max[i] <= (U_bar_t - U_bar_{t-1})[i] + dU_t[i] - dU_{t-1}[i] <= du_max[i]
+
+    (t = 1..H, and t = 0 with U_bar_{-1} = u_prev and dU_{-1} = 0 when u_prev is given):
+    linear in U, so exact at every linearisation point, coefficients +-1 whatever the data
+    (the pattern stays fixed), du_max and u_prev in l and u; hard, also with `slack`, and
+    kept on the constraint-free steps (`linearise` with ``constrained`` False).
 
     A second OSQP instance (`solve` with ``blocks``, set up with `cold_settings`) takes the
     same rows with P = blockdiag(P_0, .., P_H) of dense stage blocks on (x_t, u_t): the
@@ -61,7 +69,8 @@ class _QP:
     With `slack` = w > 0 (and constraints) the L1 exact penalty of `solvers.ipopt._NLP`:
     n_s = n_ineq slack variables s after dw, in the constraint rows' layout, each QP's own
     (values, not steps), cost w sum(s) and no curvature, the linearised rows
-    g_c,t + G_c,t dz_t - s_c,t <= 0, and n_s rows 0 <= s <= inf after the control bounds
+    g_c,t + G_c,t dz_t - s_c,t <= 0, and n_s rows 0 <= s <= inf last (after the control
+    bounds and the rate rows)
     (0 <= s <= 0 on rows that are free: not binding, or every row on a constraint-free
     step). The rows before them, and so the multipliers `exact_hessian` reads, keep their
     places; s adds no curvature to the Lagrangian.
@@ -109,6 +118,14 @@ class _QP:
         rows.append(first + np.arange(nu * (H + 1)))
         cols.append(n_x + np.arange(nu * (H + 1)))
         self.m = first + nu * (H + 1)
+        if sh.n_rate:  # +1 on dU_t[i] in each rate row, -1 on dU_{t-1}[i] where t >= 1 (at t = 0 u_prev is data)
+            nr = sh.rate_inputs.size
+            steps = np.arange(0 if sh.rate_first else 1, H + 1)
+            rate_rows = self.m + np.arange(sh.n_rate)
+            on = (n_x + steps[:, None] * nu + sh.rate_inputs).ravel()
+            rows += [rate_rows, rate_rows[nr:] if sh.rate_first else rate_rows]
+            cols += [on, on[nr:] - nu if sh.rate_first else on - nu]
+            self.m += sh.n_rate
         if self.n_s:  # -I / w on sigma in the constraint rows, then the rows that bound it
             slack_cols = self.n_w + np.arange(self.n_s)
             rows += [sh.n_eq + np.arange(self.n_s), self.m + np.arange(self.n_s)]
@@ -136,7 +153,8 @@ class _QP:
 
     def linearise(self, problem: Problem, states: np.ndarray, controls: np.ndarray, constrained: bool = True) -> dict:
         """The QP's values at w_bar = (states (H+1, nx), controls (H+1, nu)), in triplet
-        order: Px, Ax, q, l, u. Not `constrained`: every constraint row free."""
+        order: Px, Ax, q, l, u. Not `constrained`: every constraint row free (the rate rows
+        kept)."""
         sh = self.shooting
         H, nx, nu = sh.H, sh.nx, sh.nu
         X, U = states.T, controls.T
@@ -150,6 +168,8 @@ class _QP:
             Ax.append(JG.reshape(ng, H + 1, nx + nu).transpose(1, 0, 2).ravel())
             g.append(G.T.ravel())
         Ax.append(np.ones(nu * (H + 1)))
+        if sh.n_rate:
+            Ax += [np.ones(sh.n_rate), -np.ones(sh.n_rate - sh.rate_first * sh.rate_inputs.size)]
         upper = sh.constraint_upper(problem) if constrained else np.full(sh.n_ineq, np.inf)
         g_upper = np.where(np.isinf(upper), np.inf, -np.concatenate(g)) if g else upper
         R, Q = problem.state_weight, problem.input_weight
@@ -161,6 +181,10 @@ class _QP:
             "l": np.concatenate([gap, np.full(sh.n_ineq, -np.inf), (problem.u_min - controls).ravel()]),
             "u": np.concatenate([gap, g_upper, (problem.u_max - controls).ravel()]),
         }
+        if sh.n_rate:  # -du <= (U_bar_t - U_bar_{t-1}) + (dU_t - dU_{t-1}) <= du, exact (linear in U)
+            du, change = sh.rate_limits(problem), sh.rate_changes(problem, controls)
+            data["l"] = np.concatenate([data["l"], -du - change])
+            data["u"] = np.concatenate([data["u"], du - change])
         if self.n_s:  # sigma enters its rows with -1 / w, costs 1 each, is >= 0 (pinned to 0 where its row is free)
             data["Ax"] = np.concatenate([data["Ax"], np.full(self.n_s, -1.0 / self.slack), np.ones(self.n_s)])
             data["q"] = np.concatenate([data["q"], np.ones(self.n_s)])
@@ -172,10 +196,10 @@ class _QP:
         """(H+1, nx+nu, nx+nu) the stage blocks of the Lagrangian's Hessian at w_bar =
         (states, controls) with the QP multipliers `y` (OSQP's, whose Lagrangian is
         J + y' c(w) for the rows c: the dynamics rows f(x_t, u_t) - x_{t+1}, the constraint
-        rows g_c,t): 2 blockdiag(R, Q) + sum_i mu_t,i d^2 f_i + sum_j lam_t,j d^2 g_j, each
-        block projected onto the positive semi-definite cone (its negative eigenvalues
-        raised to EIGEN_FLOOR, as acados' "PROJECT" regularisation), since OSQP takes a
-        convex QP only."""
+        rows g_c,t; the bounds and rate rows are linear): 2 blockdiag(R, Q) + sum_i mu_t,i
+        d^2 f_i + sum_j lam_t,j d^2 g_j, each block projected onto the positive semi-definite
+        cone (its negative eigenvalues raised to EIGEN_FLOOR, as acados' "PROJECT"
+        regularisation), since OSQP takes a convex QP only."""
         sh = self.shooting
         H, nx, nu = sh.H, sh.nx, sh.nu
         nz = nx + nu
@@ -227,14 +251,18 @@ class _QP:
 
     def shift_duals(self, y: np.ndarray, problem: Problem) -> np.ndarray:
         """The QP's multipliers moved one step earlier (`Shooting.shift_duals`, whose sign
-        conventions OSQP's y shares: +y on an active upper bound); the slack rows' per row
-        as the constraint rows' (`Shooting.shift_rows`)."""
+        conventions OSQP's y shares: +y on an active upper bound); the rate rows' per step
+        (`Shooting.shift_rate_rows`); the slack rows' per row as the constraint rows'
+        (`Shooting.shift_rows`)."""
         sh = self.shooting
         split = sh.n_eq + sh.n_ineq
         controls = slice(split, split + sh.nu * (sh.H + 1))
+        rates = slice(controls.stop, controls.stop + sh.n_rate)
         parts = [sh.shift_duals(y[:split], problem), sh.shift_control_duals(y[controls])]
+        if sh.n_rate:
+            parts.append(sh.shift_rate_rows(y[rates]))
         if self.n_s:
-            parts.append(sh.shift_rows(y[controls.stop:], problem))
+            parts.append(sh.shift_rows(y[rates.stop:], problem))
         return np.concatenate(parts)
 
 
@@ -248,8 +276,10 @@ class SQPRTI:
     CasADi (Andersson et al., Math. Prog. Comp., 2019) around that point; the QP (`_QP`:
     the cost's exact Hessian 2 blockdiag(R, Q), the linearised dynamics as equalities, the
     linearised binding constraints (`Problem.binding`) as inequalities, the control bounds
-    hard) is solved by OSQP (Stellato et al., Math. Prog. Comp., 2020), warm-started from
-    the previous QP's multipliers shifted, and the full step is taken. The CasADi functions
+    and the rate limits (`Problem.du_max`: rows on u_t - u_{t-1}, at t = 0 against u_prev
+    when given, as in `solvers.ipopt`) hard) is solved by OSQP (Stellato et al., Math.
+    Prog. Comp., 2020), warm-started from the previous QP's multipliers shifted, and the
+    full step is taken. The CasADi functions
     and the QP's fixed sparsity pattern are built in `prepare` (untimed; parametric
     constraints once per structure, others per constraint object as in `solvers.ipopt`);
     `plan` only evaluates, updates values and solves.
@@ -308,7 +338,7 @@ class SQPRTI:
                  control bounds stay hard. For w above the constraints' largest multiplier
                  a feasible QP's step is the hard one; an infeasible one still gives the
                  step that minimises cost + w sum(s) (close to the least violation for large w)
-                 instead of a failed QP. 0 (the default):
+                 instead of a failed QP. The rate limits stay hard. 0 (the default):
                  hard constraints, the QP without slacks. Suggested: 1e4
                  (docs/planners.md). ``Plan.info["max_slack"]`` then holds the largest slack
                  of the QP that gave the plan (on a constraint-free step, 0).

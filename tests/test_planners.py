@@ -106,3 +106,38 @@ def test_plans_on_overtake(name, overtake):
     plan = planner.plan(problem)
     assert np.all(np.isfinite(plan.controls)) and plan.controls.shape == (problem.horizon + 1, 2)
     assert np.all(plan.controls >= problem.u_min - 1e-9) and np.all(plan.controls <= problem.u_max + 1e-9)
+
+
+# Algorithm 1 (one linear update per step) and the particle smoother at their tuned settings
+# do not meet sharp rate barriers: 33 and 31 of 40 plans rejected (at 5e36bc2 + the rate
+# rows; issue 23). strict: the test fails the day they do, so this line must then go.
+COMFORT_FAILS = {"enks": "Algorithm 1's single update leaves the ensemble mean past the rate barriers (issue 23)",
+                 "particle": "its weights collapse: the prior proposes u_t without regard to u_{t-1}"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=COMFORT_FAILS[n], strict=True))
+                                  if n in COMFORT_FAILS else n for n in PLANNERS])
+def test_every_planner_drives_the_lane_change_within_the_comfort_limits(name, overtake):
+    """The paper's overtake with [comfort] limits: from step 0 the reference is in the passing
+    lane (the slow car is 40 m ahead), so the steering rate and the jerk limit bind at once.
+    Every planner's plans must be applied (the closed loop rejects a plan that breaks a rate
+    by more than RATE_TOLERANCE, or the lateral acceleration), not replaced by the fallback,
+    and the car it drives must keep the limits."""
+    import copy
+
+    import enkmp
+    from enkmp import metrics
+
+    config = copy.deepcopy(overtake.config)
+    config["comfort"] = {"lat_accel_max": 4.0, "steer_rate_max": 0.4, "jerk_max": 4.0}
+    comfy = type(overtake)(config)
+    options = {"ensemble": 100} if solvers.takes(name, "ensemble") else {}
+    ep = enkmp.closed_loop(comfy, solvers.make(name, horizon=20, **options), steps=40, horizon=20, seed=1)
+    rate_failures = [s for s in ep.status if "rate limit" in s]
+    assert len(rate_failures) <= 2, rate_failures  # at most a stray step of soft-barrier rounding
+    assert ep.failed.sum() <= 4, [s for s in ep.status if s.startswith("failed")]
+    changes = np.abs(np.diff(np.vstack([comfy.u_initial, ep.controls]), axis=0))
+    assert (changes <= comfy.du_max * (1 + 0.05) + 1e-12).all()
+    assert changes[:, 1].max() > 0.5 * comfy.du_max[1]  # the steering rate was needed
+    kin = metrics.kinematics(ep.states, comfy.dt)
+    assert np.abs(kin["lat_accel"]).max() <= 4.0 * 1.05
