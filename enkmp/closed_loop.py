@@ -34,7 +34,8 @@ class Episode:
     references:     (T, 4) r_k, the first reference waypoint of each step's problem.
     stage_cost:     (T,) (x_k - r_k)' R (x_k - r_k) + u_k' Q u_k of the applied step.
     planned_cost:   (T,) the cost the plan promised over its horizon (NaN on failure).
-    plan_violation: (T,) the largest constraint violation of the plan's own prediction.
+    plan_violation: (T,) the largest violation of the plan's own prediction (`Problem.violation`: bounds and
+                    constraints in their units, and under rate limits the rates' excess per step).
     solve_time:     (T,) wall-clock seconds of `planner.plan` (s).
     status:         (T,) the plan's status, or "failed: <why>" when the fallback was used.
     obstacle_gap:   (T+1, M) distance between the ego footprint and each obstacle's (m).

@@ -106,7 +106,10 @@ SCHEMA = {
         "dt": (0.1, _num(0, 1, lo_open=True)),
         "steps": (500, _num(1, 1_000_000, integer=True)),
         "horizon": (40, _num(1, 1000, integer=True)),
-        "plant": ("bicycle", _choice("bicycle")),
+        # the simulated car: the kinematic bicycle, or commonroad-vehicle-models' single-track
+        # model with tyres behind a rate-limited steering actuator (scenarios.single_track;
+        # needs vehicle = "commonroad:N", whose parameter set it uses)
+        "plant": ("bicycle", _choice("bicycle", "single_track")),
         "model": ("nn", _text),
         "vehicle": ("", _text),  # "commonroad:N": the ego's length, width, lf, lr from commonroad-vehicle-models
         "prediction": ("exact", _choice(*PREDICTIONS)),
@@ -161,7 +164,7 @@ SCHEMA = {
     },
     # comfort and actuator limits every planner is held to (absent: none); docs/scenarios.md
     "comfort": {
-        "lat_accel_max": (None, _optional(_num(0, 30, lo_open=True))),  # |v psi'| (m/s^2) of the planning model
+        "lat_accel_max": (None, _optional(_num(0, 30, lo_open=True))),  # |v psi'| (m/s^2) of the kinematic bicycle with the ego's lf, lr
         "steer_rate_max": (None, _optional(_num(0, 10, lo_open=True))),  # |delta'| (rad/s): |delta_t - delta_{t-1}| <= it dt
         "jerk_max": (None, _optional(_num(0, 100, lo_open=True))),  # |a'| (m/s^3): |a_t - a_{t-1}| <= it dt
     },
@@ -246,6 +249,15 @@ def _cross_checks(cfg: dict, source: str) -> None:
     def fail(field, value, why):
         raise ScenarioError(f"scenario {source}: field {field} = {value!r} {why}")
 
+    if cfg["plant"] == "single_track":
+        if not cfg["vehicle"]:
+            fail("plant", "single_track", "needs vehicle = \"commonroad:N\" (the parameter set it simulates, e.g. 2, "
+                                          "the BMW 320i)")
+        d = cfg["disturbance"]
+        if d["wheelbase_factor"] != 1.0 or d["tyre_limit"] > 0:  # the kinematic plant's stand-ins for what this one models
+            fail("disturbance.wheelbase_factor" if d["wheelbase_factor"] != 1.0 else "disturbance.tyre_limit",
+                 d["wheelbase_factor"] if d["wheelbase_factor"] != 1.0 else d["tyre_limit"],
+                 "is for plant = \"bicycle\": the single-track plant has its own geometry and tyres")
     lanes = cfg["road"]["lanes"]
     for field, value in [("ego.lane", cfg["ego"]["lane"]), ("lane_change.home_lane", cfg["lane_change"]["home_lane"]),
                          ("lane_change.passing_lane", cfg["lane_change"]["passing_lane"])] + [
@@ -365,8 +377,9 @@ class Scenario:
     steps:      episode length; dt the sampling period (s); horizon the default H.
     source:     path of the TOML file it was read from.
     model:      the planner's prediction model (the NN model unless the file says otherwise).
-    plant:      the simulated vehicle (the kinematic bicycle, lf and lr scaled by
-                ``disturbance.wheelbase_factor``).
+    plant:      the simulated vehicle: the kinematic bicycle, lf and lr scaled by
+                ``disturbance.wheelbase_factor``, or with ``plant = "single_track"`` the
+                dynamic single-track model (`scenarios.single_track.SingleTrackPlant`).
     traffic:    the other vehicles (`scenarios.traffic.Traffic`): their true motion (closed
                 forms in time, and the realized states of idm vehicles in the current run).
     prediction: what the planner is told about it ("exact", "constant_velocity" or
@@ -390,7 +403,12 @@ class Scenario:
         r, e, d = config["road"], config["ego"], config["disturbance"]
         self.road = Road(tuple(tuple(s) for s in r["segments"]), r["lane_width"], r["lanes"], tuple(r["start"]), r["heading"])
         self.model = _planning_model(config, source, BicycleModel(lf=e["lf"], lr=e["lr"], dt=self.dt))
-        self.plant = BicycleModel(lf=e["lf"] * d["wheelbase_factor"], lr=e["lr"] * d["wheelbase_factor"], dt=self.dt)
+        if config["plant"] == "single_track":
+            from .single_track import SingleTrackPlant
+
+            self.plant = SingleTrackPlant(vehicle=int(config["vehicle"].partition(":")[2]), dt=self.dt)
+        else:
+            self.plant = BicycleModel(lf=e["lf"] * d["wheelbase_factor"], lr=e["lr"] * d["wheelbase_factor"], dt=self.dt)
         self.noise_std = np.array(d["process_noise_std"], dtype=float)
         self.tyre_limit = d["tyre_limit"]
         self.prediction = config["prediction"]
@@ -436,6 +454,8 @@ class Scenario:
         the file's initial state (step 0)."""
         self._rng = np.random.default_rng(seed)
         self.traffic.reset()
+        if hasattr(self.plant, "reset"):  # the single-track plant's hidden states: at rest
+            self.plant.reset()
 
     @property
     def reactive(self) -> bool:
@@ -593,7 +613,8 @@ class Scenario:
         With ``disturbance.tyre_limit`` = a_max > 0 the tyres saturate: the steering angle is
         cut to the one whose steady yaw rate gives |v psi'| = a_max (kinematic bicycle:
         v psi' = v^2 sin(beta) / lr), so the car runs wide; ``process_noise_std`` adds
-        N(0, diag(std^2)) to the next state, drawn from the generator `reset` seeded."""
+        N(0, diag(std^2)) to the next state, drawn from the generator `reset` seeded. The
+        single-track plant carries its steering angle, yaw rate and slip from step to step."""
         x, u = np.asarray(x, dtype=float), np.array(u, dtype=float)
         if self.tyre_limit > 0 and x[3] > 0:
             lf, lr = self.plant.lf, self.plant.lr
@@ -603,17 +624,22 @@ class Scenario:
         x_next = self.plant.step(x, u)
         if np.any(self.noise_std > 0):
             x_next = x_next + self._rng.normal(0.0, 1.0, 4) * self.noise_std
+            if hasattr(self.plant, "perturb"):  # the single-track plant's own state takes the noise too
+                self.plant.perturb(x_next)
         return x_next
 
     def fallback(self, x, u_prev=None) -> np.ndarray:
-        """The safe control when a planner fails: brake (no further than to a stop), wheel
-        straight, each as far as the rate limits of [comfort] allow from `u_prev` (the control
-        of the step before; default `u_initial`)."""
+        """The safe control when a planner fails: brake (no further than to a stop), and the
+        wheel straight, turned no faster than [comfort]'s steering rate allows from `u_prev`
+        (the control of the step before; default `u_initial`): the steering rate is the
+        actuator's, while the jerk limit is comfort's, which an emergency brake may break (held
+        to it, a brake that cannot release in time would reverse the car)."""
         a = max(self.u_min[0], -float(x[3]) / self.dt)
         u = np.array([min(a, 0.0), 0.0])
-        if self.du_max is not None:
+        if self.du_max is not None and np.isfinite(self.du_max[1]):
             u_prev = self.u_initial if u_prev is None else np.asarray(u_prev, dtype=float)
-            u = np.clip(np.clip(u, u_prev - self.du_max, u_prev + self.du_max), self.u_min, self.u_max)
+            step = self.du_max[1]
+            u[1] = float(np.clip(np.clip(0.0, u_prev[1] - step, u_prev[1] + step), self.u_min[1], self.u_max[1]))
         return u
 
     def footprint_gaps(self, x, k) -> np.ndarray:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_flag, check_integer, check_number
+from .base import Plan, Problem, check_flag, check_integer, check_number, limit_rates
 from .virtual_system import VirtualSystem
 
 
@@ -46,8 +46,9 @@ class EnKS:
     propagates the ensemble of augmented states [x_t; u_t] (eq. 17), forms perturbed
     predicted measurements (eq. 20) and updates every member of the stacked trajectory
     with the cross-covariance gain (eq. 22-23). The plan is the smoothed mean (24a) of the
-    controls, clipped to the bounds (the barrier is soft), and the states it gives under
-    ``problem.model``. At t = 0 the barriers of state-only constraints are not measured
+    controls, clipped to the bounds (the barrier is soft) and, under rate limits
+    (`Problem.du_max`), projected onto them step by step (`solvers.limit_rates`, as the
+    sampling planners' plans are), and the states it gives under ``problem.model``. At t = 0 the barriers of state-only constraints are not measured
     (x_0 is given; see `solvers.virtual_system`). The warm start is Algorithm 1's (lines
     6-10): u_0's members are the previous solve's smoothed u_1 members, re-centred on
     ``problem.warm_start[0]``; the other blocks are drawn from the prior.
@@ -163,7 +164,7 @@ class EnKS:
             self._previous = None
             raise FloatingPointError("enks: the ensemble became non-finite (the model or a constraint returned NaN or inf)")
         self._previous = u1
-        controls = np.clip(raw, problem.u_min, problem.u_max)
+        controls = limit_rates(problem, raw)  # the bounds' clip; under rate limits, projected onto them too
         info.update(raw_controls=raw, measurements=m, passes=self.passes,
                     raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
         return Plan.from_controls(problem, controls, **info)

@@ -5,7 +5,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from . import stable_name
-from .base import Plan, Problem, check_flag, check_integer, check_number
+from .base import Plan, Problem, check_flag, check_integer, check_number, limit_rates
 from .virtual_system import VirtualSystem
 
 SMOOTHERS = ("ffbs", "backward_simulation")
@@ -53,7 +53,8 @@ class ParticlePlanner:
     forward-filtering backward-smoothing reweighting (Doucet, Godsill and Andrieu, 2000;
     O(N^2 H), vectorised) or backward simulation (Godsill, Doucet and West, 2004) well
     defined; as the width shrinks both reduce to tracing each particle's ancestry. The
-    plan is the smoothed mean of the controls, and the states it gives under the model.
+    plan is the smoothed mean of the controls, clipped to the bounds and, under rate limits,
+    projected onto them step by step (`solvers.limit_rates`), and the states it gives under the model.
 
     Rate limits (`Problem.du_max`): the virtual system's rate rows at t measure
     u_t - u_{t-1}, a function of two consecutive states, so the joint posterior is
@@ -145,7 +146,7 @@ class ParticlePlanner:
             smooth = self._ffbs if self.smoother == "ffbs" else self._backward_simulation
             mean_controls = smooth(vs, xu, predicted, W)
         ess = 1.0 / np.sum(W ** 2, axis=1)
-        controls = np.clip(mean_controls, problem.u_min, problem.u_max)
+        controls = limit_rates(problem, mean_controls)  # the bounds' clip; under rate limits, projected onto them too
         return Plan.from_controls(problem, controls, ess=ess, min_ess=float(ess.min()), resampled=resampled,
                                   raw_controls=mean_controls)
 

@@ -13,8 +13,8 @@ the virtual system, so that they differ only in how they estimate it:
 stacked into the augmented system of eq. (12). A rate limit is a constraint on two
 consecutive controls, |u_t - u_{t-1}| <= du_max, so its rows at step t read u_{t-1} as
 well as [x_t; u_t] (u_{-1} = `Problem.u_prev`; without it they are not measured at t = 0);
-each change is normalised by its limit, so that beta means the same sharpness as for the
-other constraints (beta = 20: the barrier rises over 5 % of the limit). R may be only
+each change is normalised by its limit, so that the barrier rises over the same fraction of
+every limit, about 1 / beta of it (5 % at beta = 20; 20 % at enks's tuned 4.84). R may be only
 positive semi-definite: the reference measurement is whitened, ``C x_t`` observed as
 ``C r_t`` with unit noise, where ``C' C = R`` and C has rank(R) rows, so a state with
 zero weight is simply not measured.

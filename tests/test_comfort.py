@@ -127,13 +127,33 @@ def test_the_closed_loop_rejects_rate_breaking_plans_and_brakes_within_the_rates
     ep = enkmp.closed_loop(comfy, Swerve(), steps=4)
     assert ep.failed.all() and "rate limit" in ep.status[0]
     changes = np.diff(np.vstack([comfy.u_initial, ep.controls]), axis=0)
-    assert (np.abs(changes) <= comfy.du_max + 1e-12).all()  # the fallback brakes within the jerk limit
-    assert ep.controls[0, 0] == pytest.approx(-comfy.du_max[0])
+    assert (np.abs(changes[:, 1]) <= comfy.du_max[1] + 1e-12).all()  # the wheel within the steering rate
+    assert ep.controls[0, 0] == comfy.u_min[0]  # an emergency brake: comfort's jerk limit gives way
+
+
+class Never:
+    """Every plan fails: the episode is the fallback's alone."""
+
+    name = "never"
+
+    def reset(self, seed):
+        pass
+
+    def plan(self, problem):
+        raise RuntimeError("no plan")
+
+
+def test_the_fallback_stops_the_car_and_never_reverses_it(comfy):
+    ep = enkmp.closed_loop(comfy, Never(), steps=40)
+    assert ep.failed.all()
+    assert ep.states[:, 3].min() >= 0.0 and ep.states[-1, 3] == pytest.approx(0.0, abs=1e-9)
+    changes = np.diff(np.vstack([comfy.u_initial, ep.controls]), axis=0)
+    assert (np.abs(changes[:, 1]) <= comfy.du_max[1] + 1e-12).all()
 
 
 def test_fallback_returns_the_wheel_to_straight_no_faster_than_the_rate(comfy):
-    u = comfy.fallback(comfy.x0, np.array([0.0, 0.3]))
-    assert u[1] == pytest.approx(0.3 - 0.04) and u[0] == pytest.approx(-0.5)
+    u = comfy.fallback(comfy.x0, np.array([2.0, 0.3]))
+    assert u[1] == pytest.approx(0.3 - 0.04) and u[0] == comfy.u_min[0]  # brakes at once, even from +2
     assert comfy.fallback(comfy.x0, np.array([-4.0, 0.01]))[1] == 0.0
 
 

@@ -108,11 +108,12 @@ def test_plans_on_overtake(name, overtake):
     assert np.all(plan.controls >= problem.u_min - 1e-9) and np.all(plan.controls <= problem.u_max + 1e-9)
 
 
-# Algorithm 1 (one linear update per step) and the particle smoother at their tuned settings
-# do not meet sharp rate barriers: 33 and 31 of 40 plans rejected (at 5e36bc2 + the rate
-# rows; issue 23). strict: the test fails the day they do, so this line must then go.
-COMFORT_FAILS = {"enks": "Algorithm 1's single update leaves the ensemble mean past the rate barriers (issue 23)",
-                 "particle": "its weights collapse: the prior proposes u_t without regard to u_{t-1}"}
+# Algorithm 1 and the particle smoother at their tuned settings (N = 100, seed 1) have 9 of
+# 40 plans rejected here, for predicted violations of the soft lateral-acceleration and road
+# barriers (their rates are projected like the sampling planners'); the particle planner also
+# stops and backs the car. Issue 23. strict: the test fails the day they pass, so this must go.
+COMFORT_FAILS = {"enks": "9 of 40 plans rejected: the soft barriers leave predicted violations (issue 23)",
+                 "particle": "9 of 40 plans rejected, and it stops and backs the car"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=COMFORT_FAILS[n], strict=True))

@@ -40,8 +40,20 @@ def planner_is_stochastic(name):
 
 
 def _excess(p, plan):
-    """The plan's worst rate excess as a fraction of the limit (what `judge` holds to RATE_TOLERANCE)."""
-    return float((p.rate_excess(plan.controls) / p.du_max).max())
+    """The worst rate excess, as a fraction of the limit, of what the barrier made: the
+    smoothed mean before enks's and particle's projection onto the rates (`raw_controls`,
+    clipped to the bounds; ieks's plan itself), which `judge` would hold to RATE_TOLERANCE."""
+    controls = np.clip(plan.info.get("raw_controls", plan.controls), p.u_min, p.u_max)
+    return float((p.rate_excess(controls) / p.du_max).max())
+
+
+@pytest.mark.parametrize("name", ["enks", "particle"])
+def test_the_plan_is_projected_onto_the_rates(limited, name):
+    planner = solvers.make(name, horizon=H, ensemble=50)
+    planner.reset(0)
+    plan = planner.plan(limited)
+    assert float(limited.rate_excess(plan.controls).max()) <= 1e-12
+    assert _excess(limited, plan) > 0.05  # at N = 50 the barrier alone leaves the rates broken: the projection acts
 
 
 # enks: Algorithm 1 (one pass) at N = 100 left the acceleration's changes 30-75 % over the
