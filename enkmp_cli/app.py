@@ -67,15 +67,25 @@ def cmd_run(args) -> int:
 
 
 def cmd_train_model(args) -> int:
-    from scenarios.nn_model import accuracy, default_weights_path, train
+    from scenarios.nn_model import accuracy, default_weights_path, train, weights_path
 
-    if Path(args.out).resolve() == default_weights_path().resolve():
-        raise UsageError(f"--out {args.out}: that is the shipped weights file; write elsewhere and name the file "
+    shipped = {default_weights_path().resolve(), weights_path("nn_single_track", "").resolve()}
+    if Path(args.out).resolve() in shipped:
+        raise UsageError(f"--out {args.out}: that is a shipped weights file; write elsewhere and name the file "
                          "in a scenario's model field")
     writable_target(args.out, "--out")
-    model = train(path=args.out, seed=args.seed, samples=args.samples, epochs=args.epochs,
+    plant = None
+    if args.plant == "single_track":
+        try:
+            from scenarios.single_track import SingleTrackPlant
+        except ImportError:
+            raise UsageError("--plant single_track needs the commonroad extra: pip install -e '.[commonroad]'") from None
+        plant = SingleTrackPlant(vehicle=args.vehicle)
+    elif args.vehicle != 2:
+        raise UsageError(f"--vehicle {args.vehicle}: only with --plant single_track")
+    model = train(path=args.out, seed=args.seed, samples=args.samples, epochs=args.epochs, plant=plant,
                   log=None if args.quiet else print)
-    report = accuracy(model)
+    report = accuracy(model, plant)
     print(f"wrote {args.out}")
     rel = ", ".join(f"{v * 100:.2f} %" for v in report["one_step_rel"])
     print(f"one-step error (RMSE / spread of the increment) on [px, py, psi, v]: {rel}")
@@ -305,6 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--seed", type=nonneg_int, default=0)
     tm.add_argument("--samples", type=positive_int, default=200_000)
     tm.add_argument("--epochs", type=positive_int, default=60)
+    tm.add_argument("--plant", choices=("bicycle", "single_track"), default="bicycle",
+                    help="the data's plant: the kinematic bicycle (default), or the single-track model with tyres "
+                         "behind a rate-limited steering actuator (scenarios.single_track; the commonroad extra)")
+    tm.add_argument("--vehicle", type=int, choices=(1, 2, 3), default=2,
+                    help="with --plant single_track: the commonroad-vehicle-models parameter set (default 2, BMW 320i)")
     tm.add_argument("--out", required=True, help="weights file to write (never the one shipped in the package: "
                                                  "a scenario names it in its model field)")
     tm.add_argument("--quiet", action="store_true")

@@ -19,6 +19,9 @@ import numpy as np
 from .bicycle import BicycleModel
 
 WEIGHTS_FILE = "nn_vehicle.npz"
+# model = "nn_single_track": the network trained on the single-track plant (commonroad-vehicle-
+# models parameter set 2, the BMW 320i), `enkmp train-model --plant single_track`
+SINGLE_TRACK_FILE = "nn_single_track.npz"
 LAYERS = ("W1", "b1", "W2", "b2", "W3", "b3")
 
 # Training ranges: every state and input the built-in scenarios reach, with a margin.
@@ -30,6 +33,8 @@ def weights_path(spec: str, source: str) -> Path | None:
     path relative to the scenario file otherwise, None for a model without weights."""
     if spec == "bicycle":
         return None
+    if spec == "nn_single_track":
+        return Path(str(resources.files("scenarios") / "data" / SINGLE_TRACK_FILE))
     return default_weights_path() if spec == "nn" else Path(source).parent / spec
 
 
@@ -130,9 +135,15 @@ class NNModel:
 
 
 # --- data and training ---------------------------------------------------------------------
-def sample_transitions(n: int, rng: np.random.Generator, plant: BicycleModel, ranges: dict = DEFAULT_RANGES):
+def sample_transitions(n: int, rng: np.random.Generator, plant, ranges: dict = DEFAULT_RANGES):
     """n uniform (state, input) samples over `ranges` (position at the origin: the dynamics
-    are position-invariant) and their targets (plant.step(x, u) - x) / dt."""
+    are position-invariant) and their targets (plant.step(x, u) - x) / dt. For the
+    single-track plant, whose next state depends on hidden states, n transitions from
+    stretches of driving instead (`scenarios.single_track.transitions`)."""
+    from .single_track import SingleTrackPlant, transitions
+
+    if isinstance(plant, SingleTrackPlant):
+        return transitions(n, rng, plant, ranges)
     x = np.zeros((n, 4))
     x[:, 2] = rng.uniform(-np.pi, np.pi, n)
     x[:, 3] = rng.uniform(*ranges["v"], n)
@@ -205,7 +216,8 @@ def train(path: str | os.PathLike | None = None, seed: int = 0, samples: int = 2
         "W3": sd_out[:, None] * W[2], "b3": sd_out * b[2] + mu_out,  # fold output standardisation
     }
     meta = {"meta_seed": seed, "meta_samples": samples, "meta_epochs": epochs, "meta_batch": batch, "meta_lr": lr,
-            "meta_plant": f"bicycle(lf={plant.lf}, lr={plant.lr}, substeps={plant.substeps})",
+            "meta_plant": (f"single_track(commonroad-vehicle-models parameter set {plant.vehicle}, substeps>={plant.substeps})"
+                           if hasattr(plant, "vehicle") else f"bicycle(lf={plant.lf}, lr={plant.lr}, substeps={plant.substeps})"),
             "meta_torch": torch.__version__}
     arrays = dict(weights, dt=np.float64(plant.dt), **{f"range_{k}": np.array(v) for k, v in ranges.items()},
                   **{k: np.array(v) for k, v in meta.items()})
@@ -235,7 +247,7 @@ def accuracy(model: NNModel, plant: BicycleModel | None = None, seed: int = 1, n
     plant = plant or BicycleModel(dt=model.dt)
     rng = np.random.default_rng(seed)
     x, u, y = sample_transitions(n, rng, plant, model.ranges)
-    err = model.step(x, u) - plant.step(x, u)
+    err = model.step(x, u) - (x + plant.dt * y)
     rmse = np.sqrt(np.mean(err ** 2, axis=0))
     out = {"one_step_rmse": rmse.tolist(), "one_step_rel": (rmse / (model.dt * y.std(0))).tolist()}
     L = max(lengths)
@@ -245,8 +257,16 @@ def accuracy(model: NNModel, plant: BicycleModel | None = None, seed: int = 1, n
     held = np.stack([rng.uniform(-3, 2, (rollouts, L // 10 + 1)), rng.uniform(-0.15, 0.15, (rollouts, L // 10 + 1))], -1)
     controls = np.repeat(held, 10, axis=1)[:, :L]
     xm, xp = x0.copy(), x0.copy()
+    step = plant.step
+    if hasattr(plant, "advance"):  # the single-track plant: one chain per rollout, from rest
+        chains = [plant.full_state(x) for x in x0]
+
+        def step(_, u):
+            for i, ui in enumerate(u):
+                chains[i] = plant.advance(chains[i], ui)
+            return np.array([plant.observe(c) for c in chains])
     for k in range(1, L + 1):
-        xm, xp = model.step(xm, controls[:, k - 1]), plant.step(xp, controls[:, k - 1])
+        xm, xp = model.step(xm, controls[:, k - 1]), step(xp, controls[:, k - 1])
         if k in lengths:
             d = np.hypot(*(xm[:, :2] - xp[:, :2]).T)
             out[f"drift_mean_m_{k}"], out[f"drift_max_m_{k}"] = float(d.mean()), float(d.max())
