@@ -136,4 +136,6 @@ def test_closed_loop_never_rejects_a_sampled_plan_for_its_rates(name, comfort):
     ep = enkmp.closed_loop(comfort, planner(name, 0), steps=4, horizon=H, seed=0)
     assert not any("rate limit" in s for s in ep.status), ep.status
     changes = np.diff(np.vstack([comfort.u_initial, ep.controls]), axis=0)
-    assert np.all(np.abs(changes) <= comfort.du_max + 1e-9)
+    applied = np.array([f != "brake" for f in ep.fallback])  # an emergency brake may break the jerk limit
+    assert np.all(np.abs(changes[applied]) <= comfort.du_max + 1e-9)
+    assert np.all(np.abs(changes[:, 1]) <= comfort.du_max[1] + 1e-9)
