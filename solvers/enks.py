@@ -9,7 +9,8 @@ the perturbed measurement (20) and its statistics (21), the cross-covariance (22
 update (23), the smoothed mean and covariance (24a-b).
 
 The Gauss-Newton smoother of the same virtual system is another method and another
-planner: `solvers.ieks`.
+planner: `solvers.ieks`. ``scheme="iterative"`` is an iterative ensemble smoother of the same
+virtual system (`EnKS._plan_iterative`): a variant of `enks`, not Algorithm 1, and named so.
 """
 from __future__ import annotations
 
@@ -34,6 +35,11 @@ def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarra
     """
     A = predicted - predicted.mean(axis=0)
     Z += (observation - predicted) @ _solve(A.T @ A, A.T @ Z, A.shape[0])
+
+
+SCHEMES = ("sequential", "iterative")
+ITERATIONS = 3  # the iterative scheme's default K
+SUBSPACE_RCOND = 1e-10  # singular values of the anomalies below this fraction of the largest span nothing
 
 
 class EnKS:
@@ -72,7 +78,8 @@ class EnKS:
     alpha, beta:       the softplus barrier phi(s) = ln(1 + exp(beta s)) / alpha (eq. 11).
     r_eta:             variance of the barrier measurement noise eta (R_eta = r_eta I, eq. 10).
     init_spread:       scale of the first control ensemble's spread, in units of the prior
-                       std Q^{-1/2}, when there is no previous ensemble to warm start from.
+                       std Q^{-1/2}, when there is no previous ensemble to warm start from
+                       (the iterative scheme: of its anomalies before the first transform).
     bound_barrier:     include the control bounds (eq. 5) as barrier measurements.
     passes:            K >= 1 passes over the horizon (ES-MDA, Emerick and Reynolds,
                        Computers & Geosciences 2013): each pass starts from the previous
@@ -86,6 +93,18 @@ class EnKS:
                        Monte Carlo error of consecutive plans is correlated and the applied
                        controls change less from step to step. False: fresh draws each
                        step (Algorithm 1).
+    scheme:            "sequential": Algorithm 1 (with `passes`, ES-MDA). "iterative": the
+                       iterative ensemble smoother of `_plan_iterative` over the whole horizon
+                       at once (Gauss-Newton in the ensemble's subspace with the anomalies'
+                       own sensitivities, Chen and Oliver 2013; the transform form of the
+                       IEnKS, Bocquet and Sakov 2014), for `iterations` iterations. Not
+                       Algorithm 1: its rows say ``scheme=iterative``.
+    iterations:        K >= 1, the iterative scheme's iterations (default 3); refused with
+                       the sequential scheme, where it would change nothing.
+    relaxation:        g in [0, 1], the iterative scheme's relaxation of each transform to the
+                       prior's anomalies (RTPP, Zhang, Snyder and Sun, MWR 2004): T = (1 - g)
+                       T_post + g I, so the spread stays at least g times the prior's; 0: the
+                       IEnKS's transform, 1: the prior's anomalies throughout.
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
@@ -96,9 +115,28 @@ class EnKS:
 
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, fixed_draws: bool = False,
-                 dtype: str = "float64", return_covariance: bool = False):
+                 scheme: str = "sequential", iterations: int | None = None, relaxation: float = 0.0,
+                 dtype: str = "float64",
+                 return_covariance: bool = False):
         check_integer("enks", "ensemble", ensemble, 2)
         check_integer("enks", "passes", passes, 1)
+        if scheme not in SCHEMES:
+            raise ValueError(f"enks: scheme must be one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
+        if scheme == "sequential":
+            for key, value, default in (("iterations", iterations, None), ("relaxation", relaxation, 0.0)):
+                if value != default:
+                    raise ValueError(f"enks: {key}={value!r} is the iterative scheme's; the sequential "
+                                     "scheme (Algorithm 1) takes passes")
+        else:
+            iterations = ITERATIONS if iterations is None else iterations
+            check_integer("enks", "iterations", iterations, 1)
+            check_number("enks", "relaxation", relaxation, strict=False)
+            if not 0.0 <= relaxation <= 1.0:
+                raise ValueError(f"enks: relaxation must be in [0, 1], got {relaxation!r}")
+            for key, value, default in (("passes", passes, 1), ("return_covariance", return_covariance, False)):
+                if value != default:
+                    raise ValueError(f"enks: {key}={value!r} is the sequential scheme's; scheme='iterative' "
+                                     "takes iterations")
         for key, value in (("alpha", alpha), ("beta", beta), ("r_eta", r_eta), ("init_spread", init_spread)):
             check_number("enks", key, value)
         if dtype not in ("float64", "float32"):
@@ -106,13 +144,24 @@ class EnKS:
         self.ensemble, self.alpha, self.beta, self.r_eta = int(ensemble), float(alpha), float(beta), float(r_eta)
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.dtype = int(passes), dtype
+        self.scheme, self.iterations = scheme, None if iterations is None else int(iterations)
+        self.relaxation = float(relaxation)
         self.return_covariance = check_flag("enks", "return_covariance", return_covariance)
         self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
-                                passes=self.passes, fixed_draws=self.fixed_draws, dtype=self.dtype)
+                                passes=self.passes, fixed_draws=self.fixed_draws, scheme=self.scheme,
+                                iterations=self.iterations, relaxation=self.relaxation, dtype=self.dtype)
         self._models = {}
         self.reset(0)
+
+    @staticmethod
+    def key_options(options: dict) -> dict:
+        """One spelling for a results key: the iterative scheme's default iterations spelled
+        out or left as None run the same."""
+        if options.get("scheme") == "iterative" and options.get("iterations") is None:
+            options["iterations"] = ITERATIONS
+        return options
 
     def reset(self, seed: int) -> None:
         self._seed = seed
@@ -146,6 +195,8 @@ class EnKS:
             self._rng = np.random.default_rng(self._seed)
         dtype = np.dtype(self.dtype).type
         vs = VirtualSystem(problem, self.alpha, self.beta, self.r_eta, self.bound_barrier, dtype)
+        if self.scheme == "iterative":
+            return self._plan_iterative(problem, vs)
         N, H, nu, m = self.ensemble, problem.horizon, problem.nu, vs.size
         U = (self._normal((H + 1, N, nu)) @ vs.control_chol.T).astype(dtype)  # control prior w_t (eq. 17)
         model = self._model(problem.model)
@@ -168,6 +219,109 @@ class EnKS:
         info.update(raw_controls=raw, measurements=m, passes=self.passes,
                     raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
         return Plan.from_controls(problem, controls, **info)
+
+    def _plan_iterative(self, problem: Problem, vs: VirtualSystem) -> Plan:
+        """The iterative ensemble smoother (``scheme="iterative"``) of the virtual system over
+        the whole horizon: K = `iterations` Gauss-Newton iterations on its negative
+        log-posterior
+
+            J(U) = 1/2 ||e(U)||^2 + 1/2 sum_t u_t' Q u_t,   e = R^{-1/2} (h(X(U), U) - y)
+
+        (the objective `solvers.ieks` minimises with Jacobians), with every sensitivity taken
+        from the ensemble's own anomalies, never from a derivative.
+
+        The anomalies S_0 (n x N, n = (H+1) nu, columns summing to zero, scaled by
+        1/sqrt(N-1)) are N draws from the control prior N(0, Q^{-1}) of eq. (8), times
+        `init_spread`. Iteration k runs N + 1 rollouts: the mean U_k and the members
+        U_k + sqrt(N-1) S_k e_j. With Y_k the anomalies of their whitened residuals
+        (M x N, /sqrt(N-1)), e(U_k + S_k w) ~ e(U_k) + Y_k w is the ensemble's linear
+        regression, the average sensitivity over the spread (Chen and Oliver, Comput. Geosci.
+        2013; the members are not a stencil: the spread is the prior's). The step is the
+        minimiser of 1/2 ||Q^{1/2} (U_k + S_k w)||^2 + 1/2 ||e(U_k) + Y_k w||^2 in the
+        anomalies' row space, with Y_k projected onto it (Evensen et al., Front. Appl. Math.
+        Stat. 2019; it matters once N - 1 > n), the exact prior term rather than its sample
+        estimate. Then the anomalies become those of the posterior in the subspace,
+        S_{k+1} = S_0 T_k with the symmetric T_k = (I + Y_0' Y_0)^{-1/2} (Y_0 = Y_k T_{k-1}^{-1},
+        the sensitivity in S_0's coordinates): the IEnKS's transform form (Bocquet and Sakov,
+        Q. J. R. Meteorol. Soc. 2014). The spread shrinks where the measurements inform the
+        controls and stays the prior's where they do not.
+
+        U_0 is the warm start (the previous plan shifted), else zero controls. A last rollout
+        of U_K alone gives its J; the plan is the lowest-J mean visited (U_0 included),
+        clipped to the bounds and projected onto the rate limits as Algorithm 1's plan is.
+        For a linear model without barriers, e is affine and one iteration is exact in the
+        subspace: with N - 1 >= n, the exact optimum (`tests/test_enks.py`)."""
+        N, H, nu = self.ensemble, problem.horizon, problem.nu
+        n = (H + 1) * nu
+        model = self._model(problem.model)
+        Q = problem.input_weight
+        root = np.sqrt(N - 1.0)
+
+        def q_times(X):  # (n, r) -> blockdiag(Q) X
+            return np.einsum("ij,tjr->tir", Q, X.reshape(H + 1, nu, -1)).reshape(n, -1)
+
+        prior = (self._normal((N, H + 1, nu)) @ vs.control_chol.T) * self.init_spread
+        prior -= prior.mean(axis=0)
+        S0 = prior.reshape(N, n).T / root  # (n, N)
+        U = np.zeros((H + 1, nu)) if problem.warm_start is None else problem.warm_start.astype(np.float64)
+        T = T_inv = np.eye(N)
+        S = S0
+        buffers, history = {}, []
+        best_J, best_U = np.inf, U
+        with np.errstate(all="ignore"):
+            for k in range(self.iterations + 1):
+                members = U[:, None, :] if k == self.iterations else np.concatenate(
+                    [U[:, None, :], U[:, None, :] + root * S.reshape(H + 1, nu, N).transpose(0, 2, 1)], axis=1)
+                J, E = self._objective(problem, vs, model, members, buffers)
+                history.append(float(J[0]))
+                if J[0] < best_J:
+                    best_J, best_U = float(J[0]), U
+                if k == self.iterations or not np.isfinite(J[0]):
+                    break
+                Y = E[:, 1:] - E[:, 1:].mean(axis=1, keepdims=True)
+                Y /= root
+                # coordinates in the anomalies' row space: S = W diag(sv) V', w = V diag(1/sv) c
+                W, sv, Vt = np.linalg.svd(S, full_matrices=False)
+                keep = sv > SUBSPACE_RCOND * sv[0]
+                W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
+                Yc = (Y @ Vt.T) / sv  # e(U + W c) ~ e(U) + Yc c
+                QW = q_times(W)
+                c = np.linalg.solve(W.T @ QW + Yc.T @ Yc, -(QW.T @ U.ravel() + Yc.T @ E[:, 0]))
+                U = U + (W @ c).reshape(H + 1, nu)
+                # the transform: the posterior's anomalies in the subspace
+                Y0 = ((Yc * sv) @ Vt) @ T_inv  # Y projected onto the row space, in S_0's coordinates
+                lam, vec = np.linalg.eigh(np.eye(N) + Y0.T @ Y0)
+                # relaxation to the prior perturbations (Zhang et al. 2004): T = (1 - g) T_post + g I
+                scale = (1.0 - self.relaxation) / np.sqrt(lam) + self.relaxation
+                T, T_inv = (vec * scale) @ vec.T, (vec / scale) @ vec.T
+                S = S0 @ T
+        raw = np.array(best_U, dtype=np.float64)
+        if not (np.all(np.isfinite(raw)) and np.isfinite(best_J)):
+            raise FloatingPointError("enks: the iterative smoother's objective became non-finite "
+                                     "(the model or a constraint returned NaN or inf)")
+        self._previous = None
+        u0_spread = np.sqrt((S[:nu] ** 2).sum(axis=1))
+        controls = limit_rates(problem, raw)
+        return Plan.from_controls(problem, controls, raw_controls=raw, measurements=vs.size,
+                                  iterations=self.iterations, objective=best_J, objective_start=history[0],
+                                  u0_spread=u0_spread,
+                                  raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
+
+    def _objective(self, problem, vs, model, controls, buffers):
+        """J (B,) and the whitened residuals e (M, B) of B control trajectories (H+1, B, nu),
+        rolled out from x_0 under the model (the measurements of `VirtualSystem.predict_all`,
+        the rows left out at t = 0 as zeros)."""
+        H1, B, nu = controls.shape
+        dtype = vs.dtype
+        u = np.ascontiguousarray(controls, dtype=dtype)
+        X = np.empty((H1, B, problem.nx), dtype=dtype)
+        X[0] = problem.x0
+        for t in range(1, H1):
+            X[t] = model.step(X[t - 1], u[t - 1])  # eq. (17)
+        h = vs.predict_all(X, u, whitened=True, buffers=buffers)  # (H+1, B, m), a view of (H+1, m, B)
+        E = h.transpose(0, 2, 1).reshape(H1 * vs.size, B).astype(np.float64)
+        effort = np.einsum("tbi,ij,tbj->b", controls, problem.input_weight, controls)
+        return 0.5 * (np.einsum("mb,mb->b", E, E) + effort), E
 
     def _gain(self, vs, t: int, h: np.ndarray, YV: np.ndarray, average: np.ndarray):
         """(D_t, G_t), (N, m_t) and (m_t, N), with this step's update Z <- Z + D_t (G_t Z)
