@@ -9,6 +9,9 @@ both alike. Prints medians and the ratio EnKS / MPPI (target, issue 11: <= 1 at
 N = 200, H = 40, float64). Run:
 
     python -m benchmarks.enks_vs_mppi [--repeat 30] [--dtype float64] [--ensembles 50,100,200] [--horizons 40,60]
+                                      [--options scheme=iterative]
+
+`--options` sets EnKS options (`benchmarks.enks_overhead.parse_options`), e.g. a variant.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ import argparse
 
 import solvers
 from benchmarks.common import warm_step_problem
-from benchmarks.enks_overhead import paired_medians
+from benchmarks.enks_overhead import paired_medians, parse_options
 from enkmp.threads import pin
 
 
@@ -31,13 +34,15 @@ def main(argv=None):
     parser.add_argument("--ensembles", type=_ints, default=[50, 100, 200])
     parser.add_argument("--horizons", type=_ints, default=[40, 60])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--options", type=parse_options, default={}, help="EnKS options, e.g. scheme=iterative")
     args = parser.parse_args(argv)
     pin(args.threads)
     print(f"{'N':>4} {'H':>3} {'EnKS (ms)':>10} {'MPPI (ms)':>10} {'EnKS/MPPI':>10}  "
-          f"[{args.dtype}, {args.threads} thread(s)]")
+          f"[{args.dtype}, {args.threads} thread(s), EnKS options {args.options or 'tuned'}]")
     for H in args.horizons:
         for N in args.ensembles:
-            planners = [solvers.make(name, horizon=H, ensemble=N, dtype=args.dtype) for name in ("enks", "mppi")]
+            planners = [solvers.make("enks", horizon=H, ensemble=N, dtype=args.dtype, **args.options),
+                        solvers.make("mppi", horizon=H, ensemble=N, dtype=args.dtype)]
             problems = []
             for planner in planners:
                 planner.reset(0)

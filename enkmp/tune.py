@@ -92,9 +92,11 @@ SPACES = {
 
 
 # Options that select a planner variant with settings of its own: a record is tuned for the
-# variant its search ran and says so (``fixed_options``), see `solvers.tuned`. None today: a
-# variant that changes what a method is becomes a planner of its own (`ieks`).
-VARIANT_KEYS: dict[str, tuple[str, ...]] = {}
+# variant its search ran and says so (``fixed_options``), see `solvers.tuned`. enks's
+# `scheme`: Algorithm 1's record must not apply to the iterative scheme, nor one tuned for
+# that scheme to Algorithm 1. (A variant that changes what a method is becomes a planner of
+# its own, as the Gauss-Newton smoother became `ieks`.)
+VARIANT_KEYS: dict[str, tuple[str, ...]] = {"enks": ("scheme",)}
 
 
 class TuneError(ValueError):

@@ -40,6 +40,9 @@ def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarra
 SCHEMES = ("sequential", "iterative")
 ITERATIONS = 3  # the iterative scheme's default K
 SUBSPACE_RCOND = 1e-10  # singular values of the anomalies below this fraction of the largest span nothing
+# the iterative scheme's Levenberg-Marquardt damping (Chen and Oliver 2013): its start each
+# plan, its factor after a step that fails (up) or is taken (down), its floor, and the tries per iteration
+LM_START, LM_FACTOR, LM_MIN, LM_TRIES = 1.0, 10.0, 1e-6, 4
 
 
 class EnKS:
@@ -222,7 +225,7 @@ class EnKS:
 
     def _plan_iterative(self, problem: Problem, vs: VirtualSystem) -> Plan:
         """The iterative ensemble smoother (``scheme="iterative"``) of the virtual system over
-        the whole horizon: K = `iterations` Gauss-Newton iterations on its negative
+        the whole horizon: K = `iterations` Levenberg-Marquardt iterations on its negative
         log-posterior
 
             J(U) = 1/2 ||e(U)||^2 + 1/2 sum_t u_t' Q u_t,   e = R^{-1/2} (h(X(U), U) - y)
@@ -232,25 +235,39 @@ class EnKS:
 
         The anomalies S_0 (n x N, n = (H+1) nu, columns summing to zero, scaled by
         1/sqrt(N-1)) are N draws from the control prior N(0, Q^{-1}) of eq. (8), times
-        `init_spread`. Iteration k runs N + 1 rollouts: the mean U_k and the members
-        U_k + sqrt(N-1) S_k e_j. With Y_k the anomalies of their whitened residuals
-        (M x N, /sqrt(N-1)), e(U_k + S_k w) ~ e(U_k) + Y_k w is the ensemble's linear
-        regression, the average sensitivity over the spread (Chen and Oliver, Comput. Geosci.
-        2013; the members are not a stencil: the spread is the prior's). The step is the
-        minimiser of 1/2 ||Q^{1/2} (U_k + S_k w)||^2 + 1/2 ||e(U_k) + Y_k w||^2 in the
-        anomalies' row space, with Y_k projected onto it (Evensen et al., Front. Appl. Math.
-        Stat. 2019; it matters once N - 1 > n), the exact prior term rather than its sample
-        estimate. Then the anomalies become those of the posterior in the subspace,
-        S_{k+1} = S_0 T_k with the symmetric T_k = (I + Y_0' Y_0)^{-1/2} (Y_0 = Y_k T_{k-1}^{-1},
-        the sensitivity in S_0's coordinates): the IEnKS's transform form (Bocquet and Sakov,
-        Q. J. R. Meteorol. Soc. 2014). The spread shrinks where the measurements inform the
-        controls and stays the prior's where they do not.
+        `init_spread`; S_0 = W diag(s) V' (SVD, rank r <= min(n, N - 1)), and every iterate
+        stays in U_0 + range(W), the span of the draws. The anomalies of iteration k are
+        S_k = W C_k V' (C_0 = diag(s)). Iteration k rolls out the mean U_k and its N members
+        U_k + sqrt(N-1) S_k e_j; with Y_k their residual anomalies (M x N, /sqrt(N-1)),
+        e(U_k + W c) ~ e(U_k) + G_k c, G_k = Y_k V C_k^{-1}, is the ensemble's linear
+        regression on its own spread (the average sensitivity of EnRML, Chen and Oliver,
+        Comput. Geosci. 2013; Y_k projected onto the anomalies' row space, Evensen et al.,
+        Front. Appl. Math. Stat. 2019, which matters once N - 1 > n). The step is their
+        Levenberg-Marquardt step with the exact prior term, P = W' blockdiag(Q) W:
 
-        U_0 is the warm start (the previous plan shifted), else zero controls. A last rollout
-        of U_K alone gives its J; the plan is the lowest-J mean visited (U_0 included),
-        clipped to the bounds and projected onto the rate limits as Algorithm 1's plan is.
-        For a linear model without barriers, e is affine and one iteration is exact in the
-        subspace: with N - 1 >= n, the exact optimum (`tests/test_enks.py`)."""
+            ((1 + lambda) P + G_k' G_k) c = -(W' blockdiag(Q) U_k + G_k' e(U_k)),
+
+        taken only if J(U_k + W c) < J(U_k) (one rollout of the mean alone); else lambda
+        grows tenfold and the step is solved again, at most LM_TRIES times, and the iterations
+        stop where none lowers J. A step taken divides lambda by ten (Chen and Oliver's
+        schedule; lambda starts at LM_START each plan). The mean's residual is its own,
+        e(U_k), not the members' average (the regression's slope is the ensemble's).
+
+        Then the anomalies become those of the Gauss-Newton posterior in the subspace, the
+        IEnKS's transform form (Bocquet and Sakov, QJRMS 2014) with the same exact prior as
+        the step: C_post = (P + G_k' G_k)^{-1/2}, so S S' = W (P + G'G)^{-1} W'; with no
+        information (G = 0) and N - 1 >= n this is the prior Q^{-1} itself. `relaxation` g
+        relaxes it to the first anomalies (RTPP, Zhang, Snyder and Sun, MWR 2004),
+        C_{k+1} = (1 - g) C_post + g C_0, so the spread never falls below g times the
+        prior's draws. The reported ``control_spread`` is that of C_K (the posterior at the
+        last iterate whose ensemble was rolled out).
+
+        U_0 is the warm start (the previous plan shifted), else zero controls. The plan is
+        the last iterate, clipped to the bounds and projected onto the rate limits as
+        Algorithm 1's plan is. A plan costs K (N + 1) rollouts plus one of the mean per
+        step tried. For a linear model without barriers, e is affine and one step at
+        lambda -> 0 is exact in the subspace: with N - 1 >= n, the exact optimum
+        (`tests/test_enks_iterative.py`)."""
         N, H, nu = self.ensemble, problem.horizon, problem.nu
         n = (H + 1) * nu
         model = self._model(problem.model)
@@ -260,51 +277,55 @@ class EnKS:
         def q_times(X):  # (n, r) -> blockdiag(Q) X
             return np.einsum("ij,tjr->tir", Q, X.reshape(H + 1, nu, -1)).reshape(n, -1)
 
-        prior = (self._normal((N, H + 1, nu)) @ vs.control_chol.T) * self.init_spread
-        prior -= prior.mean(axis=0)
-        S0 = prior.reshape(N, n).T / root  # (n, N)
+        draws = (self._normal((N, H + 1, nu)) @ vs.control_chol.T) * self.init_spread
+        draws -= draws.mean(axis=0)
+        W, s, Vt = np.linalg.svd(draws.reshape(N, n).T / root, full_matrices=False)  # S_0 = W diag(s) V'
+        keep = s > SUBSPACE_RCOND * s[0]
+        W, s, Vt = W[:, keep], s[keep], Vt[keep]
+        QW = q_times(W)
+        P = W.T @ QW  # the exact prior's precision in the subspace's coordinates c
+        C0 = np.diag(s)
+        C = C0
         U = np.zeros((H + 1, nu)) if problem.warm_start is None else problem.warm_start.astype(np.float64)
-        T = T_inv = np.eye(N)
-        S = S0
-        buffers, history = {}, []
-        best_J, best_U = np.inf, U
+        buffers, history, lam, steps = {}, [], LM_START, 0
         with np.errstate(all="ignore"):
-            for k in range(self.iterations + 1):
-                members = U[:, None, :] if k == self.iterations else np.concatenate(
+            for k in range(self.iterations):
+                S = W @ C @ Vt
+                members = np.concatenate(
                     [U[:, None, :], U[:, None, :] + root * S.reshape(H + 1, nu, N).transpose(0, 2, 1)], axis=1)
                 J, E = self._objective(problem, vs, model, members, buffers)
-                history.append(float(J[0]))
-                if J[0] < best_J:
-                    best_J, best_U = float(J[0]), U
-                if k == self.iterations or not np.isfinite(J[0]):
+                if k == 0:
+                    history.append(float(J[0]))
+                if not np.all(np.isfinite(E)):
                     break
                 Y = E[:, 1:] - E[:, 1:].mean(axis=1, keepdims=True)
-                Y /= root
-                # coordinates in the anomalies' row space: S = W diag(sv) V', w = V diag(1/sv) c
-                W, sv, Vt = np.linalg.svd(S, full_matrices=False)
-                keep = sv > SUBSPACE_RCOND * sv[0]
-                W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
-                Yc = (Y @ Vt.T) / sv  # e(U + W c) ~ e(U) + Yc c
-                QW = q_times(W)
-                c = np.linalg.solve(W.T @ QW + Yc.T @ Yc, -(QW.T @ U.ravel() + Yc.T @ E[:, 0]))
-                U = U + (W @ c).reshape(H + 1, nu)
-                # the transform: the posterior's anomalies in the subspace
-                Y0 = ((Yc * sv) @ Vt) @ T_inv  # Y projected onto the row space, in S_0's coordinates
-                lam, vec = np.linalg.eigh(np.eye(N) + Y0.T @ Y0)
-                # relaxation to the prior perturbations (Zhang et al. 2004): T = (1 - g) T_post + g I
-                scale = (1.0 - self.relaxation) / np.sqrt(lam) + self.relaxation
-                T, T_inv = (vec * scale) @ vec.T, (vec / scale) @ vec.T
-                S = S0 @ T
-        raw = np.array(best_U, dtype=np.float64)
-        if not (np.all(np.isfinite(raw)) and np.isfinite(best_J)):
+                G = np.linalg.solve(C.T, (Y @ Vt.T).T).T / root  # Y V C^{-1}
+                GtG = G.T @ G
+                grad = QW.T @ U.ravel() + G.T @ E[:, 0]
+                for _ in range(LM_TRIES):
+                    c = np.linalg.solve((1.0 + lam) * P + GtG, -grad)
+                    trial = U + (W @ c).reshape(H + 1, nu)
+                    J_trial = float(self._objective(problem, vs, model, trial[:, None, :], buffers)[0][0])
+                    if J_trial < history[-1]:
+                        U, lam, steps = trial, max(lam / LM_FACTOR, LM_MIN), steps + 1
+                        history.append(J_trial)
+                        break
+                    lam *= LM_FACTOR
+                lam_post, vec = np.linalg.eigh(P + GtG)
+                C = (1.0 - self.relaxation) * ((vec / np.sqrt(lam_post)) @ vec.T) + self.relaxation * C0
+                if len(history) < k + 2:  # no step lowered J: U is where the ensemble cannot improve it
+                    break
+        raw = np.array(U, dtype=np.float64)
+        if not (np.all(np.isfinite(raw)) and np.isfinite(history[-1])):
             raise FloatingPointError("enks: the iterative smoother's objective became non-finite "
                                      "(the model or a constraint returned NaN or inf)")
         self._previous = None
-        u0_spread = np.sqrt((S[:nu] ** 2).sum(axis=1))
+        S = W @ C @ Vt
+        spread = np.sqrt((S ** 2).sum(axis=1)).reshape(H + 1, nu)  # the members' std of every control
         controls = limit_rates(problem, raw)
         return Plan.from_controls(problem, controls, raw_controls=raw, measurements=vs.size,
-                                  iterations=self.iterations, objective=best_J, objective_start=history[0],
-                                  u0_spread=u0_spread,
+                                  iterations=self.iterations, steps_taken=steps, objective=history[-1],
+                                  objective_start=history[0], damping=lam, u0_spread=spread[0], control_spread=spread,
                                   raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
 
     def _objective(self, problem, vs, model, controls, buffers):

@@ -70,6 +70,20 @@ def test_enks_vs_mppi_script_runs(capsys):
     assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 2
     n, h, enks, mppi, ratio = lines[1].split()
     assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02, abs=0.01)  # both printed to 2 decimals
+    assert "tuned" in lines[0]
+
+
+def test_enks_vs_mppi_times_the_variant_it_is_given(capsys, monkeypatch):
+    """`--options` reaches the EnKS planner that is timed (and the header names it)."""
+    from benchmarks import enks_vs_mppi
+    from solvers.enks import EnKS
+
+    seen = []
+    original = EnKS.plan
+    monkeypatch.setattr(EnKS, "plan", lambda self, problem: seen.append(self.scheme) or original(self, problem))
+    enks_vs_mppi.main(["--repeat", "1", "--ensembles", "20", "--horizons", "10", "--options", "scheme=iterative"])
+    assert "scheme" in capsys.readouterr().out.splitlines()[0]
+    assert seen and set(seen) == {"iterative"}
 
 
 @pytest.mark.parametrize("options", [{}, {"passes": 2}], ids=["algorithm1", "passes=2"])

@@ -1,0 +1,137 @@
+"""`enks` with scheme="iterative": the iterative ensemble smoother of the virtual system
+(`EnKS._plan_iterative`) against exact answers on the linear-Gaussian problem, and its
+options, names and closed loop."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import solvers
+from conftest import qp_optimum, tracking_problem
+from enkmp.closed_loop import closed_loop
+from solvers.virtual_system import VirtualSystem
+
+
+def _iterative(**options):
+    return solvers.make("enks", scheme="iterative", bound_barrier=False, **options)
+
+
+def _plan(problem, seed=0, **options):
+    planner = _iterative(**options)
+    planner.reset(seed)
+    return planner.plan(problem)
+
+
+def _posterior_covariance(p):
+    """(A'A + blockdiag(Q))^{-1} for the linear problem's whitened residuals e(U) = A U + b:
+    the exact posterior covariance of the controls (A from exact differences: e is affine)."""
+    planner = _iterative(ensemble=10)
+    vs = VirtualSystem(p, planner.alpha, planner.beta, planner.r_eta, False)
+    H1, nu = p.horizon + 1, p.nu
+    n = H1 * nu
+    basis = np.concatenate([np.zeros((1, n)), np.eye(n)]).reshape(n + 1, H1, nu).transpose(1, 0, 2)
+    _, E = planner._objective(p, vs, p.model, np.ascontiguousarray(basis), {})
+    A = E[:, 1:] - E[:, :1]
+    return np.linalg.inv(A.T @ A + np.kron(np.eye(H1), p.input_weight))
+
+
+def test_exact_once_the_ensemble_spans_the_controls():
+    """Linear model, no barriers: e(U) is affine, so the ensemble's regression is exact and
+    the damped steps converge to the optimum of the subspace the draws span (the damping
+    falls tenfold per step taken: one undamped step would be exact at once). With N - 1 >= n
+    anomalies that is every control: the exact optimum. With fewer the error shrinks as N
+    grows (the subspace grows): the N - 1 < n case is not exact, so the test fails if the
+    step is taken in anything but the anomalies' row space with the exact prior."""
+    p = tracking_problem(H=15)  # n = 16 controls
+    u_qp = qp_optimum(p)
+    scale = np.sqrt(np.mean(u_qp ** 2))
+    n = p.horizon + 1
+    for seed in (0, 1):
+        for N in (n + 1, 3 * n):  # N - 1 = n: the smallest full ensemble; 3n: the row-space projection matters
+            plan = _plan(p, seed, ensemble=N, iterations=6)
+            np.testing.assert_allclose(plan.controls, u_qp, atol=1e-6 * scale)
+            assert plan.info["steps_taken"] == 6
+    first = _plan(p, 0, ensemble=n + 1, iterations=1).controls
+    assert np.abs(first - u_qp).max() > 0.1 * scale  # one step at lambda = 1 is damped
+    errors = [np.mean([np.sqrt(np.mean((_plan(p, s, ensemble=N, iterations=6).controls - u_qp) ** 2))
+                       for s in range(4)]) for N in (3, 6, 11)]
+    assert errors[0] > errors[1] > errors[2] > 1e-3 * scale, (errors, scale)
+
+
+def test_the_spread_is_the_posterior_spread():
+    """The transform leaves anomalies whose covariance is the posterior's in their subspace,
+    W (P + G'G)^{-1} W' with the exact prior P: with N - 1 >= n, the exact posterior
+    (A'A + Q)^{-1}, whatever `init_spread` the draws had, and after any number of iterations
+    (here 0.62-0.79 of the prior's std: the velocity is weighted so that the data inform
+    every control; a stencil would leave 1e-6, no transform the draws' spread). `relaxation`
+    g mixes C_post and the draws' C_0: g = 1 keeps the draws' spread, g = 0.5 lies between."""
+    p = dataclasses.replace(tracking_problem(H=15), state_weight=np.diag([1.0, 50.0]))
+    exact = np.sqrt(np.diag(_posterior_covariance(p)))
+    prior = np.sqrt(1.0 / p.input_weight[0, 0])
+    assert exact[:-1].max() < 0.8 * prior and exact.min() > 0.5 * prior  # informed, not collapsed
+    for init_spread in (1.0, 0.3):
+        for K in (1, 3):
+            spread = _plan(p, 0, ensemble=40, iterations=K, init_spread=init_spread).info["control_spread"][:, 0]
+            np.testing.assert_allclose(spread, exact, rtol=1e-8)
+    draws = _plan(p, 0, ensemble=40, iterations=2, relaxation=1.0, init_spread=0.3).info["control_spread"][:, 0]
+    assert np.abs(draws / (0.3 * prior) - 1).max() < 0.5 and np.abs(draws / exact - 1).min() > 0.3
+    half = _plan(p, 0, ensemble=40, iterations=2, relaxation=0.5, init_spread=0.3).info["control_spread"][:, 0]
+    assert np.all(half < exact) and np.all(half > draws)  # 0.3 prior < between < posterior, control by control
+
+
+def test_damped_steps_lower_the_objective(overtake):
+    """With barriers (overtake's first step, H = 15) every step taken lowers J (a step is
+    taken only if it does); at least one is taken, and the plan is the last one's."""
+    p = overtake.problem_at(0, overtake.x0, horizon=15)
+    for seed in (0, 1):
+        plan = _plan(p, seed, ensemble=40, iterations=5)
+        info = plan.info
+        assert info["steps_taken"] >= 1 and info["objective"] < info["objective_start"]
+        J = solvers.make("enks", scheme="iterative", ensemble=10, bound_barrier=False)
+        vs = VirtualSystem(p, J.alpha, J.beta, J.r_eta, False)
+        value = J._objective(p, vs, p.model, info["raw_controls"][:, None, :], {})[0][0]
+        np.testing.assert_allclose(value, info["objective"], rtol=1e-10)
+
+
+def test_options_names_and_refusals():
+    assert solvers.make("enks", ensemble=50, scheme="iterative").name == "enks[ensemble=50,iterations=3,scheme=iterative]"
+    planner = solvers.make("enks", ensemble=50, scheme="iterative", iterations=3)
+    assert planner.name == "enks[ensemble=50,iterations=3,scheme=iterative]" and planner.iterations == 3
+    spelled = solvers.key_options("enks", solvers.options_of("enks", scheme="iterative"))
+    assert spelled == solvers.key_options("enks", solvers.options_of("enks", scheme="iterative", iterations=3))
+    # an option of the other scheme would change nothing: refused, naming the option
+    for options, word in (({"iterations": 2}, "iterations"), ({"relaxation": 0.5}, "relaxation")):
+        with pytest.raises(ValueError, match=word):
+            solvers.make("enks", **options)
+    for options, word in (({"passes": 2}, "passes"), ({"return_covariance": True}, "return_covariance"),
+                          ({"iterations": 0}, "iterations"), ({"relaxation": 1.5}, "relaxation")):
+        with pytest.raises(ValueError, match=word):
+            solvers.make("enks", scheme="iterative", **options)
+    with pytest.raises(ValueError, match="scheme"):
+        solvers.make("enks", scheme="ienks")
+    # Algorithm 1's tuned record is Algorithm 1's: it does not apply to the iterative scheme
+    assert solvers.tuned("enks", {"scheme": "iterative"}, 60) == {}
+    assert solvers.tuned("enks", {}, 60) and solvers.tuned("enks", {}, 60) == solvers.tuned("enks", {"scheme": "sequential"}, 60)
+
+
+def test_closed_loop_overtake_and_seeds(overtake):
+    """40 steps of `overtake` at H = 20, N = 40: no rejected plan, no collision, the same
+    run for a seed and another for another seed."""
+    def run(seed):
+        return closed_loop(overtake, solvers.make("enks", horizon=20, ensemble=40, scheme="iterative"),
+                           steps=40, seed=seed, horizon=20)
+    first, again, other = run(3), run(3), run(4)
+    assert not first.failed.any() and first.obstacle_gap.min() > 0
+    np.testing.assert_array_equal(first.controls, again.controls)
+    assert not np.allclose(first.controls, other.controls)
+    assert sum(i["steps_taken"] for i in first.plan_info) > len(first.plan_info)  # more than one step per plan
+
+
+def test_rate_limited_plans_are_projected(overtake):
+    """Under rate limits the plan's changes are projected onto them, u_0 against u_prev included."""
+    p = overtake.problem_at(0, overtake.x0, horizon=15, u_prev=np.array([0.0, -0.1]))
+    p = dataclasses.replace(p, du_max=np.array([0.5, 0.04]))
+    plan = solvers.make("enks", horizon=15, ensemble=40, scheme="iterative").plan(p)
+    assert float(p.rate_excess(plan.controls).max()) <= 1e-12
+    raw = np.clip(plan.info["raw_controls"], p.u_min, p.u_max)
+    assert float(p.rate_excess(raw).max()) > 0.01  # the projection acts: the barrier alone does not hold them
