@@ -247,10 +247,10 @@ class EnKS:
 
             ((1 + lambda) P + G_k' G_k) c = -(W' blockdiag(Q) U_k + G_k' e(U_k)),
 
-        taken only if J(U_k + W c) < J(U_k) (one rollout of the mean alone); else lambda
-        grows tenfold and the step is solved again, at most LM_TRIES times, and the iterations
-        stop where none lowers J. A step taken divides lambda by ten (Chen and Oliver's
-        schedule; lambda starts at LM_START each plan). The mean's residual is its own,
+        taken only if J(U_k + W c) < J(U_k); else lambda grows tenfold and the step is solved
+        again, at most LM_TRIES times (the LM_TRIES candidates rolled out in one batch), and
+        the iterations stop where none lowers J. A step taken divides lambda by ten (Chen and
+        Oliver's schedule; lambda starts at LM_START each plan). The mean's residual is its own,
         e(U_k), not the members' average (the regression's slope is the ensemble's).
 
         Then the anomalies become those of the Gauss-Newton posterior in the subspace, the
@@ -264,8 +264,7 @@ class EnKS:
 
         U_0 is the warm start (the previous plan shifted), else zero controls. The plan is
         the last iterate, clipped to the bounds and projected onto the rate limits as
-        Algorithm 1's plan is. A plan costs K (N + 1) rollouts plus one of the mean per
-        step tried. For a linear model without barriers, e is affine and one step at
+        Algorithm 1's plan is. A plan costs K (N + 1) + K LM_TRIES rollouts. For a linear model without barriers, e is affine and one step at
         lambda -> 0 is exact in the subspace: with N - 1 >= n, the exact optimum
         (`tests/test_enks_iterative.py`)."""
         N, H, nu = self.ensemble, problem.horizon, problem.nu
@@ -302,15 +301,19 @@ class EnKS:
                 G = np.linalg.solve(C.T, (Y @ Vt.T).T).T / root  # Y V C^{-1}
                 GtG = G.T @ G
                 grad = QW.T @ U.ravel() + G.T @ E[:, 0]
-                for _ in range(LM_TRIES):
-                    c = np.linalg.solve((1.0 + lam) * P + GtG, -grad)
-                    trial = U + (W @ c).reshape(H + 1, nu)
-                    J_trial = float(self._objective(problem, vs, model, trial[:, None, :], buffers)[0][0])
-                    if J_trial < history[-1]:
-                        U, lam, steps = trial, max(lam / LM_FACTOR, LM_MIN), steps + 1
-                        history.append(J_trial)
-                        break
-                    lam *= LM_FACTOR
+                # the steps at lambda, 10 lambda, ... in one batched rollout; the first that lowers J is
+                # taken (what trying them one by one would take, at one rollout's cost)
+                dampings = lam * LM_FACTOR ** np.arange(LM_TRIES)
+                trials = np.stack([U + (W @ np.linalg.solve((1.0 + d) * P + GtG, -grad)).reshape(H + 1, nu)
+                                   for d in dampings], axis=1)  # (H+1, LM_TRIES, nu)
+                J_trials = self._objective(problem, vs, model, trials, buffers)[0]
+                lower = np.flatnonzero(J_trials < history[-1])
+                if lower.size:
+                    i = int(lower[0])
+                    U, lam, steps = trials[:, i], max(dampings[i] / LM_FACTOR, LM_MIN), steps + 1
+                    history.append(float(J_trials[i]))
+                else:
+                    lam = dampings[-1] * LM_FACTOR
                 lam_post, vec = np.linalg.eigh(P + GtG)
                 C = (1.0 - self.relaxation) * ((vec / np.sqrt(lam_post)) @ vec.T) + self.relaxation * C0
                 if len(history) < k + 2:  # no step lowered J: U is where the ensemble cannot improve it
