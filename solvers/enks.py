@@ -38,6 +38,7 @@ def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarra
 
 
 SCHEMES = ("sequential", "iterative")
+LOCALISATIONS = ("none", "causal")
 ITERATIONS = 3  # the iterative scheme's default K
 SUBSPACE_RCOND = 1e-10  # singular values of the anomalies below this fraction of the largest span nothing
 # the iterative scheme's Levenberg-Marquardt damping (Chen and Oliver 2013): its start each
@@ -108,6 +109,11 @@ class EnKS:
                        prior's anomalies (RTPP, Zhang, Snyder and Sun, MWR 2004): T = (1 - g)
                        T_post + g I, so the spread stays at least g times the prior's; 0: the
                        IEnKS's transform, 1: the prior's anomalies throughout.
+    localisation:      the iterative scheme's: "none" (the step in the draws' span, every
+                       sensitivity from one regression) or "causal" (localisation in time:
+                       the residuals of step t regressed on u_0..u_t alone, `_causal_regression`,
+                       and the step taken in every control's coordinates, so that it may leave
+                       the draws' span when N - 1 < n).
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
@@ -119,6 +125,7 @@ class EnKS:
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, fixed_draws: bool = False,
                  scheme: str = "sequential", iterations: int | None = None, relaxation: float = 0.0,
+                 localisation: str = "none",
                  dtype: str = "float64",
                  return_covariance: bool = False):
         check_integer("enks", "ensemble", ensemble, 2)
@@ -126,7 +133,8 @@ class EnKS:
         if scheme not in SCHEMES:
             raise ValueError(f"enks: scheme must be one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
         if scheme == "sequential":
-            for key, value, default in (("iterations", iterations, None), ("relaxation", relaxation, 0.0)):
+            for key, value, default in (("iterations", iterations, None), ("relaxation", relaxation, 0.0),
+                                        ("localisation", localisation, "none")):
                 if value != default:
                     raise ValueError(f"enks: {key}={value!r} is the iterative scheme's; the sequential "
                                      "scheme (Algorithm 1) takes passes")
@@ -136,6 +144,9 @@ class EnKS:
             check_number("enks", "relaxation", relaxation, strict=False)
             if not 0.0 <= relaxation <= 1.0:
                 raise ValueError(f"enks: relaxation must be in [0, 1], got {relaxation!r}")
+            if localisation not in LOCALISATIONS:
+                raise ValueError(f"enks: localisation must be one of {', '.join(map(repr, LOCALISATIONS))}, "
+                                 f"got {localisation!r}")
             for key, value, default in (("passes", passes, 1), ("return_covariance", return_covariance, False)):
                 if value != default:
                     raise ValueError(f"enks: {key}={value!r} is the sequential scheme's; scheme='iterative' "
@@ -148,13 +159,14 @@ class EnKS:
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.dtype = int(passes), dtype
         self.scheme, self.iterations = scheme, None if iterations is None else int(iterations)
-        self.relaxation = float(relaxation)
+        self.relaxation, self.localisation = float(relaxation), localisation
         self.return_covariance = check_flag("enks", "return_covariance", return_covariance)
         self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, fixed_draws=self.fixed_draws, scheme=self.scheme,
-                                iterations=self.iterations, relaxation=self.relaxation, dtype=self.dtype)
+                                iterations=self.iterations, relaxation=self.relaxation,
+                                localisation=self.localisation, dtype=self.dtype)
         self._models = {}
         self.reset(0)
 
@@ -281,15 +293,21 @@ class EnKS:
         W, s, Vt = np.linalg.svd(draws.reshape(N, n).T / root, full_matrices=False)  # S_0 = W diag(s) V'
         keep = s > SUBSPACE_RCOND * s[0]
         W, s, Vt = W[:, keep], s[keep], Vt[keep]
-        QW = q_times(W)
-        P = W.T @ QW  # the exact prior's precision in the subspace's coordinates c
         C0 = np.diag(s)
-        C = C0
+        S0 = W @ C0 @ Vt  # the draws' anomalies (n, N)
+        local = self.localisation == "causal"
+        if local:  # the step in every control's coordinates, with the sensitivities regressed per step
+            basis = np.eye(n)
+            Q_root = np.linalg.cholesky(Q).T  # Q_root' Q_root = Q
+        else:  # the step in the draws' span, coordinates c with du = W c
+            basis = W
+        QB = q_times(basis)
+        P = basis.T @ QB  # the exact prior's precision in the step's coordinates
+        C, S = C0, S0
         U = np.zeros((H + 1, nu)) if problem.warm_start is None else problem.warm_start.astype(np.float64)
         buffers, history, lam, steps = {}, [], LM_START, 0
         with np.errstate(all="ignore"):
             for k in range(self.iterations):
-                S = W @ C @ Vt
                 members = np.concatenate(
                     [U[:, None, :], U[:, None, :] + root * S.reshape(H + 1, nu, N).transpose(0, 2, 1)], axis=1)
                 J, E = self._objective(problem, vs, model, members, buffers)
@@ -298,13 +316,16 @@ class EnKS:
                 if not np.all(np.isfinite(E)):
                     break
                 Y = E[:, 1:] - E[:, 1:].mean(axis=1, keepdims=True)
-                G = np.linalg.solve(C.T, (Y @ Vt.T).T).T / root  # Y V C^{-1}
+                if local:
+                    G = _causal_regression(Y / root, S, vs.size, nu)
+                else:
+                    G = np.linalg.solve(C.T, (Y @ Vt.T).T).T / root  # Y S^+ in the coordinates c: Y V C^{-1}
                 GtG = G.T @ G
-                grad = QW.T @ U.ravel() + G.T @ E[:, 0]
+                grad = QB.T @ U.ravel() + G.T @ E[:, 0]
                 # the steps at lambda, 10 lambda, ... in one batched rollout; the first that lowers J is
                 # taken (what trying them one by one would take, at one rollout's cost)
                 dampings = lam * LM_FACTOR ** np.arange(LM_TRIES)
-                trials = np.stack([U + (W @ np.linalg.solve((1.0 + d) * P + GtG, -grad)).reshape(H + 1, nu)
+                trials = np.stack([U + (basis @ np.linalg.solve((1.0 + d) * P + GtG, -grad)).reshape(H + 1, nu)
                                    for d in dampings], axis=1)  # (H+1, LM_TRIES, nu)
                 J_trials = self._objective(problem, vs, model, trials, buffers)[0]
                 lower = np.flatnonzero(J_trials < history[-1])
@@ -315,7 +336,13 @@ class EnKS:
                 else:
                     lam = dampings[-1] * LM_FACTOR
                 lam_post, vec = np.linalg.eigh(P + GtG)
-                C = (1.0 - self.relaxation) * ((vec / np.sqrt(lam_post)) @ vec.T) + self.relaxation * C0
+                post_root = (vec / np.sqrt(lam_post)) @ vec.T  # (P + G'G)^{-1/2}
+                if local:  # the draws, whitened by the prior and coloured by the posterior
+                    whitened = (Q_root @ S0.reshape(H + 1, nu, N)).reshape(n, N) / self.init_spread
+                    S = (1.0 - self.relaxation) * (post_root @ whitened) + self.relaxation * S0
+                else:
+                    C = (1.0 - self.relaxation) * post_root + self.relaxation * C0
+                    S = W @ C @ Vt
                 if len(history) < k + 2:  # no step lowered J: U is where the ensemble cannot improve it
                     break
         raw = np.array(U, dtype=np.float64)
@@ -323,7 +350,6 @@ class EnKS:
             raise FloatingPointError("enks: the iterative smoother's objective became non-finite "
                                      "(the model or a constraint returned NaN or inf)")
         self._previous = None
-        S = W @ C @ Vt
         spread = np.sqrt((S ** 2).sum(axis=1)).reshape(H + 1, nu)  # the members' std of every control
         controls = limit_rates(problem, raw)
         return Plan.from_controls(problem, controls, raw_controls=raw, measurements=vs.size,
@@ -462,6 +488,23 @@ class EnKS:
         ensemble = blocks[..., nx:].transpose(1, 0, 2).copy() if keep else None
         return controls.mean(axis=0), ensemble, controls[:, 1] if H >= 1 else controls[:, 0], info
 
+
+
+def _causal_regression(Y: np.ndarray, S: np.ndarray, m: int, nu: int) -> np.ndarray:
+    """The sensitivities G (M, n) of the residuals to the controls, regressed step by step on
+    the controls that can move them: the m rows of step t on the anomalies of u_0..u_t alone,
+    G_t = Y_t S_{0..t}^+ (least squares, the minimum-norm solution where N - 1 < (t+1) nu),
+    and zero on u_{t+1}.. (x_t depends on u_0..u_{t-1}, the rate rows on u_{t-1}, u_t).
+    Y: (M, N) residual anomalies, M = (H+1) m, rows step by step; S: (n, N) control anomalies,
+    n = (H+1) nu; both scaled alike. Localisation in time, the ensemble smoother's analogue of
+    distance-based localisation in space: no sample correlation with a future control is kept."""
+    H1 = S.shape[0] // nu
+    G = np.zeros((H1 * m, H1 * nu))
+    for t in range(H1):
+        k = (t + 1) * nu
+        rows = slice(t * m, (t + 1) * m)
+        G[rows, :k] = np.linalg.lstsq(S[:k].T, Y[rows].T, rcond=None)[0].T
+    return G
 
 
 def _solve(P: np.ndarray, rhs: np.ndarray, members: int) -> np.ndarray:

@@ -135,3 +135,30 @@ def test_rate_limited_plans_are_projected(overtake):
     assert float(p.rate_excess(plan.controls).max()) <= 1e-12
     raw = np.clip(plan.info["raw_controls"], p.u_min, p.u_max)
     assert float(p.rate_excess(raw).max()) > 0.01  # the projection acts: the barrier alone does not hold them
+
+
+def test_causal_localisation_regresses_each_step_on_its_past():
+    """`localisation="causal"`: on the linear problem the per-step regression recovers the
+    true sensitivities, which are zero on every later control, so the steps reach the exact
+    optimum as soon as each step's past is spanned; with N - 1 < n the localised step, which
+    may leave the draws' span, is closer to the optimum than the global one; and
+    `_causal_regression` keeps no sensitivity to a future control."""
+    from solvers.enks import _causal_regression
+
+    p = tracking_problem(H=15)
+    u_qp = qp_optimum(p)
+    scale = np.sqrt(np.mean(u_qp ** 2))
+    n = p.horizon + 1
+    plan = _plan(p, 0, ensemble=n + 1, iterations=6, localisation="causal")
+    np.testing.assert_allclose(plan.controls, u_qp, atol=1e-6 * scale)
+    errors = {loc: np.mean([np.sqrt(np.mean((_plan(p, s, ensemble=8, iterations=6, localisation=loc).controls
+                                             - u_qp) ** 2)) for s in range(4)]) for loc in ("none", "causal")}
+    assert errors["causal"] < 0.75 * errors["none"], errors  # measured: 0.24 against 0.40 of the optimum's scale
+    rng = np.random.default_rng(0)
+    G = _causal_regression(rng.standard_normal((4 * 3, 10)), rng.standard_normal((4 * 2, 10)), 3, 2)
+    for t in range(4):
+        assert np.all(G[t * 3:(t + 1) * 3, (t + 1) * 2:] == 0) and np.any(G[t * 3:(t + 1) * 3, :(t + 1) * 2] != 0)
+    with pytest.raises(ValueError, match="localisation"):
+        solvers.make("enks", localisation="causal")
+    with pytest.raises(ValueError, match="localisation"):
+        solvers.make("enks", scheme="iterative", localisation="gaspari")

@@ -108,3 +108,21 @@ def test_tuning_eval_pairs_tuned_and_code_defaults_per_seed(store, tmp_path, mon
     assert row[6].strip().startswith(f"{np.mean([costs['enks', 'tuned', k] for k in (0, 1)]):,.1f} [")
     ieks = next(line for line in path.read_text().splitlines() if line.startswith("| `ieks` | 10 |")).split("|")
     assert ieks[7].strip() == "same settings"  # its record keeps the code defaults: one run, not a measured +0.0
+
+
+def test_stored_table_names_the_iterative_scheme_apart(store, tmp_path):
+    """`paper_figures.stored_table` on a store with Algorithm 1 and the iterative scheme: two
+    rows under two labels (the iterative rows never carry Algorithm 1's), paired with Ipopt."""
+    from enkmp.sweep import run_sweep
+    from paper_figures.common import spec
+    from paper_figures import stored_table
+
+    specs = [spec("ipopt", 10, None, 5), spec("enks", 10, 20, 5),
+             spec("enks", 10, 20, 5, options={"scheme": "iterative"}),
+             spec("enks", 10, 20, 5, seed=1, options={"scheme": "iterative"})]
+    run_sweep(specs, store, workers=1, progress=False)
+    stored_table.main(["--db", str(store.path), "--out", str(tmp_path)])
+    text = (tmp_path / "table.md").read_text()
+    assert "| EnKS (N = 20) |" in text and "| EnKS iterative, K = 3 (N = 20) | 2 |" in text
+    iterative = next(line for line in text.splitlines() if "EnKS iterative" in line).split("|")
+    assert iterative[5].strip() != "---"  # paired with Ipopt's run

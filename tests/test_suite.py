@@ -205,12 +205,14 @@ def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
     with ResultsStore(tmp_path / "r.db") as store:
         runs = suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
                                store=store, steps=10, progress=False)
-        # ipopt in both forms (hard, and slacked: the gradient planners' two practices), enks once
-        assert len(runs) == 3 and {r.spec.steps for r in runs} == {10}
-        assert [r.spec.options.get("slack", 0.0) for r in runs] == [0.0, suite.SLACK_WEIGHT, 0.0]
+        # ipopt in both forms (hard, and slacked: the gradient planners' two practices), enks in
+        # both schemes (Algorithm 1, and the iterative smoother: a row of its own)
+        assert len(runs) == 4 and {r.spec.steps for r in runs} == {10}
+        assert [r.spec.options.get("slack", 0.0) for r in runs] == [0.0, suite.SLACK_WEIGHT, 0.0, 0.0]
+        assert [r.spec.options.get("scheme") for r in runs] == [None, None, None, "iterative"]
         assert suite.run_suite(["ipopt", "enks"], entries, variants=1, seeds=1, horizons=(10,), ensembles=(20,),
                                store=store, steps=10, progress=False) == runs  # nothing runs again
-        assert len(store.runs()) == 3
+        assert len(store.runs()) == 4
         records, times = suite.suite_records(runs, store)
         stored = {suite.planner_label(r["config"]["planner"], r["config"]["planner_options"]): r for r in store.runs()}
         costs = {label: r["total_cost"] for label, r in stored.items()}
@@ -224,8 +226,8 @@ def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
         assert (r["clean"], r["rejected"]) == (int(row["failures"] == 0), row["failures"]) and "success" not in r
     rows = suite.suite_rows(records, times)
     assert [(r["entry"], r["planner"]) for r in rows] == [
-        ("cut_in", "ipopt"), ("cut_in", "ipopt+slack"), ("cut_in", "enks[N=20]"),
-        ("all", "ipopt"), ("all", "ipopt+slack"), ("all", "enks[N=20]")]
+        ("cut_in", "ipopt"), ("cut_in", "ipopt+slack"), ("cut_in", "enks[N=20]"), ("cut_in", "enks+iterative[N=20]"),
+        ("all", "ipopt"), ("all", "ipopt+slack"), ("all", "enks[N=20]"), ("all", "enks+iterative[N=20]")]
     assert rows[2]["ratio_median"] == pytest.approx(costs["enks"] / costs["ipopt"])
     assert rows[2]["rejected_mean"] == stored["enks"]["failures"] and rows[2]["clean"] == by["enks"]["clean"]
     md, tex = suite.markdown(rows), suite.latex(rows)
@@ -247,11 +249,12 @@ def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
     assert "--families" in err and "nope" in err and len(err.strip().splitlines()) == 1
 
 
-def test_the_suite_gives_ipopt_a_real_time_budget_and_no_one_else_options():
+def test_the_suite_gives_ipopt_a_real_time_budget_and_enks_its_iterative_row_and_no_one_else_options():
     specs = suite.suite_specs(["ipopt", "enks", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3)
     options = {suite.planner_label(r.spec.planner, r.spec.options): r.spec.options for r in specs}
     assert options == {"ipopt": {"max_cpu_time": 1.0}, "ipopt+slack": {"max_cpu_time": 1.0, "slack": suite.SLACK_WEIGHT},
-                       "enks": {}, "sqp_rti": {}, "sqp_rti+slack": {"slack": suite.SLACK_WEIGHT}}
+                       "enks": {}, "enks+iterative": {"scheme": "iterative"},
+                       "sqp_rti": {}, "sqp_rti+slack": {"slack": suite.SLACK_WEIGHT}}
     hard_only = suite.suite_specs(["ipopt", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3, slacked=False)
     assert [r.spec.options for r in hard_only] == [{"max_cpu_time": 1.0}, {}]
     # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
