@@ -77,6 +77,10 @@ SUITE_OPTIONS = {"ipopt": {"max_cpu_time": 1.0}}
 # is to hard Ipopt's (scripts/slack_forms.py pairs each form with its own hard form).
 SLACKED = ("ipopt", "sqp_rti")
 SLACK_WEIGHT = 1e4
+# Variants the suite runs beside a planner's default, on every entry, each its own row
+# "<planner>+<value>,...": enks's iterative ensemble smoother (issue 23) beside Algorithm 1,
+# so the suite shows it where the local methods fail. It costs about 3x Algorithm 1 per step.
+VARIANTS = {"enks": ({"scheme": "iterative"},)}
 SUITE = (
     SuiteEntry("overtake", "overtake"),
     SuiteEntry("s_bend", "s_bend"),
@@ -220,15 +224,28 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS,
 
 
 def forms(planner: str, slacked: bool = True) -> list[dict]:
-    """The option sets a planner runs with in the suite: its `SUITE_OPTIONS`, and for the
-    planners in `SLACKED` (when `slacked`) the same with ``slack = SLACK_WEIGHT``."""
+    """The option sets a planner runs with in the suite: its `SUITE_OPTIONS`, for the
+    planners in `SLACKED` (when `slacked`) the same with ``slack = SLACK_WEIGHT``, and its
+    `VARIANTS`."""
     base = dict(SUITE_OPTIONS.get(planner, {}))
-    return [base] + ([dict(base, slack=SLACK_WEIGHT)] if slacked and planner in SLACKED else [])
+    return ([base] + ([dict(base, slack=SLACK_WEIGHT)] if slacked and planner in SLACKED else [])
+            + [dict(base, **variant) for variant in VARIANTS.get(planner, ())])
 
 
 def planner_label(planner: str, options: dict) -> str:
-    """The planner's name in the suite's rows: ``ipopt``, or ``ipopt+slack`` for its slacked form."""
-    return planner + ("+slack" if options.get("slack", 0) > 0 else "")
+    """The planner's name in the suite's rows: ``ipopt``, ``ipopt+slack`` for its slacked form,
+    ``enks+iterative`` for enks's iterative scheme (with its other non-default options after
+    it, ``enks+iterative,relaxation=0.3``, so two variants never share a row)."""
+    label = planner + ("+slack" if options.get("slack", 0) > 0 else "")
+    if options.get("scheme") == "iterative":
+        import solvers
+
+        defaults = solvers.key_options(planner, solvers.options_of(planner, scheme="iterative"))
+        given = solvers.key_options(planner, dict(options))
+        extras = [f"{k}={v}" for k, v in sorted(given.items())
+                  if k not in ("scheme", "ensemble") and k in defaults and v != defaults[k]]
+        label += "+iterative" + "".join("," + e for e in extras)
+    return label
 
 
 def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,

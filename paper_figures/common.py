@@ -60,6 +60,14 @@ def label(record: dict) -> str:
              "random_shooting": "Random shooting", "sqp_rti": "SQP-RTI (OSQP)",
              "ieks": "IEKS (Gauss-Newton smoother)"}
     name = names.get(planner, planner)
+    options = record["config"].get("planner_options", {})
+    if planner == "enks" and options.get("scheme") == "iterative":  # not Algorithm 1: never its label
+        extras = [f"K = {options.get('iterations') or 3}"]
+        if options.get("relaxation"):
+            extras.append(f"relaxation {options['relaxation']:g}")
+        if options.get("localisation", "none") != "none":
+            extras.append(f"{options['localisation']} localisation")
+        name = "IES-LM, " + ", ".join(extras)
     return name if N is None else f"{name} (N = {N})"
 
 

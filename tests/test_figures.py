@@ -123,6 +123,6 @@ def test_stored_table_names_the_iterative_scheme_apart(store, tmp_path):
     run_sweep(specs, store, workers=1, progress=False)
     stored_table.main(["--db", str(store.path), "--out", str(tmp_path)])
     text = (tmp_path / "table.md").read_text()
-    assert "| EnKS (N = 20) |" in text and "| EnKS iterative, K = 3 (N = 20) | 2 |" in text
-    iterative = next(line for line in text.splitlines() if "EnKS iterative" in line).split("|")
+    assert "| EnKS (N = 20) |" in text and "| IES-LM, K = 3 (N = 20) | 2 |" in text
+    iterative = next(line for line in text.splitlines() if "IES-LM" in line).split("|")
     assert iterative[5].strip() != "---"  # paired with Ipopt's run
