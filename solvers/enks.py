@@ -276,9 +276,16 @@ class EnKS:
 
         U_0 is the warm start (the previous plan shifted), else zero controls. The plan is
         the last iterate, clipped to the bounds and projected onto the rate limits as
-        Algorithm 1's plan is. A plan costs K (N + 1) + K LM_TRIES rollouts. For a linear model without barriers, e is affine and one step at
-        lambda -> 0 is exact in the subspace: with N - 1 >= n, the exact optimum
-        (`tests/test_enks_iterative.py`)."""
+        Algorithm 1's plan is. A plan costs at most K (N + 1) + K LM_TRIES rollouts (fewer
+        where no step lowers J and the iterations stop). For a linear model without barriers,
+        e is affine and the damped steps converge to the optimum of the subspace: with
+        N - 1 >= n, the exact optimum (`tests/test_enks_iterative.py`).
+
+        With `localisation="causal"` the sensitivities come from `_causal_regression` (G, M x n,
+        each step's rows regressed on its past controls), the step is taken in every control's
+        coordinates (P = blockdiag(Q)), and the next anomalies are the draws whitened by the
+        prior and coloured by (P + G'G)^{-1/2}: their covariance is that posterior's in
+        expectation over the draws, exactly so only when N - 1 >= n."""
         N, H, nu = self.ensemble, problem.horizon, problem.nu
         n = (H + 1) * nu
         model = self._model(problem.model)
