@@ -1,7 +1,7 @@
 """Table I's layout for every run a results store holds on one scenario: a variant's rows
 beside Ipopt's, from a sweep file's store (e.g. ``sweeps/enks_iterative.toml``).
 
-    python -m paper_figures.stored_table --db enks_iterative.db [--scenario overtake] [--out DIR]
+    python -m paper_figures.stored_table --db enks_iterative.db [--db more.db ...] [--scenario overtake] [--out DIR]
 
 Rows group by H and planner configuration; the cost change is paired per seed with Ipopt's
 run at the same H in the same store (none: no change column). Times are each row's first
@@ -16,8 +16,10 @@ from pathlib import Path
 from paper_figures.table1 import latex, markdown, rows
 
 
-def table(store, scenario: str = "overtake") -> list[dict]:
-    records = [r for r in store.runs() if r["scenario"] == scenario]
+def table(stores, scenario: str = "overtake") -> list[dict]:
+    """The rows of every run the stores (one, or a list) hold on `scenario`."""
+    stores = stores if isinstance(stores, (list, tuple)) else [stores]
+    records = [r for store in stores for r in store.runs() if r["scenario"] == scenario]
     if not records:
         raise ValueError(f"stored_table: the store has no run on scenario {scenario!r}")
     first = {}
@@ -31,14 +33,19 @@ def main(argv=None):
     from enkmp.store import ResultsStore
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--db", required=True, help="results store")
+    parser.add_argument("--db", required=True, action="append", help="results store (again for more)")
     parser.add_argument("--scenario", default="overtake")
     parser.add_argument("--out", default=None, help="folder for table.md and table.tex")
     args = parser.parse_args(argv)
-    if not Path(args.db).is_file():
-        parser.error(f"--db: no such file {args.db!r}")
-    with ResultsStore(args.db) as store:
-        rows_ = table(store, args.scenario)
+    for db in args.db:
+        if not Path(db).is_file():
+            parser.error(f"--db: no such file {db!r}")
+    stores = [ResultsStore(db) for db in args.db]
+    try:
+        rows_ = table(stores, args.scenario)
+    finally:
+        for store in stores:
+            store.close()
     text = markdown(rows_)
     if args.out:
         out = Path(args.out)
