@@ -67,9 +67,9 @@ class EnKS:
     u_t - u_{t-1}: at step t each member's predicted measurement uses its own u_{t-1} as it
     stands after the update at t-1 (u_prev at t = 0), and the update at t, like every
     update, corrects the whole stacked trajectory, u_{t-1} included, with sample statistics
-    alone. The plan is clipped to the bounds only; nothing projects it onto the rate
-    limits, so a plan may break them where the barrier does not hold (one pass at a small
-    N often does; ES-MDA passes help).
+    alone. The barrier alone may leave the smoothed mean breaking them (one pass at a small
+    N often does; ES-MDA passes help), so the plan is then projected onto them
+    (`solvers.limit_rates`), as said above; ``raw_controls`` keeps the mean before it.
 
     Two exact shortcuts keep the default path at a few small matrix products per step:
     past blocks never feed the future, so only the newest [x_t; u_t] is updated in full
