@@ -312,7 +312,7 @@ class EnKS:
         P = basis.T @ QB  # the exact prior's precision in the step's coordinates
         C, S = C0, S0
         U = np.zeros((H + 1, nu)) if problem.warm_start is None else problem.warm_start.astype(np.float64)
-        buffers, history, lam, steps = {}, [], LM_START, 0
+        buffers, history, lam, steps, nonfinite = {}, [], LM_START, 0, 0
         with np.errstate(all="ignore"):
             for k in range(self.iterations):
                 members = np.concatenate(
@@ -320,7 +320,8 @@ class EnKS:
                 J, E = self._objective(problem, vs, model, members, buffers)
                 if k == 0:
                     history.append(float(J[0]))
-                if not np.all(np.isfinite(E)):
+                if not np.all(np.isfinite(E)):  # a member left the model's range: no regression from it
+                    nonfinite = int((~np.isfinite(E)).any(axis=0).sum())
                     break
                 Y = E[:, 1:] - E[:, 1:].mean(axis=1, keepdims=True)
                 if local:
@@ -360,7 +361,8 @@ class EnKS:
         spread = np.sqrt((S ** 2).sum(axis=1)).reshape(H + 1, nu)  # the members' std of every control
         controls = limit_rates(problem, raw)
         return Plan.from_controls(problem, controls, raw_controls=raw, measurements=vs.size,
-                                  iterations=self.iterations, steps_taken=steps, objective=history[-1],
+                                  iterations=self.iterations, steps_taken=steps, nonfinite_members=nonfinite,
+                                  objective=history[-1],
                                   objective_start=history[0], damping=lam, u0_spread=spread[0], control_spread=spread,
                                   raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
 

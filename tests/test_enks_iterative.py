@@ -162,3 +162,48 @@ def test_causal_localisation_regresses_each_step_on_its_past():
         solvers.make("enks", localisation="causal")
     with pytest.raises(ValueError, match="localisation"):
         solvers.make("enks", scheme="iterative", localisation="gaspari")
+
+
+def _planar_problem(H=8):
+    """Two double integrators (x and y) with coupled inputs: nu = 2, a non-diagonal Q, so the
+    (H+1, nu) orderings, the block-diagonal prior and the causal blocks meet an exact answer."""
+    from conftest import LinearModel
+    from solvers import Problem
+
+    dt = 0.1
+    A = np.kron(np.eye(2), [[1, dt], [0, 1]])
+    B = np.kron(np.eye(2), [[0.5 * dt * dt], [dt]])
+    ref = np.zeros((H + 1, 4))
+    ref[:, 0], ref[:, 2] = 1.0, -0.5
+    return Problem(model=LinearModel(A, B, dt), x0=np.zeros(4), reference=ref, state_weight=np.diag([1.0, 0.1, 2.0, 0.1]),
+                   input_weight=np.array([[0.5, 0.2], [0.2, 0.3]]), u_min=np.full(2, -1e3), u_max=np.full(2, 1e3))
+
+
+@pytest.mark.parametrize("localisation", ["none", "causal"])
+def test_two_inputs_and_a_coupled_prior_meet_the_exact_answers(localisation):
+    p = _planar_problem()
+    u_qp = qp_optimum(p)
+    n = (p.horizon + 1) * p.nu
+    plan = _plan(p, 0, ensemble=n + 1, iterations=6, localisation=localisation)
+    np.testing.assert_allclose(plan.controls, u_qp, atol=1e-6 * np.abs(u_qp).max())
+    if localisation == "none":  # the subspace transform is exact with N - 1 >= n
+        exact = np.sqrt(np.diag(_posterior_covariance(p))).reshape(p.horizon + 1, p.nu)
+        np.testing.assert_allclose(plan.info["control_spread"], exact, rtol=1e-8)
+
+
+def test_a_member_the_model_cannot_take_stops_the_iterations_and_says_so():
+    """A model that returns NaN beyond |u| > 50 (a member far out in the prior's tail when
+    the prior is wide): the plan keeps the last good iterate and counts the members."""
+    p = tracking_problem(H=10, input_weight=1e-4)  # prior std 100
+
+    class Fragile:
+        nx, nu, dt = 2, 1, 0.1
+
+        def step(self, x, u):
+            bad = np.abs(np.asarray(u)[..., 0]) > 50
+            return np.where(bad[..., None], np.nan, p.model.step(x, u))
+
+    q = dataclasses.replace(p, model=Fragile())
+    plan = _plan(q, 0, ensemble=20, iterations=3)
+    assert plan.info["nonfinite_members"] > 0 and plan.info["steps_taken"] == 0
+    np.testing.assert_array_equal(plan.controls, np.zeros_like(plan.controls))  # the start, untouched
