@@ -230,10 +230,7 @@ class EnKS:
             self._previous = None
             raise FloatingPointError("enks: the ensemble became non-finite (the model or a constraint returned NaN or inf)")
         self._previous = u1
-        controls = limit_rates(problem, raw)  # the bounds' clip; under rate limits, projected onto them too
-        info.update(raw_controls=raw, measurements=m, passes=self.passes,
-                    raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
-        return Plan.from_controls(problem, controls, **info)
+        return _plan_from_mean(problem, raw, measurements=m, passes=self.passes, **info)
 
     def _plan_iterative(self, problem: Problem, vs: VirtualSystem) -> Plan:
         """The iterative ensemble smoother (``scheme="iterative"``) of the virtual system over
@@ -306,6 +303,7 @@ class EnKS:
         if local:  # the step in every control's coordinates, with the sensitivities regressed per step
             basis = np.eye(n)
             Q_root = np.linalg.cholesky(Q).T  # Q_root' Q_root = Q
+            whitened = (Q_root @ S0.reshape(H + 1, nu, N)).reshape(n, N) / self.init_spread  # the draws, whitened by the prior
         else:  # the step in the draws' span, coordinates c with du = W c
             basis = W
         QB = q_times(basis)
@@ -345,8 +343,7 @@ class EnKS:
                     lam = dampings[-1] * LM_FACTOR
                 lam_post, vec = np.linalg.eigh(P + GtG)
                 post_root = (vec / np.sqrt(lam_post)) @ vec.T  # (P + G'G)^{-1/2}
-                if local:  # the draws, whitened by the prior and coloured by the posterior
-                    whitened = (Q_root @ S0.reshape(H + 1, nu, N)).reshape(n, N) / self.init_spread
+                if local:  # the whitened draws coloured by the posterior
                     S = (1.0 - self.relaxation) * (post_root @ whitened) + self.relaxation * S0
                 else:
                     C = (1.0 - self.relaxation) * post_root + self.relaxation * C0
@@ -359,12 +356,9 @@ class EnKS:
                                      "(the model or a constraint returned NaN or inf)")
         self._previous = None
         spread = np.sqrt((S ** 2).sum(axis=1)).reshape(H + 1, nu)  # the members' std of every control
-        controls = limit_rates(problem, raw)
-        return Plan.from_controls(problem, controls, raw_controls=raw, measurements=vs.size,
-                                  iterations=self.iterations, steps_taken=steps, nonfinite_members=nonfinite,
-                                  objective=history[-1],
-                                  objective_start=history[0], damping=lam, u0_spread=spread[0], control_spread=spread,
-                                  raw_bound_violation=float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0)))
+        return _plan_from_mean(problem, raw, measurements=vs.size, iterations=self.iterations, steps_taken=steps,
+                               nonfinite_members=nonfinite, objective=history[-1], objective_start=history[0],
+                               damping=lam, u0_spread=spread[0], control_spread=spread)
 
     def _objective(self, problem, vs, model, controls, buffers):
         """J (B,) and the whitened residuals e (M, B) of B control trajectories (H+1, B, nu),
@@ -497,6 +491,14 @@ class EnKS:
         ensemble = blocks[..., nx:].transpose(1, 0, 2).copy() if keep else None
         return controls.mean(axis=0), ensemble, controls[:, 1] if H >= 1 else controls[:, 0], info
 
+
+
+def _plan_from_mean(problem: Problem, raw: np.ndarray, **info) -> Plan:
+    """The plan from a smoother's mean controls `raw`: clipped to the bounds and, under rate
+    limits, projected onto them (`solvers.limit_rates`); ``raw_controls`` and how far `raw`
+    left the bounds go into its info beside `info`."""
+    violation = float(np.maximum(raw - problem.u_max, problem.u_min - raw).max(initial=0.0))
+    return Plan.from_controls(problem, limit_rates(problem, raw), raw_controls=raw, raw_bound_violation=violation, **info)
 
 
 def _causal_regression(Y: np.ndarray, S: np.ndarray, m: int, nu: int) -> np.ndarray:
