@@ -93,8 +93,8 @@ def _lane_ttc(states: np.ndarray, scenario, obstacles, behind: bool) -> float | 
     obs = realized_obstacles(scenario, len(states), obstacles)  # (T+1, M, 4)
     s_ego, n_ego = road.project(states[:, :2])
     s_v, n_v = road.project(obs[..., :2])
-    lane = np.clip(np.floor(n_ego / road.lane_width + road.lanes / 2), 0, road.lanes - 1)
-    in_lane = scenario.occupies(n_v, lane[:, None])
+    lane = road.lane_at(s_ego, n_ego)
+    in_lane = scenario.occupies(n_v, lane[:, None], s_v)
     near = in_lane & ((s_v < s_ego[:, None]) if behind else (s_v > s_ego[:, None]))
     if not near.any():
         return None

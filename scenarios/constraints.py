@@ -73,30 +73,56 @@ class CollisionConstraint(AffineFeatureConstraint):
 
 class RoadBoundaryConstraint(AffineFeatureConstraint):
     """Eq. (4), d_B(x) <= L: the ego centre's lateral offset e from the road centre line
-    stays within +-(half road width - half ego width). Two outputs: e - e_max, -e_max - e.
+    stays within the corridor less half the ego's width, lower_t <= e <= upper_t. Two
+    outputs: e - upper, lower - e.
 
     anchors: (H+1, 5) the `scenarios.road.Road.anchor` (x0, y0, cos th0, sin th0, kappa)
              of the road segment that holds the reference waypoint at each step t = 0..H.
-    e_max:   the largest allowed |e| (m).
+    upper:   the largest allowed e (m): a scalar, or (H+1,) per step.
+    lower:   the smallest allowed e (m), scalar or (H+1,); -upper by default (a road of
+             equal lanes, |e| <= e_max).
+    slopes:  (H+1, 2) optional d(lower, upper)/ds at each step's waypoint, for a corridor
+             whose edges move with the arc length s; with it, `points` (H+1, 2), the
+             waypoints. The bounds are then the first-order expansions
+             lower_t + slope (b - b_t), with b the position's coordinate along the anchor's
+             start tangent and b_t the waypoint's: affine in the position, so they are two
+             more affine features and the constraint stays smooth in all three forms. Without
+             slopes the bounds are constant over each step.
     """
 
     ng = 2
-    baked = ("e_max",)  # what from_features reads besides F, f (structure_token)
+    baked = ()  # from_features reads nothing but F, f (structure_token): the bounds are features
 
-    def __init__(self, anchors: np.ndarray, e_max: float):
+    def __init__(self, anchors: np.ndarray, upper, lower=None, slopes=None, points=None):
         anchors = np.asarray(anchors, dtype=float)
         x0, y0, c, s, kappa = anchors.T
-        # features [a, b, kappa]: across (a = c dy - s dx) and along (b = c dx + s dy) the
-        # segment's start tangent, and its curvature as a constant feature
+        upper = np.broadcast_to(np.asarray(upper, dtype=float), c.shape)
+        lower = -upper if lower is None else np.broadcast_to(np.asarray(lower, dtype=float), c.shape)
         zero = np.zeros_like(c)
-        Wx, Wy = np.stack([-s, c, zero], -1), np.stack([c, s, zero], -1)
-        w = np.stack([s * x0 - c * y0, -(c * x0 + s * y0), kappa], -1)
+        # features [a, b, kappa, upper, lower]: across (a = c dy - s dx) and along (b = c dx + s dy)
+        # the segment's start tangent, its curvature as a constant feature, and the two bounds
+        b0 = -(c * x0 + s * y0)  # b = c px + s py + b0
+        cols_x, cols_y, consts = [-s, c, zero], [c, s, zero], [s * x0 - c * y0, b0, kappa]
+        if slopes is None:
+            cols_x += [zero, zero]
+            cols_y += [zero, zero]
+            consts += [upper, lower]
+        else:
+            slopes, points = np.asarray(slopes, dtype=float), np.asarray(points, dtype=float)
+            if slopes.shape != (len(c), 2) or points.shape != (len(c), 2):
+                raise ValueError(f"RoadBoundaryConstraint: slopes and points must be ({len(c)}, 2), "
+                                 f"got {slopes.shape} and {points.shape}")
+            b_ref = c * points[:, 0] + s * points[:, 1] + b0
+            k_lo, k_up = slopes[:, 0], slopes[:, 1]
+            cols_x += [k_up * c, k_lo * c]
+            cols_y += [k_up * s, k_lo * s]
+            consts += [upper + k_up * (b0 - b_ref), lower + k_lo * (b0 - b_ref)]
+        Wx, Wy, w = np.stack(cols_x, -1), np.stack(cols_y, -1), np.stack(consts, -1)
         super().__init__(*_position_map(Wx, Wy, w), nx=NX)
-        self.e_max = float(e_max)
 
     def from_features(self, q, xp):
         e = offset_from_local(xp.part(q, 0, 1), xp.part(q, 1, 2), xp.part(q, 2, 3), xp)
-        return xp.join([e - self.e_max, -self.e_max - e])
+        return xp.join([e - xp.part(q, 3, 4), xp.part(q, 4, 5) - e])
 
 
 class LateralAccelerationConstraint(AffineFeatureConstraint):

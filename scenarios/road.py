@@ -9,10 +9,23 @@ where (b, a) are the point's coordinates along and across the segment's tangent 
 start, and kappa its curvature (> 0 turns left). The formula is exact for arcs and
 straights alike (kappa -> 0 gives e = a), uses only arithmetic and one sqrt, and so is
 written once for numpy, CasADi and torch (the road-boundary constraint uses it).
+
+One road interface serves TOML scenarios and CommonRoad files alike. Its centre line is
+always such a chain of straights and arcs (the Frenet frame: `frame`, `point`, `project`,
+`anchor`), and its drivable corridor is `bounds(s)`, the right and left edges' lateral
+offsets at arc length s, with lane centres `lane_offset(lane, s)`:
+
+- a `Road` alone is the TOML scenarios' road: `lanes` equal lanes of `lane_width` around
+  the centre line, edges at +-half_width, its ends open (the first and last segments
+  continue);
+- a `Road` with a `Corridor` is a road read from a lanelet network
+  (`scenarios.commonroad`): edges and lane centres that vary with s (lanes of any width,
+  lane counts that change, merges), sampled on a grid of arc lengths and interpolated
+  linearly, and closed ends (`end_excess`: past the last lanelet is off the road).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,18 +57,78 @@ def lateral_offset(px, py, anchor, xp=numpy_ops):
     return offset_from_local(c * dy - s * dx, c * dx + s * dy, kappa, xp)
 
 
+@dataclass(frozen=True, eq=False)
+class Corridor:
+    """The drivable corridor along a centre line, sampled at arc lengths `grid` (G,),
+    increasing: the right and left edges' lateral offsets `right`, `left` (G,) (m, > 0 left),
+    and the lane centres `lanes` (L, G), lane 0 the rightmost at the start; a lane that is
+    absent at some s (it has ended, or not begun) holds its nearest present neighbour's
+    centre there, so that a reference in it moves over. Between grid points every figure is
+    interpolated linearly; the corridor ends at grid[0] and grid[-1]."""
+
+    grid: np.ndarray
+    right: np.ndarray
+    left: np.ndarray
+    lanes: np.ndarray
+
+    def __post_init__(self):
+        g, r, l, c = (np.array(a, dtype=float) for a in (self.grid, self.right, self.left, self.lanes))
+        if g.ndim != 1 or len(g) < 2 or np.any(np.diff(g) <= 0):
+            raise ValueError(f"Corridor: grid must be an increasing (G,) array with G >= 2, got shape {g.shape}")
+        c = c.reshape(-1, len(g)) if c.size else c
+        if r.shape != g.shape or l.shape != g.shape or c.ndim != 2 or c.shape[1] != len(g) or len(c) < 1:
+            raise ValueError(f"Corridor: right, left (G,) and lanes (L, G) must match grid (G = {len(g)}), "
+                             f"got {r.shape}, {l.shape}, {c.shape}")
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(l)) and np.all(np.isfinite(c))):
+            raise ValueError("Corridor: right, left and lanes must be finite")
+        if np.any(l <= r):
+            i = int(np.argmax(l <= r))
+            raise ValueError(f"Corridor: left edge {l[i]:.3f} m is not left of the right edge {r[i]:.3f} m at s = {g[i]:.2f} m")
+        for name, a in (("grid", g), ("right", r), ("left", l), ("lanes", c)):
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        # slopes d(edge)/ds at the grid points (central differences; one-sided at the ends)
+        object.__setattr__(self, "_slopes", np.stack([np.gradient(r, g), np.gradient(l, g)]))
+
+    def edges(self, s):
+        """(right, left) offsets (...) at arc lengths s (...): held constant beyond the ends."""
+        s = np.asarray(s, dtype=float)
+        return np.interp(s, self.grid, self.right), np.interp(s, self.grid, self.left)
+
+    def slopes(self, s):
+        """(d right / ds, d left / ds) (...) at arc lengths s, interpolated between grid points."""
+        s = np.asarray(s, dtype=float)
+        return np.interp(s, self.grid, self._slopes[0]), np.interp(s, self.grid, self._slopes[1])
+
+    def lane(self, lane, s):
+        """Lane centres' offsets at (lane, s), broadcast."""
+        lane, s = np.broadcast_arrays(np.asarray(lane), np.asarray(s, dtype=float))
+        idx = np.clip(lane.astype(int), 0, len(self.lanes) - 1)
+        out = np.empty(s.shape)
+        for i in np.unique(idx):
+            m = idx == i
+            out[m] = np.interp(s[m], self.grid, self.lanes[i])
+        return out
+
+
 @dataclass(frozen=True)
 class Road:
     """A road whose centre line starts at `start` with heading `heading` and is made of
     `segments`, each (length m, radius m) with radius 0 for a straight, > 0 turning left
     and < 0 turning right. `lanes` lanes of `lane_width` m, lane 0 the rightmost; the
-    centre line is the middle of the road."""
+    centre line is the middle of the road.
+
+    With a `corridor` the edges and lane centres are the corridor's (`bounds`,
+    `lane_offset`), `lanes` the corridor's lane count and `lane_width` a nominal figure (the
+    median lane width, used where a rule needs one), and the road ends where the corridor
+    does (`end_excess`)."""
 
     segments: tuple[tuple[float, float], ...]
     lane_width: float = 3.7
     lanes: int = 2
     start: tuple[float, float] = (0.0, 0.0)
     heading: float = 0.0
+    corridor: Corridor | None = field(default=None, compare=False)
 
     def __post_init__(self):
         lengths = np.array([seg[0] for seg in self.segments], dtype=float)
@@ -87,11 +160,53 @@ class Road:
 
     @property
     def half_width(self) -> float:
+        """Half the road's width, for a road of equal lanes (a corridor's varies: `bounds`)."""
+        if self.corridor is not None:
+            raise AttributeError("Road.half_width: a corridor road's width varies along it; use Road.bounds(s)")
         return self.lanes * self.lane_width / 2
 
-    def lane_offset(self, lane) -> np.ndarray:
-        """Lateral offset (m) of lane centres from the centre line (lane 0 rightmost)."""
+    def lane_offset(self, lane, s=None) -> np.ndarray:
+        """Lateral offset (m) of lane centres from the centre line (lane 0 rightmost), at arc
+        length s (needed on a corridor, whose lanes move; ignored on equal lanes)."""
+        if self.corridor is not None:
+            if s is None:
+                raise ValueError("Road.lane_offset: a corridor road's lane centres vary along it; give the arc length s")
+            return self.corridor.lane(lane, s)
         return (np.asarray(lane, dtype=float) - (self.lanes - 1) / 2) * self.lane_width
+
+    def lane_at(self, s, n) -> np.ndarray:
+        """The lane (int, ...) a point at arc length s and lateral offset n (...) lies in: on
+        equal lanes the one whose strip holds it (clipped to the road's), on a corridor the
+        one whose centre is nearest."""
+        s, n = np.broadcast_arrays(np.asarray(s, dtype=float), np.asarray(n, dtype=float))
+        if self.corridor is None:
+            return np.clip(np.floor(n / self.lane_width + self.lanes / 2), 0, self.lanes - 1).astype(int)
+        centres = np.stack([self.corridor.lane(i, s) for i in range(len(self.corridor.lanes))], axis=-1)
+        return np.argmin(np.abs(centres - n[..., None]), axis=-1)
+
+    def bounds(self, s):
+        """(right, left): the drivable corridor's edges, lateral offsets (m, > 0 left) at arc
+        length s (...): -+half_width on a road of equal lanes, the corridor's otherwise."""
+        if self.corridor is not None:
+            return self.corridor.edges(s)
+        s = np.asarray(s, dtype=float)
+        return np.full(s.shape, -self.half_width), np.full(s.shape, self.half_width)
+
+    def bound_slopes(self, s):
+        """(d right / ds, d left / ds) at arc length s: 0 on a road of equal lanes."""
+        if self.corridor is not None:
+            return self.corridor.slopes(s)
+        s = np.asarray(s, dtype=float)
+        return np.zeros(s.shape), np.zeros(s.shape)
+
+    def end_excess(self, s) -> np.ndarray:
+        """How far (m) arc length s lies before the road's start or past its end: 0 on a
+        road with open ends (no corridor: its first and last segments continue)."""
+        s = np.asarray(s, dtype=float)
+        if self.corridor is None:
+            return np.zeros(s.shape)
+        g = self.corridor.grid
+        return np.maximum(0.0, np.maximum(g[0] - s, s - g[-1]))
 
     def segment_index(self, s) -> np.ndarray:
         """Index of the segment holding arc length s (the first or last beyond the ends)."""
@@ -142,3 +257,70 @@ class Road:
         j = np.argmin(score, axis=-1)
         pick = lambda arr: np.take_along_axis(arr, j[..., None], axis=-1)[..., 0]  # noqa: E731
         return self._s0[j] + pick(clipped), pick(e)
+
+
+def _local_cubic(X, window: int):
+    """The Savitzky-Golay smoothing of the rows of X (m, 2) by cubics over `window` (odd)
+    samples, and its derivative per sample: value and slope at each sample of the least-squares
+    cubic through the window around it (the first and last windows' cubics at the ends).
+    Written out because scipy.signal takes seconds to import, more than the whole import of a
+    recorded file may."""
+    h = window // 2
+    t = np.arange(-h, h + 1, dtype=float)
+    V = np.vander(t, 4, increasing=True)  # columns 1, t, t^2, t^3
+    coef = np.linalg.pinv(V)  # (4, window): the cubic's coefficients from the window's samples
+    m = len(X)
+    # interior: coefficient 0 is the value and 1 the slope at the window's middle
+    windows = np.lib.stride_tricks.sliding_window_view(X, window, axis=0)  # (m - 2h, 2, window)
+    value, slope = np.empty_like(X), np.empty_like(X)
+    value[h:m - h] = windows @ coef[0]
+    slope[h:m - h] = windows @ coef[1]
+    for rows, centre in ((np.arange(h), h), (np.arange(m - h, m), m - 1 - h)):
+        c = coef @ X[centre - h:centre + h + 1]  # (4, 2): the end window's cubic
+        u = (rows - centre).astype(float)
+        value[rows] = np.vander(u, 4, increasing=True) @ c
+        slope[rows] = np.column_stack([np.zeros_like(u), np.ones_like(u), 2 * u, 3 * u * u]) @ c
+    return value, slope
+
+
+RESAMPLE = 0.5        # m: the polyline's resampling before smoothing (arc_spline)
+SMOOTH_LENGTH = 20.0  # m: the smoothing window along the line (arc_spline)
+
+
+def arc_spline(points, spacing: float = 2.0):
+    """A centre line of arcs along a polyline (P, 2), for a Frenet frame along a lanelet
+    route: (start (2,), heading, segments [(length, radius), ...]) for `Road`.
+
+    The polyline, resampled every RESAMPLE m, is smoothed coordinate by coordinate by a cubic
+    Savitzky-Golay filter over SMOOTH_LENGTH m (`_local_cubic`: recorded lanelets
+    carry survey noise of centimetres, which raw differences would turn into curvatures of
+    0.1 1/m, and a cubic window keeps a real bend's curvature); the heading of the smoothed line is sampled every
+    `spacing` m (at least) and each interval becomes the arc whose turn equals the heading's
+    change over it. The heading is continuous by construction and the curvature piecewise
+    constant. The line is a frame to measure offsets in, the corridor's edges are measured in
+    it, so it need not pass through any bound: integrating the smoothed heading, it drifts
+    from the polyline by the noise's random walk (0.17 m over 1 km of 2 cm noise; 1 mm
+    without noise), which `scenarios.commonroad` records."""
+    P = np.asarray(points, dtype=float)
+    P = P[np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6])]
+    if len(P) < 2:
+        raise ValueError("arc_spline: the polyline needs two distinct points")
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
+    n = max(2, int(np.ceil(s[-1] / spacing)) + 1)
+    q = np.linspace(0.0, s[-1], n)
+    # resampled every RESAMPLE m, then each coordinate smoothed by a cubic Savitzky-Golay filter
+    m = max(2, int(np.ceil(s[-1] / RESAMPLE)) + 1)
+    r = np.linspace(0.0, s[-1], m)
+    X = np.column_stack([np.interp(r, s, P[:, 0]), np.interp(r, s, P[:, 1])])
+    window = min(int(SMOOTH_LENGTH / (r[1] - r[0])) // 2 * 2 + 1, (m - 1) // 2 * 2 + 1)
+    if window >= 5:
+        X, dX = _local_cubic(X, window)
+    else:
+        dX = np.gradient(X, axis=0)
+    start = X[0]
+    heading = np.unwrap(np.arctan2(dX[:, 1], dX[:, 0]))
+    th = np.interp(q, r, heading)
+    L = np.diff(q)
+    kappa = np.diff(th) / L
+    segments = [(float(li), 0.0 if abs(k) < 1e-9 else float(1.0 / k)) for li, k in zip(L, kappa)]
+    return start, float(th[0]), segments

@@ -395,13 +395,15 @@ class Scenario:
     scripted ones are closed forms in time.
     """
 
-    def __init__(self, config: dict, source: str = "<dict>"):
+    def __init__(self, config: dict, source: str = "<dict>", road: Road | None = None):
         self.config = config
         self.source = source
         self.name = config["name"]
         self.dt, self.steps, self.horizon = config["dt"], config["steps"], config["horizon"]
         r, e, d = config["road"], config["ego"], config["disturbance"]
-        self.road = Road(tuple(tuple(s) for s in r["segments"]), r["lane_width"], r["lanes"], tuple(r["start"]), r["heading"])
+        # road: a road built elsewhere on the same centre line (a CommonRoad file's corridor)
+        self.road = road if road is not None else Road(tuple(tuple(s) for s in r["segments"]), r["lane_width"],
+                                                       r["lanes"], tuple(r["start"]), r["heading"])
         self.model = _planning_model(config, source, BicycleModel(lf=e["lf"], lr=e["lr"], dt=self.dt))
         if config["plant"] == "single_track":
             from .single_track import SingleTrackPlant
@@ -436,14 +438,15 @@ class Scenario:
         # the control in force before step 0: no acceleration, the wheel straight
         self.u_initial = np.zeros(2)
         self.lane_change = config["lane_change"]
-        p, th = self.road.point(e["s"], self.road.lane_offset(e["lane"]))
+        p, th = self.road.point(e["s"], self.road.lane_offset(e["lane"], e["s"]))
         self.x0 = np.array([p[0], p[1], th, e["speed"]])
         self.x0.setflags(write=False)
         self._axes = np.array([superellipse_axes((self.ego_length + v.length) / 2, (self.ego_width + v.width) / 2, self.d_min)
                                for v in self.vehicles]).reshape(-1, 2)
         self.vehicle_lengths = np.array([v.length for v in self.vehicles], dtype=float)
         self.vehicle_widths = np.array([v.width for v in self.vehicles], dtype=float)
-        self.e_max = self.road.half_width - self.ego_width / 2
+        # the largest |e| of the ego's centre on a road of equal lanes (a corridor's varies: bounds)
+        self.e_max = None if self.road.corridor is not None else self.road.half_width - self.ego_width / 2
         self.reset(0)
 
     def __repr__(self):
@@ -505,9 +508,10 @@ class Scenario:
         _, th, _ = self.road.frame(s[0])
         return s, n, states[0, :, 3] * np.cos(states[0, :, 2] - th)
 
-    def occupies(self, n, lane) -> np.ndarray:
-        """Whether vehicles at lateral offsets n (..., M) reach into `lane` at all."""
-        return np.abs(n - self.road.lane_offset(lane)) < (self.road.lane_width + self.vehicle_widths) / 2
+    def occupies(self, n, lane, s=None) -> np.ndarray:
+        """Whether vehicles at lateral offsets n (..., M) reach into `lane` at all (at arc
+        lengths s (..., M), which a corridor road's moving lanes need)."""
+        return np.abs(n - self.road.lane_offset(lane, s)) < (self.road.lane_width + self.vehicle_widths) / 2
 
     # --- the NMPC instance ----------------------------------------------------------------
     def reference_at(self, k: int, x: np.ndarray, horizon: int | None = None) -> np.ndarray:
@@ -538,7 +542,7 @@ class Scenario:
             forward = ds >= 0
             rel = s - s_ref[:, None]  # (H+1, M)
             window = (rel <= lc["ahead"]) & (rel >= -lc["behind"])
-            blockers = self.occupies(n, home) & forward & window  # (H+1, M)
+            blockers = self.occupies(n, home, s) & forward & window  # (H+1, M)
             near = blockers.any(axis=1)
             if near.any() and not self._pass_is_free(s_ego, n_ego, s, n, ds, near, window, blockers):
                 lead = self._lead(s_ego, s, blockers)
@@ -549,16 +553,16 @@ class Scenario:
                     s_ref = np.minimum(s_ref, follow)
                 near = np.zeros_like(near)
             lane = np.where(near, passing, lane)
-        p, th = self.road.point(s_ref, self.road.lane_offset(lane))
+        p, th = self.road.point(s_ref, self.road.lane_offset(lane, s_ref))
         th = x[2] + (th - x[2] + np.pi) % (2 * np.pi) - np.pi  # the heading branch nearest the ego's
         return np.column_stack([p, th, v_ref])
 
     def _pass_is_free(self, s_ego, n_ego, s, n, ds, near, window, blockers) -> bool:
         lc = self.lane_change
         off = self.road.lane_offset
-        if abs(n_ego - off(lc["passing_lane"])) < abs(n_ego - off(lc["home_lane"])):
+        if abs(n_ego - off(lc["passing_lane"], s_ego)) < abs(n_ego - off(lc["home_lane"], s_ego)):
             return True  # committed: the pass is under way
-        in_passing = self.occupies(n, lc["passing_lane"])
+        in_passing = self.occupies(n, lc["passing_lane"], s)
         forward = ds >= 0
         if np.any(in_passing & forward & window & near[:, None]):
             return False
@@ -584,7 +588,13 @@ class Scenario:
         collision constraint is placed at the predicted poses (`prediction`)."""
         H = reference.shape[0] - 1
         s_ref, _ = self.road.project(reference[:, :2])
-        road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
+        if self.road.corridor is None:
+            road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
+        else:
+            right, left = self.road.bounds(s_ref)
+            slopes = np.column_stack(self.road.bound_slopes(s_ref))
+            half = self.ego_width / 2
+            road = RoadBoundaryConstraint(self.road.anchor(s_ref), left - half, right + half, slopes, reference[:, :2])
         comfort = () if self.lat_accel_max is None else (
             LateralAccelerationConstraint(H, *self._axles, self.lat_accel_max),)
         if not self.vehicles:
@@ -655,14 +665,17 @@ class Scenario:
 
     def road_excess(self, x) -> float:
         """How far (m) the ego's footprint sticks out beyond the road edge: its farthest
-        corner's lateral offset past the road's half width; 0 when on the road.
+        corner's lateral offset past the corridor's edge there (`Road.bounds`), or its
+        distance past the road's end (a corridor road ends at its last lanelet); 0 when on
+        the road.
 
         Corners, not the centre: the road constraint the planners get (eq. 4) bounds the
-        centre's offset by half the road less half the car's width, which a yawed car's
+        centre's offset by the corridor less half the car's width, which a yawed car's
         front corner can exceed; this figure counts that, as CommonRoad's drivability
         checker does (`enkmp.verify` holds the two equal)."""
         x = np.asarray(x, dtype=float)
         c, s = np.cos(x[2]), np.sin(x[2])
         half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([self.ego_length / 2, self.ego_width / 2])
-        _, e = self.road.project(x[:2] + half @ np.array([[c, s], [-s, c]]))
-        return max(0.0, float(np.max(np.abs(e))) - self.road.half_width)
+        s_c, e = self.road.project(x[:2] + half @ np.array([[c, s], [-s, c]]))
+        right, left = self.road.bounds(s_c)
+        return max(0.0, float(np.max(np.maximum(np.maximum(e - left, right - e), self.road.end_excess(s_c)))))

@@ -184,11 +184,11 @@ class Traffic:
         self.vehicles, self.road, self.dt = tuple(vehicles), road, float(dt)
         col = lambda name: np.array([getattr(v, name) for v in self.vehicles], dtype=float)  # noqa: E731
         kind = lambda name: np.array([v.behaviour == name for v in self.vehicles], dtype=bool)  # noqa: E731
-        lane = road.lane_offset(col("lane"))
+        lane = road.lane_offset(col("lane"), col("s"))  # at the start (a corridor's lanes move; TOML roads' do not)
         self._s0, self._dir = col("s"), col("direction")
         self._v = np.where(kind("parked"), 0.0, col("speed"))
         self._n0 = lane + np.where(kind("parked"), col("offset"), 0.0)
-        self._dn = np.where(kind("lane_change"), road.lane_offset(col("target_lane")) - lane, 0.0)
+        self._dn = np.where(kind("lane_change"), road.lane_offset(col("target_lane"), col("s")) - lane, 0.0)
         self._t0, self._T = col("start_time"), np.maximum(col("duration"), 1e-9)
         self._idm = np.flatnonzero(kind("idm"))
         self._lengths, self._widths = col("length"), col("width")

@@ -4,7 +4,7 @@ import pytest
 
 from scenarios.constraints import CollisionConstraint, RoadBoundaryConstraint, superellipse_axes
 from scenarios.geometry import rectangle_gap
-from scenarios.road import Road, lateral_offset
+from scenarios.road import Corridor, Road, arc_spline, lateral_offset
 
 
 @pytest.fixture
@@ -59,7 +59,10 @@ def test_constraint_forms_agree(road):
     x = np.column_stack([rng.normal(size=(30, 2)) * 8, rng.normal(size=30), rng.uniform(0, 20, 30)])
     u = rng.normal(size=(30, 2))
     anchors = road.anchor(rng.uniform(0, road.length, H + 1))
-    for c in (CollisionConstraint(poses, axes), RoadBoundaryConstraint(anchors, 2.6)):
+    s_ref = rng.uniform(0, road.length, H + 1)
+    corridor = RoadBoundaryConstraint(road.anchor(s_ref), rng.uniform(1, 3, H + 1), -rng.uniform(1, 3, H + 1),
+                                      rng.normal(scale=0.1, size=(H + 1, 2)), road.point(s_ref)[0])
+    for c in (CollisionConstraint(poses, axes), RoadBoundaryConstraint(anchors, 2.6), corridor):
         for t in (0, 4):
             npy, cas, tor = _three_forms(c, x, u, t)
             assert npy.shape == (30, c.ng)
@@ -145,3 +148,71 @@ def test_offset_is_finite_and_monotone_far_off_the_road():
     ref = offset_from_local(aa[pick], bb[pick], kappa)
     np.testing.assert_allclose(cas, ref, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(tor, ref, rtol=1e-12, atol=1e-9)
+
+
+# --- corridor roads (a lanelet network's drivable area) ----------------------------------------
+def _corridor(grid, right, left, lanes):
+    straight = Road(((grid[-1] - grid[0], 0.0),), 3.5, len(lanes))
+    return Road(straight.segments, 3.5, len(lanes), corridor=Corridor(np.asarray(grid, float), np.asarray(right, float),
+                                                                        np.asarray(left, float), np.asarray(lanes, float)))
+
+
+def test_corridor_of_variable_width_bounds_the_road_constraint_where_the_edge_is():
+    # the left edge widens from 3.5 to 5.0 m over s = 40..60 (a lane that grows)
+    grid = np.linspace(0.0, 100.0, 101)
+    left = np.interp(grid, [0, 40, 60, 100], [3.5, 3.5, 5.0, 5.0])
+    road = _corridor(grid, np.full_like(grid, -3.5), left, [np.full_like(grid, -1.75), np.full_like(grid, 1.75)])
+    right_s, left_s = road.bounds([10.0, 50.0, 80.0])
+    np.testing.assert_allclose(left_s, [3.5, 4.25, 5.0])
+    np.testing.assert_allclose(road.bound_slopes(50.0)[1], 1.5 / 20)
+    # the constraint at a waypoint at s = 50: its upper bound follows the edge along the road (first order)
+    half = 0.9
+    s_ref = np.array([50.0])
+    c = RoadBoundaryConstraint(road.anchor(s_ref), road.bounds(s_ref)[1] - half, road.bounds(s_ref)[0] + half,
+                               np.column_stack(road.bound_slopes(s_ref)), road.point(s_ref)[0])
+    for s in (45.0, 50.0, 55.0):
+        edge = float(np.interp(s, grid, left)) - half
+        inside, outside = np.array([s, edge - 0.01, 0, 10]), np.array([s, edge + 0.01, 0, 10])
+        assert c(inside, np.zeros(2), 0)[0] < 0 < c(outside, np.zeros(2), 0)[0], s
+
+
+def test_corridor_lane_count_change_and_merge():
+    grid = np.linspace(0.0, 200.0, 201)
+    # three lanes; the rightmost (lane 0) merges into lane 1 over s = 100..140 and is gone after
+    lane0 = np.where(grid < 100, -3.5, np.interp(grid, [100, 140], [-3.5, 0.0]))
+    right = np.where(grid < 140, lane0 - 1.75, -1.75)
+    road = _corridor(grid, right, np.full_like(grid, 5.25), [lane0, np.zeros_like(grid), np.full_like(grid, 3.5)])
+    assert road.lanes == 3
+    np.testing.assert_allclose(road.bounds([50.0, 180.0])[0], [-5.25, -1.75])
+    # a reference in lane 0 moves over with the merge: its centre is lane 1's after it
+    np.testing.assert_allclose(road.lane_offset(0, [50.0, 120.0, 180.0]), [-3.5, -1.75, 0.0])
+    np.testing.assert_allclose(road.lane_at([50.0, 50.0, 180.0], [-3.4, 0.2, -0.2]), [0, 1, 0])
+    # the end of the corridor is the end of the road; a road without one has open ends
+    np.testing.assert_allclose(road.end_excess([-2.0, 100.0, 203.0]), [2.0, 0.0, 3.0])
+    open_road = Road(((200.0, 0.0),), 3.5, 3)
+    assert np.all(open_road.end_excess([-2.0, 203.0]) == 0)
+    with pytest.raises(AttributeError, match="width varies"):
+        road.half_width
+    with pytest.raises(ValueError, match="give the arc length"):
+        road.lane_offset(0)
+
+
+def test_corridor_rejects_inconsistent_arrays():
+    g = np.linspace(0, 10, 11)
+    with pytest.raises(ValueError, match="not left of the right edge"):
+        Corridor(g, np.zeros(11), np.where(g < 5, 1.0, -1.0), np.zeros((1, 11)))
+    with pytest.raises(ValueError, match="increasing"):
+        Corridor(g[::-1], np.zeros(11), np.ones(11), np.zeros((1, 11)))
+
+
+def test_arc_spline_frame_follows_a_noisy_curved_polyline_with_a_smooth_curvature():
+    s = np.linspace(0.0, 400.0, 600)
+    truth = np.column_stack([s, 30.0 * np.sin(s / 80.0)])  # curvature up to 30 / 80^2 = 0.0047 1/m
+    noisy = truth + np.random.default_rng(3).normal(0.0, 0.02, truth.shape)
+    for points, drift in ((truth, 0.005), (noisy, 0.25)):
+        start, heading, segments = arc_spline(points)
+        frame = Road(tuple(segments), 3.5, 1, tuple(start), heading)
+        _, e = frame.project(truth)
+        assert np.max(np.abs(e)) < drift
+        kappa = np.array([0.0 if r == 0 else 1.0 / r for _, r in segments])
+        assert np.max(np.abs(kappa)) < 0.006  # no survey noise turned into curvature
