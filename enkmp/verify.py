@@ -49,6 +49,7 @@ import numpy as np
 TOUCH_TOL = 1e-9
 ROAD_TOL = 1e-3
 BUFFER = 5e-5
+SLIVER = 0.05  # m: holes in the lanelets' union narrower than this are slivers between neighbours (_road_polygons)
 STEP_TOL = 1e-6   # file time steps: how close t0 + k * dt / dt_file must be to a whole step to be read there
 
 
@@ -60,12 +61,27 @@ def _require():
 
 
 def _road_polygons(network):
+    """The lanelets' union as the checker's road, without the slivers between neighbours.
+
+    Recorded maps draw each lanelet's bounds apart, so neighbouring lanes overlap and leave
+    slivers between them (USA_US101-11_4: 79 holes, at most 4 mm wide, in the union), where
+    an enclosure test finds a car in the middle of the road "off road". Holes narrower than
+    SLIVER (by 2 area / perimeter) are filled; what is left is the road's outline and its real
+    holes (islands between carriageways)."""
     import commonroad_dc.pycrcc as pycrcc
+    import shapely
 
     group = pycrcc.ShapeGroup()
-    for lanelet in network.lanelets:
-        outline = np.vstack([lanelet.right_vertices, lanelet.left_vertices[::-1]])
+    outlines = [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]
+    for outline in outlines:
         group.add_shape(pycrcc.Polygon(outline.tolist(), []))
+    # the slivers, as polygons of their own, merged with the lanelets by the postprocessing
+    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])
+    for part in getattr(union, "geoms", [union]):
+        for hole in getattr(part, "interiors", []):
+            ring = shapely.Polygon(hole)
+            if 2 * ring.area / max(ring.length, 1e-12) < SLIVER:
+                group.add_shape(pycrcc.Polygon(np.asarray(ring.exterior.coords)[:-1].tolist(), []))
     return pycrcc.Util.lane_polygons_postprocess(group, BUFFER, False)
 
 
@@ -116,13 +132,18 @@ def _rectangle(obstacle, step: float):
     return np.array([*(a[:2] + f * (b[:2] - a[:2])), a[2] + f * turn, a[3], a[4]])
 
 
+def checked_obstacles(cr) -> list:
+    """The file's obstacles in the order the import lists them: dynamic by ID, then static by ID."""
+    return sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id) + sorted(cr.static_obstacles, key=lambda o: o.obstacle_id)
+
+
 def checker_obstacles(scenario, k: int, commonroad=None) -> np.ndarray:
     """(M, 5) [cx, cy, psi, length, width] of every dynamic obstacle of the file (by ID) as the
     checker sees it at enkmp's step k (see the module docstring); NaN rows where absent."""
     commonroad = _commonroad_of(scenario, commonroad, k)
     step = file_step(scenario, commonroad, k)
-    out = np.full((len(commonroad[0].dynamic_obstacles), 5), np.nan)
-    for i, o in enumerate(sorted(commonroad[0].dynamic_obstacles, key=lambda o: o.obstacle_id)):
+    out = np.full((len(checked_obstacles(commonroad[0])), 5), np.nan)
+    for i, o in enumerate(checked_obstacles(commonroad[0])):
         r = _rectangle(o, step)
         if r is not None:
             out[i] = r
@@ -136,8 +157,9 @@ def footprint_excess(scenario, x) -> float:
     c, s = np.cos(x[2]), np.sin(x[2])
     half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([scenario.ego_length / 2, scenario.ego_width / 2])
     corners = np.asarray(x[:2]) + half @ np.array([[c, s], [-s, c]])
-    _, e = scenario.road.project(corners)
-    return float(np.max(np.abs(e)) - scenario.road.half_width)
+    s_c, e = scenario.road.project(corners)
+    right, left = scenario.road.bounds(s_c)
+    return float(np.max(np.maximum(np.maximum(e - left, right - e), scenario.road.end_excess(s_c))))
 
 
 def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:
@@ -173,7 +195,8 @@ def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:
     cr = commonroad[0]
     t0, dt_file = time_base(scenario, commonroad)
     road = _road_polygons(cr.lanelet_network)
-    obstacles = sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id)
+    # in the import's order (scenarios.commonroad._obstacle_tracks): dynamic by ID, then static by ID
+    obstacles = checked_obstacles(cr)
     hl, hw = scenario.ego_length / 2, scenario.ego_width / 2
 
     def box(r):

@@ -74,7 +74,7 @@ import numpy as np
 
 from .constraints import superellipse_axes
 from .errors import ScenarioError
-from .road import Road
+from .road import Corridor, Road, arc_spline
 from .scenario import SCHEMA, Scenario, parse
 from .traffic import Traffic
 from .vehicle_catalog import vehicle_parameters
@@ -89,6 +89,10 @@ LANELET_ID, OBSTACLE_ID, PROBLEM_ID = 1, 10_000, 90_000
 EXPORT_MAP = "enkmp"  # an export's made-up benchmark ID: ZAM_enkmp-1
 SIDECAR_SUFFIX = ".enkmp.toml"
 VEHICLE_TOL = 1e-6    # m: the ego's size and axle distances must match a CommonRoad vehicle type's within this
+LANE_CHANGE_COST = 50.0  # m: what a lane change costs the route search, in metres of driving
+FORK_ANGLE = math.radians(20)  # successors diverging more than this are an intersection or fork
+START_MARGIN = 0.5    # of the largest margin the start keeps: a recorded file's d_min when that is below the default
+STANDING = 1e9       # steps: how long a static obstacle's "track" lasts (for ever)
 STEP_TOL = 1e-6       # time steps: how close to a whole file time step an enkmp step must fall to be on it
 
 
@@ -515,6 +519,197 @@ def fit_pieces(points, tol: float):
     return None
 
 
+# --- import: the lanelet corridor ---------------------------------------------------------------
+CORRIDOR_SPACING = 1.0  # m: the grid on which the corridor's edges and lane centres are sampled
+FRAME_SPACING = 2.0     # m: the length of the frame's arcs (`scenarios.road.arc_spline`)
+END_TOL = 1.0          # m: a lanelet's bounds are held this far past its ends (see corridor_road)
+DENSIFY = 1.0           # m: lanelet bounds are densified to this spacing before projection
+
+
+def _densify(polyline, spacing: float = DENSIFY) -> np.ndarray:
+    P = np.asarray(polyline, dtype=float)
+    seg = np.hypot(*np.diff(P, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.unique(np.concatenate([s, np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / spacing)) + 1))]))
+    return np.column_stack([np.interp(q, s, P[:, 0]), np.interp(q, s, P[:, 1])])
+
+
+def _goal_lanelets(network, problem) -> set:
+    """The lanelets the planning problem's goal lies on (its goal lanelets, or those holding
+    the centre of a goal shape); empty when the goal names no place."""
+    out = set()
+    for ids in (problem.goal.lanelets_of_goal_position or {}).values():
+        out |= set(ids)
+    for state in problem.goal.state_list:
+        pos = getattr(state, "position", None)
+        shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
+        for shape in shapes:
+            centre = getattr(shape, "center", None)
+            if centre is None:
+                continue
+            point = np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float)
+            out |= set(network.find_lanelet_by_position([point])[0])
+    return out
+
+
+def lanelet_route(network, start_id: int, goal_ids: set, where: str) -> list[int]:
+    """The route's longitudinal chain of lanelets (successor by successor), the frame's: back
+    along predecessors to where the start lanelet's lane begins, then forward from the start
+    to the goal. The lanelet graph (successor edges weighted by length, same-direction lane
+    changes by LANE_CHANGE_COST) gives the shortest route to a goal lanelet (networkx); the
+    chain follows that route's longitudinal moves, and where the route changes lanes the chain
+    goes on along the lane it is in (the corridor holds the neighbours). Without a goal, or
+    none reachable, the chain follows the straightest successor. An intersection on the way
+    (a chain lanelet whose successors diverge in heading by more than FORK_ANGLE) is refused,
+    naming it."""
+    import networkx as nx
+
+    def get(i):
+        return network.find_lanelet_by_id(i)
+
+    def length(lt):
+        return float(np.hypot(*np.diff(np.asarray(lt.center_vertices), axis=0).T).sum())
+
+    def heading(lt, end):
+        c = np.asarray(lt.center_vertices)
+        d = c[-1] - c[-2] if end else c[1] - c[0]
+        return math.atan2(d[1], d[0])
+
+    graph = nx.DiGraph()
+    for lt in network.lanelets:
+        for nxt in lt.successor:
+            graph.add_edge(lt.lanelet_id, nxt, weight=length(lt))
+        for adj, same in ((lt.adj_left, lt.adj_left_same_direction), (lt.adj_right, lt.adj_right_same_direction)):
+            if adj is not None and same:
+                graph.add_edge(lt.lanelet_id, adj, weight=LANE_CHANGE_COST)
+    path = None
+    if goal_ids and start_id in graph:
+        lengths, paths = nx.single_source_dijkstra(graph, start_id, weight="weight")
+        reachable = [g for g in goal_ids if g in lengths]
+        if reachable:
+            path = paths[min(reachable, key=lambda g: lengths[g])]
+    chain, seen = [start_id], {start_id}
+    lt = get(start_id)
+    while len(lt.predecessor) >= 1:
+        pred = [p for p in lt.predecessor if p not in seen]
+        if not pred:
+            break
+        # the predecessor that continues this lanelet most straightly
+        lt = min((get(p) for p in pred), key=lambda q: abs(math.remainder(heading(q, True) - heading(get(chain[0]), False), 2 * math.pi)))
+        chain.insert(0, lt.lanelet_id)
+        seen.add(lt.lanelet_id)
+    on_route = set(path or [])
+    lt = get(start_id)
+    while lt.successor:
+        options = [get(i) for i in lt.successor if i not in seen]
+        if not options:
+            break
+        turns = [math.remainder(heading(o, False) - heading(lt, True), 2 * math.pi) for o in options]
+        spread = max(turns) - min(turns)
+        if len(options) > 1 and spread > FORK_ANGLE:
+            raise ScenarioError(f"scenario {where}: lanelet {lt.lanelet_id} leads into an intersection or fork "
+                                f"(successors {_listed(lt.successor)} diverge by {math.degrees(spread):.0f} deg): "
+                                "only road-following routes can be imported")
+        routed = [o for o in options if o.lanelet_id in on_route]
+        lt = routed[0] if routed else options[int(np.argmin(np.abs(turns)))]
+        chain.append(lt.lanelet_id)
+        seen.add(lt.lanelet_id)
+    return chain
+
+
+def _neighbours(network, lanelet) -> list:
+    """The lanelet's same-direction neighbours, rightmost first, itself among them."""
+    def walk(lt, side):
+        out = []
+        while True:
+            adj, same = (lt.adj_left, lt.adj_left_same_direction) if side == "left" else (lt.adj_right, lt.adj_right_same_direction)
+            if adj is None or not same or any(o.lanelet_id == adj for o in out):
+                return out
+            lt = network.find_lanelet_by_id(adj)
+            out.append(lt)
+
+    return walk(lanelet, "right")[::-1] + [lanelet] + walk(lanelet, "left")
+
+
+def corridor_road(network, chain: list[int], where: str):
+    """(Road with a `Corridor`, lane of each corridor lanelet, corridor lanelets) for a route
+    chain (`lanelet_route`): the frame is `arc_spline` along the chain's centre vertices; the
+    corridor holds every lanelet of the chain and its same-direction neighbours (not those of
+    the other direction). Each corridor lanelet's left, right and centre vertices (densified)
+    are projected into the frame; on a CORRIDOR_SPACING grid over the chain the corridor's
+    edges are the outermost bounds of the lanelets that cover each s, and lane centres are
+    each lane's lanelet centre. Lanes are numbered by the lanelet graph: a successor or
+    predecessor keeps its lane, a left neighbour is one lane up, a right neighbour one down
+    (then shifted so that the rightmost is lane 0); where a lane is absent its nearest
+    present lane's centre stands in (`Corridor`)."""
+    get = network.find_lanelet_by_id
+    centre = np.vstack([np.asarray(get(i).center_vertices, dtype=float) for i in chain])
+    start, heading, segments = arc_spline(centre, FRAME_SPACING)
+    bad = [r for _, r in segments if r != 0 and abs(r) < 10]
+    if bad:
+        raise ScenarioError(f"scenario {where}: the route bends tighter than a 10 m radius ({min(map(abs, bad)):.1f} m)")
+    frame = Road(tuple(segments), 3.7, 1, (float(start[0]), float(start[1])), float(heading))
+    members = {}
+    for i in chain:
+        for lt in _neighbours(network, get(i)):
+            members.setdefault(lt.lanelet_id, lt)
+    # lanes from the graph: breadth-first from the chain's first lanelet
+    lane = {chain[0]: 0}
+    queue = [chain[0]]
+    while queue:
+        lt = members[queue.pop(0)]
+        moves = [(j, 0) for j in lt.successor + lt.predecessor] + [
+            (lt.adj_left, 1) if lt.adj_left_same_direction else (None, 0),
+            (lt.adj_right, -1) if lt.adj_right_same_direction else (None, 0)]
+        for j, step in moves:
+            if j in members and j not in lane:
+                lane[j] = lane[lt.lanelet_id] + step
+                queue.append(j)
+    low = min(lane.values())
+    lane = {k: v - low for k, v in lane.items() if k in members}
+    count = max(lane.values()) + 1
+    if count > 8:
+        raise ScenarioError(f"scenario {where}: the corridor has {count} lanes (at most 8)")
+    s_start, s_end = 0.0, frame.length
+    grid = np.arange(s_start, s_end + 1e-9, CORRIDOR_SPACING)
+    if grid[-1] < s_end - 1e-6:
+        grid = np.append(grid, s_end)
+    G = len(grid)
+    right, left = np.full(G, np.inf), np.full(G, -np.inf)
+    lanes = np.full((count, G), np.nan)
+    for lid, lt in members.items():
+        prof = {}
+        for name in ("left", "right", "center"):
+            s, e = frame.project(_densify(getattr(lt, f"{name}_vertices")))
+            order = np.argsort(s)
+            prof[name] = (s[order], e[order])
+        s_lo = max(prof["left"][0][0], prof["right"][0][0])
+        s_hi = min(prof["left"][0][-1], prof["right"][0][-1])
+        # lanelets that meet end to end are projected a few cm apart: a lanelet's ends count
+        # within END_TOL, holding its end values, so that the grid sees no false gap or step
+        cover = (grid >= s_lo - END_TOL) & (grid <= s_hi + END_TOL)
+        if not cover.any():
+            continue
+        g = grid[cover]
+        e_left, e_right = np.interp(g, *prof["left"]), np.interp(g, *prof["right"])
+        right[cover] = np.minimum(right[cover], e_right)
+        left[cover] = np.maximum(left[cover], e_left)
+        row = lanes[lane[lid]]
+        row[cover] = np.where(np.isnan(row[cover]), np.interp(g, *prof["center"]), row[cover])
+    if not (np.all(np.isfinite(right)) and np.all(np.isfinite(left))):
+        gap = grid[~(np.isfinite(right) & np.isfinite(left))]
+        raise ScenarioError(f"scenario {where}: the route's lanelets leave a gap at s = {gap[0]:.1f} m of the frame")
+    for j in range(G):  # an absent lane takes its nearest present neighbour's centre
+        present = np.flatnonzero(~np.isnan(lanes[:, j]))
+        for i in np.flatnonzero(np.isnan(lanes[:, j])):
+            lanes[i, j] = lanes[present[np.argmin(np.abs(present - i))], j]
+    widths = [float(np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T)))
+              for lt in members.values()]
+    corridor = Corridor(grid, right, left, lanes)
+    road = Road(frame.segments, float(np.median(widths)), count, frame.start, frame.heading, corridor)
+    return road, lane, list(members.values())
+
+
 # --- import: the scenario ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrackedVehicle:
@@ -584,8 +779,8 @@ class CommonRoadScenario(Scenario):
     obstacles following their trajectories (see the module docstring). `commonroad` holds the
     (Scenario, PlanningProblemSet) that commonroad-io read."""
 
-    def __init__(self, config: dict, source: str, vehicles: tuple, x0: np.ndarray, commonroad=None):
-        super().__init__(config, source)
+    def __init__(self, config: dict, source: str, vehicles: tuple, x0: np.ndarray, commonroad=None, road=None):
+        super().__init__(config, source, road)
         self.vehicles = tuple(vehicles)
         self.traffic = _TrackTraffic(self.vehicles, self.road, self.dt)
         self.vehicle_lengths = np.array([v.length for v in self.vehicles], dtype=float)
@@ -628,14 +823,27 @@ def _sidecar(path: Path) -> dict:
 
 
 def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
-    """The file's dynamic obstacles as `TrackedVehicle`s on enkmp's clock: file time step j is
-    enkmp step (j - t0) * cr.dt / dt (t0: the planning problem's initial time step). States
-    before t0 are not read; an obstacle whose trajectory ends before t0 never shows and is left out."""
+    """The file's dynamic obstacles, then its static ones, each by ID (`checked_obstacles`), as
+    `TrackedVehicle`s on enkmp's clock: file time step j is enkmp step (j - t0) * cr.dt / dt
+    (t0: the planning problem's initial time step). States before t0 are not read; an
+    obstacle whose trajectory ends before t0 never shows and is left out. A static obstacle
+    (a centred rectangle) stands still at its pose from step 0 on, speed 0, for ever: the
+    collision constraint keeps the ego off it as off any vehicle."""
     from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
 
-    if cr.static_obstacles:
-        raise ScenarioError(f"scenario {where}: static obstacle {cr.static_obstacles[0].obstacle_id} is not supported "
-                            "(only dynamic obstacles with trajectories)")
+    tracks = []
+    for ob in sorted(cr.static_obstacles, key=lambda o: o.obstacle_id):
+        shape = ob.obstacle_shape
+        if not isinstance(shape, RectObstacleShape) or shape.origin_x_shift != 0:
+            raise ScenarioError(f"scenario {where}: static obstacle {ob.obstacle_id} has shape {type(shape).__name__}; "
+                                "only centred rectangles are supported")
+        st = ob.initial_state
+        x = np.array([*np.asarray(st.position, dtype=float), float(st.orientation), 0.0])
+        s0, e0 = road.project(x[:2])
+        tracks.append(TrackedVehicle(s=float(s0), lane=int(road.lane_at(s0, e0)), speed=0.0, length=float(shape.length),
+                                     width=float(shape.width), obstacle_id=int(ob.obstacle_id), times=(0.0, STANDING),
+                                     states=(tuple(x.tolist()), tuple(x.tolist()))))
+    statics = tracks
     tracks = []
     for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id):
         shape = ob.obstacle_shape
@@ -658,11 +866,11 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
             raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has states without a velocity")
         x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
         s0, e0 = road.project(x[0, :2])
-        lane = int(np.clip(np.round(float(e0) / road.lane_width + (road.lanes - 1) / 2), 0, road.lanes - 1))
+        lane = int(road.lane_at(s0, e0))
         tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=float(shape.length),
                                      width=float(shape.width), obstacle_id=int(ob.obstacle_id),
                                      times=tuple(((steps - t0) * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist()))))
-    return tracks
+    return tracks + statics
 
 
 def _listed(items, most: int = 8) -> str:
@@ -696,7 +904,9 @@ def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
     stops = [lt.lanelet_id for lt in route if lt.stop_line is not None]
     if stops:
         out.append(f"stop lines on lanelets {_listed(stops)} are ignored: enkmp does not stop")
-    solid = [f"{right.lanelet_id}|{left.lanelet_id}" for sec in sections for right, left in zip(sec, sec[1:])
+    ids = {lt.lanelet_id: lt for lt in route}
+    pairs = [(lt, ids[lt.adj_left]) for lt in route if lt.adj_left in ids and lt.adj_left_same_direction]
+    solid = [f"{right.lanelet_id}|{left.lanelet_id}" for right, left in pairs
              if any(m is not None and "solid" in m.value
                     for m in (right.line_marking_left_vertices, left.line_marking_right_vertices))]
     if solid:
@@ -721,6 +931,102 @@ def _vehicle_types() -> frozenset:
     from commonroad.scenario.obstacle import ObstacleType as T
 
     return frozenset({T.CAR, T.TRUCK, T.BUS, T.TAXI, T.PRIORITY_VEHICLE, T.MOTORCYCLE, T.BICYCLE, T.PARKED_VEHICLE})
+
+
+def _lanelet_heading(lanelet, point) -> float:
+    """The heading of the lanelet's centre line at its vertex nearest the point."""
+    c = np.asarray(lanelet.center_vertices, dtype=float)
+    i = int(np.clip(np.argmin(np.hypot(*(c - point).T)), 0, len(c) - 2))
+    d = c[i + 1] - c[i]
+    return math.atan2(d[1], d[0])
+
+
+def _equal_widths(sections, tol: float) -> bool:
+    """Whether every lanelet of the sections has one width, the same for all, within tol: the
+    road a fit of equal lanes can hold (checked before the fit, which takes long to fail)."""
+    widths = np.concatenate([np.hypot(*(np.asarray(lt.left_vertices) - np.asarray(lt.right_vertices)).T)
+                             for sec in sections for lt in sec
+                             if len(lt.left_vertices) == len(lt.right_vertices)] or [np.array([np.nan])])
+    return bool(np.all(np.isfinite(widths)) and widths.max() - widths.min() <= 2 * tol)
+
+
+def _fitted_road(sections, tol: float, where: str):
+    """The road of equal lanes fitted to the sections (`fit_pieces`), every lanelet bound within
+    tol of where it puts it; None when no such road holds them."""
+    lanes = len(sections[0])
+    fit = fit_pieces(np.vstack([_centre(sec) for sec in sections]), tol)
+    if fit is None:
+        return None
+    start, heading, pieces = fit
+    radii = [0.0 if abs(k) < 1e-9 else 1.0 / k for _, k in pieces]
+    if any(r != 0 and abs(r) < 10 for r in radii):
+        return None
+    widths = [np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T))
+              for sec in sections for lt in sec]
+    lane_width = float(np.mean(widths))
+    segments = tuple((float(L), float(r)) for (L, _), r in zip(pieces, radii))
+    road = Road(segments, lane_width, lanes, (float(start[0]), float(start[1])), float(heading))
+    for sec in sections:
+        for i, lt in enumerate(sec):
+            c = float(road.lane_offset(i))
+            for name, off in (("left", c + lane_width / 2), ("right", c - lane_width / 2), ("center", c)):
+                _, e = road.project(np.asarray(getattr(lt, f"{name}_vertices")))
+                if float(np.max(np.abs(e - off))) > tol:
+                    return None
+    return road
+
+
+def _road_digest(road) -> str:
+    """sha256 of the road's centre line and corridor arrays (what the config's fields do not hold)."""
+    h = hashlib.sha256(np.asarray(road.segments, dtype=float).tobytes())
+    if road.corridor is not None:
+        for a in (road.corridor.grid, road.corridor.right, road.corridor.left, road.corridor.lanes):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _start_margin(tracks, x0, config):
+    """The largest margin d_min (m, at most the configured one) that the ego at x0 keeps at
+    step 0 under the collision constraint (eq. 3, its superellipses) from every obstacle
+    present then, by bisection; None when no obstacle is present."""
+    from .constraints import CollisionConstraint
+
+    e = config["ego"]
+    present = [(v, o) for v in tracks for o in [v.at(0.0)] if abs(o[0]) < ABSENT / 2]
+    if not present:
+        return None
+    poses = np.array([[o[:3] for _, o in present]])
+
+    def keeps(d):
+        axes = np.array([superellipse_axes((e["length"] + v.length) / 2, (e["width"] + v.width) / 2, d)
+                         for v, _ in present])
+        return float(np.max(CollisionConstraint(poses, axes)(x0, np.zeros(2), 0))) <= 0.0
+
+    lo, hi = 0.0, float(config["safety"]["d_min"])
+    if keeps(hi):
+        return hi
+    if not keeps(lo):
+        return 0.0
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if keeps(mid) else (lo, mid)
+    return lo
+
+
+def _goal_speed(problem):
+    """The middle of the goal's velocity interval (m/s), or None when the goal sets no speed."""
+    for state in problem.goal.state_list:
+        v = getattr(state, "velocity", None)
+        if v is not None and hasattr(v, "start"):
+            return float((v.start + v.end) / 2)
+    return None
+
+
+def _goal_end(problem):
+    """The last file time step of the goal's time window, or None when it has none."""
+    ends = [state.time_step.end for state in problem.goal.state_list
+            if hasattr(getattr(state, "time_step", None), "end")]
+    return int(max(ends)) if ends else None
 
 
 def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
@@ -748,40 +1054,36 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     found = network.find_lanelet_by_position([x0[:2]])[0]
     if not found:
         raise ScenarioError(f"scenario {where}: the initial position {x0[:2].tolist()} lies on no lanelet")
-    sections = _route(network, min(found), where)
-    lanes = len(sections[0])
-    fit = fit_pieces(np.vstack([_centre(sec) for sec in sections]), tol)
-    if fit is None:
-        raise ScenarioError(f"scenario {where}: the route's centre line cannot be fitted by straights and arcs "
-                            f"within {tol} m")
-    start, heading, pieces = fit
-    radii = [0.0 if abs(k) < 1e-9 else 1.0 / k for _, k in pieces]
-    if any(r != 0 and abs(r) < 10 for r in radii):
-        raise ScenarioError(f"scenario {where}: the route bends tighter than a 10 m radius")
-    widths = [np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T))
-              for sec in sections for lt in sec]
-    lane_width = float(np.mean(widths))
-    segments = [[float(L), float(r)] for (L, _), r in zip(pieces, radii)]
-    road = Road(tuple(map(tuple, segments)), lane_width, lanes, (float(start[0]), float(start[1])), float(heading))
-    for sec in sections:
-        for i, lt in enumerate(sec):
-            c = float(road.lane_offset(i))
-            for name, off in (("left", c + lane_width / 2), ("right", c - lane_width / 2), ("centre", c)):
-                verts = np.asarray(getattr(lt, f"{name}_vertices" if name != "centre" else "center_vertices"))
-                _, e = road.project(verts)
-                worst = float(np.max(np.abs(e - off)))
-                if worst > tol:
-                    raise ScenarioError(f"scenario {where}: lanelet {lt.lanelet_id}'s {name} bound is {worst:.3f} m from "
-                                        f"the fitted road (tolerance {tol} m): lanes of unequal or varying width, or a "
-                                        "route that straights and arcs do not fit")
+    start_id = min(found, key=lambda i: abs(math.remainder(_lanelet_heading(network.find_lanelet_by_id(i), x0[:2]) - x0[2],
+                                                          2 * math.pi)))
+    road, sections, frame = None, None, "fitted"
+    try:
+        sections = _route(network, start_id, where)
+    except ScenarioError:
+        sections = None  # not a road of equal parallel lanes: the corridor below takes it
+    if sections is not None and _equal_widths(sections, tol):
+        road = _fitted_road(sections, tol, where)
+    if road is None:
+        chain = lanelet_route(network, start_id, _goal_lanelets(network, problem), where)
+        road, lane_of, members = corridor_road(network, chain, where)
+        sections, frame = [members], "corridor"
+    lanes, lane_width = road.lanes, road.lane_width
     s_ego, e_ego = road.project(x0[:2])
-    ego_lane = int(np.clip(np.round(float(e_ego) / lane_width + (lanes - 1) / 2), 0, lanes - 1))
+    ego_lane = int(road.lane_at(s_ego, e_ego))
+    start, heading = road.start, road.heading
+    segments = [[float(L), float(r)] for L, r in road.segments]
     side = _sidecar(path)
     raw = copy.deepcopy(side)
     raw.setdefault("name", path.name[: -len(path.suffix)] if path.suffix else path.name)
     raw["road"] = {"lane_width": lane_width, "lanes": lanes, "start": [float(start[0]), float(start[1])],
                    "heading": float(np.clip(heading, -2 * math.pi, 2 * math.pi)), "segments": segments}
     raw["ego"] = dict(side.get("ego", {}), s=max(0.0, float(s_ego)), lane=ego_lane, speed=float(x0[3]))
+    goal_speed = _goal_speed(problem)
+    if "reference_speed" not in raw["ego"] and goal_speed is not None:
+        raw["ego"]["reference_speed"] = goal_speed
+    if frame == "corridor" and "lane_change" not in side:
+        # keep the lane the ego starts in, pass on the left (or the right from the leftmost lane)
+        raw["lane_change"] = {"home_lane": ego_lane, "passing_lane": ego_lane + 1 if ego_lane + 1 < lanes else max(ego_lane - 1, 0)}
     raw["obstacles"] = []
     if "steps" not in side:
         dt = raw.get("dt", SCHEMA[""]["dt"][0])
@@ -791,9 +1093,20 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         if room < 1:
             raise ScenarioError(f"scenario {where}: the route ({road.length:.1f} m) is too short for horizon {H} "
                                 f"at reference speed {v_ref} m/s")
-        raw["steps"] = min(SCHEMA[""]["steps"][0], room)
+        goal_end = _goal_end(problem)
+        limit = SCHEMA[""]["steps"][0] if goal_end is None else max(1, int(math.floor((goal_end - t0) * cr.dt / dt + 1e-9)))
+        raw["steps"] = min(limit, room)
     config = parse(raw, where)
     tracks = _obstacle_tracks(cr, road, config["dt"], t0, where)
+    start_margin = _start_margin(tracks, x0, config)
+    margin_from_start = None
+    if "d_min" not in side.get("safety", {}) and start_margin is not None and start_margin < config["safety"]["d_min"]:
+        # Recorded drivers keep gaps below the default margin: a start that breaks the margin
+        # makes every planner's first plans infeasible by construction (the scenario's fault,
+        # not the planner's), so the margin is half of what the recording allows at the start.
+        margin_from_start = round(START_MARGIN * start_margin, 3)
+        raw.setdefault("safety", {})["d_min"] = margin_from_start
+        config = parse(raw, where)
     notes = unhonoured(cr, problems, problem_id, sections)
     for note in notes:
         warnings.warn(f"scenario {where}: {note}", CommonRoadWarning, stacklevel=3)
@@ -801,7 +1114,8 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         "sha256": hashlib.sha256(data).hexdigest(), "fit_tolerance_m": tol,
         "sidecar_sha256": hashlib.sha256(sidecar_of(path).read_bytes()).hexdigest() if side else None,
         "benchmark_id": str(cr.scenario_id), "planning_problem_id": int(problem_id), "dt": float(cr.dt),
+        "road": frame, "road_sha256": _road_digest(road), "start_margin_m": start_margin, "d_min_from_start": margin_from_start, "goal_speed": goal_speed, "goal_end_step": _goal_end(problem),
         "initial_time_step": t0, "warnings": notes,
         "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
                                           "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}
-    return CommonRoadScenario(config, where, tracks, x0, (cr, problems))
+    return CommonRoadScenario(config, where, tracks, x0, (cr, problems), road=road)

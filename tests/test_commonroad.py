@@ -218,9 +218,28 @@ def test_commonroad_built_scenario_loads_and_runs_with_every_planner(tmp_path):
         assert not episode.failed.all(), name
 
 
-def test_intersection_is_refused_with_exit_2_and_one_line(tmp_path, capsys):
-    path = _write_cr(tmp_path / "fork.xml", successors_of_first=True)
-    with pytest.raises(scenarios.ScenarioError, match="lanelet 10 has 2 successors"):
+def _turn_off(scenario, problems):
+    """A lanelet 500 that leaves lanelet 10's end at a right angle to its left (an intersection)."""
+    from commonroad.scenario.lanelet import Lanelet
+
+    first = scenario.lanelet_network.find_lanelet_by_id(10)
+    c = np.asarray(first.center_vertices)
+    d = (c[-1] - c[-2]) / np.hypot(*(c[-1] - c[-2]))
+    n = np.array([-d[1], d[0]])
+    along = np.linspace(0.0, 30.0, 16)[:, None]
+    centre = c[-1] + LANE * n + along * n  # heads off along the normal: 90 degrees to the lane
+    scenario.lanelet_network.add_lanelet(Lanelet(centre - LANE / 2 * d, centre, centre + LANE / 2 * d, 500,
+                                                 predecessor=[10]))
+    first.successor.append(500)
+
+
+def test_fork_without_divergence_is_followed_and_intersection_is_refused_with_exit_2(tmp_path, capsys):
+    # Two successors drawn over the same lane (a fork that does not diverge): the route goes on.
+    sc = scenarios.load(str(_write_cr(tmp_path / "fork.xml", successors_of_first=True)))
+    assert sc.config["commonroad"]["road"] == "corridor" and sc.road.length > 200
+    # A successor turning off at a right angle: an intersection, refused naming it.
+    path = _write_cr(tmp_path / "turn.xml", successors_of_first=True, extras=_turn_off)
+    with pytest.raises(scenarios.ScenarioError, match="lanelet 10 leads into an intersection"):
         scenarios.load(str(path))
     capsys.readouterr()
     assert main(["run", "--scenario", str(path), "--quiet"]) == 2
@@ -228,9 +247,12 @@ def test_intersection_is_refused_with_exit_2_and_one_line(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "successors" in err and "intersection" in err
 
 
-def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
-    with pytest.raises(scenarios.ScenarioError, match="no adjacent lane"):
-        scenarios.load(str(_write_cr(tmp_path / "one.xml", lanes=1, obstacles=())))
+def test_single_lane_road_is_a_corridor_and_a_corner_is_refused(tmp_path):
+    one = scenarios.load(str(_write_cr(tmp_path / "one.xml", lanes=1, obstacles=())))
+    assert one.config["commonroad"]["road"] == "corridor" and one.road.lanes == 1
+    s = np.linspace(5.0, 200.0, 40)
+    right, left = one.road.bounds(s)
+    np.testing.assert_allclose(left - right, LANE, atol=0.02)  # the lanelet's own width
     # A route with a right-angle corner: no chain of arcs of radius >= 10 m follows it.
     from commonroad.common.common_lanelet import LaneletType
     from commonroad.common.file_reader import CommonRoadFileReader
@@ -252,7 +274,7 @@ def test_single_lane_and_unfittable_routes_are_refused(tmp_path):
     bad = tmp_path / "corner.xml"
     CommonRoadFileWriter(sc, pps, author="t", affiliation="t", source="t", tags=set(),
                          file_format=FileFormat.XML).write_to_file(str(bad), OverwriteExistingFile.ALWAYS)
-    with pytest.raises(scenarios.ScenarioError, match=f"cannot be fitted by straights and arcs within {crio.FIT_TOL} m"):
+    with pytest.raises(scenarios.ScenarioError, match="the route bends tighter than a 10 m radius"):
         scenarios.load(str(bad))
 
 
