@@ -92,7 +92,13 @@ SUITE = (
     SuiteEntry("overtake/disturbed", "overtake", DISTURBED),
     SuiteEntry("merge", "merge"),  # a follower that reacts (idm) to the ego merging in front of it
     SuiteEntry("overtake_rear", "overtake_rear"),  # an idm car closing in the passing lane
+    SuiteEntry("commonroad", "commonroad"),  # recorded traffic: the shipped CommonRoad files (RECORDED)
 )
+# The family name of the recorded CommonRoad files shipped in scenarios/data/commonroad: its
+# variants are those files (the first K, sorted by name), each with its own settings and
+# episode length (to its goal's last time step), without the COMFORT limits: a file's config
+# is what its import gives (a sweep reloads the file and checks that it is unchanged).
+RECORDED = "commonroad"
 # Comfort and actuator limits in nuPlan's spirit on every suite variant ([comfort],
 # docs/scenarios.md): nuPlan's ego_is_comfortable bounds are |a_lat| <= 4.89 m/s^2,
 # a in [-4.05, 2.40] m/s^2, |lon jerk| <= 4.13 m/s^3; the steering rate is the BMW 320i's
@@ -208,6 +214,11 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS,
 
     out = []
     for entry in entries:
+        if entry.family == RECORDED:
+            for path in recorded_files()[:variants]:
+                sc = scenarios.load(str(path))
+                out.append((entry.name, sc.name, sc.config, str(path)))
+            continue
         for name, config, source in scenarios.variants(entry.family, variants, seed=0, split="eval"):
             if comfort:
                 for path, value in COMFORT.items():
@@ -221,6 +232,14 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS,
                 config = scenarios.parse(config, f"{source} ({entry.name})")
             out.append((entry.name, name, config, source))
     return out
+
+
+def recorded_files() -> list:
+    """The shipped recorded CommonRoad files (scenarios/data/commonroad/*.xml), sorted by name."""
+    from importlib import resources
+
+    folder = resources.files("scenarios") / "data" / "commonroad"
+    return sorted((p for p in folder.iterdir() if p.name.endswith(".xml")), key=lambda p: p.name)
 
 
 def forms(planner: str, slacked: bool = True) -> list[dict]:
@@ -266,9 +285,11 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
                 for H in horizons:
                     for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                         for seed in seeds_to_run(planner, config, range(seeds)):
+                            # a recorded file runs its own episode (to its goal, within its lanelets)
+                            n_steps = None if "commonroad" in config else steps
                             runs.append(SuiteRun(entry, name, RunSpec(name, config, source, planner, dict(options),
                                                                       int(H), None if N is None else int(N), seed,
-                                                                      steps)))
+                                                                      n_steps)))
     return runs
 
 
@@ -309,7 +330,8 @@ def suite_records(runs: list[SuiteRun], store) -> tuple[list[dict], dict]:
             raise KeyError(f"suite: run {run.variant} / {run.spec.planner} is not in the store")
         series = store.series(row["key"])
         if run.variant not in scenes:
-            scenes[run.variant] = scenarios.Scenario(scenarios.parse(run.spec.scenario, run.spec.source), run.spec.source)
+            scenes[run.variant] = (scenarios.load(run.spec.source) if "commonroad" in run.spec.scenario else
+                                   scenarios.Scenario(scenarios.parse(run.spec.scenario, run.spec.source), run.spec.source))
         planner = planner_label(run.spec.planner, run.spec.options)
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
