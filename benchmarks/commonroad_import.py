@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from enkmp.provenance import machine
 from enkmp.threads import pin
 
 SHIPPED = Path(__file__).resolve().parent.parent / "scenarios" / "data" / "commonroad"
@@ -40,8 +40,7 @@ def main(argv=None) -> int:
     warnings.simplefilter("ignore", CommonRoadWarning)
     load_before = os.getloadavg()[0]
     scenarios.load(str(files[0]))  # untimed: module imports and caches
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, 1 thread; load average "
-          f"{load_before:.2f} before")
+    print(f"# {machine()}, 1 thread; load average {load_before:.2f} before")
     print(f"{'file':<28} {'median s':>9} {'max s':>7} {'road':>9} {'lanes':>5} {'length m':>9} {'obstacles':>9}")
     worst = 0.0
     for f in files:

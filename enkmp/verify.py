@@ -132,6 +132,27 @@ def _rectangle(obstacle, step: float):
     return np.array([*(a[:2] + f * (b[:2] - a[:2])), a[2] + f * turn, a[3], a[4]])
 
 
+def goal_reached(scenario, states, commonroad=None):
+    """The first enkmp step k whose state satisfies the planning problem's goal by CommonRoad's
+    own test (`GoalRegion.is_reached`: position, orientation, velocity and time window, at the
+    file's time step of k), or None when no state does. A scenario that is no imported file is
+    checked against its export's goal (the road's last GOAL_LENGTH m, at any time). States
+    between two of the file's time steps are checked at the nearer one."""
+    from commonroad.scenario.state import CustomState
+
+    commonroad = _commonroad_of(scenario, commonroad, len(states) - 1)
+    problems = commonroad[1].planning_problem_dict
+    info = getattr(scenario, "config", {}).get("commonroad") or {}
+    problem = problems.get(info.get("planning_problem_id"), problems[min(problems)])
+    steps = file_step(scenario, commonroad, np.arange(len(states)))
+    for k, (x, j) in enumerate(zip(np.asarray(states, dtype=float), steps)):
+        state = CustomState(time_step=int(round(float(j))), position=np.array(x[:2]), orientation=float(x[2]),
+                            velocity=float(x[3]))
+        if problem.goal.is_reached(state):
+            return k
+    return None
+
+
 def checked_obstacles(cr) -> list:
     """The file's obstacles in the order the import lists them: dynamic by ID, then static by ID."""
     return sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id) + sorted(cr.static_obstacles, key=lambda o: o.obstacle_id)
@@ -169,7 +190,9 @@ def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:
     file the scenario came from, or its export).
     obstacles: (T+1, M, 4) the run's realized obstacle states (`Episode.obstacles`): needed for a
     scenario with idm vehicles, whose trajectory is the run's; enkmp's gaps are measured to them.
-    Returns {"steps": T+1 states checked, "cr_collisions", "cr_off_road" (the checker's counts),
+    Returns {"goal_reached_step": the first step at which CommonRoad's goal test holds
+    (`goal_reached`, None if never), "cr_success": the goal reached with no collision and no
+    off-road step by the checker (CommonRoad's verdict of the run), "steps": T+1 states checked, "cr_collisions", "cr_off_road" (the checker's counts),
     "collisions", "off_road" (enkmp's), "agree": bool, "collision_steps" / "off_road_steps":
     the steps where the two disagree beyond the tolerance ("off_road_detail": enkmp's road
     excess and the footprint's, `footprint_excess`, at each), "touching_steps": where they differ
@@ -238,7 +261,9 @@ def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:
         mine_r.append(off_mine)
         theirs_r.append(off_theirs)
     on_file = file_step(scenario, commonroad, np.arange(len(states)))
-    return {"steps": len(states), "cr_collisions": int(sum(theirs_c)), "cr_off_road": int(sum(theirs_r)),
+    goal = goal_reached(scenario, states, commonroad)
+    return {"goal_reached_step": goal, "cr_success": goal is not None and not any(theirs_c) and not any(theirs_r),
+            "steps": len(states), "cr_collisions": int(sum(theirs_c)), "cr_off_road": int(sum(theirs_r)),
             "collisions": int(sum(mine_c)), "off_road": int(sum(mine_r)),
             "agree": not collision_steps and not off_road_steps, "collision_steps": collision_steps,
             "off_road_steps": off_road_steps,

@@ -157,7 +157,8 @@ def cmd_verify(args) -> int:
         if t["dt"] != t["file_dt"] or t["initial_time_step"] != 0:
             print(f"enkmp step k is file time step {t['initial_time_step']} + k * {t['dt']:g} / {t['file_dt']:g}"
                   + (" (obstacles interpolated between the file's time steps)" if t["interpolated"] else ""))
-    head = f"{'run':<12}  {'planner':<28} {'states':>6}  {'collisions enkmp/cr':>19}  {'off road enkmp/cr':>17}  verdict"
+    head = (f"{'run':<12}  {'planner':<28} {'states':>6}  {'collisions enkmp/cr':>19}  {'off road enkmp/cr':>17}  "
+            f"{'goal (cr)':>9}  verdict")
     print(head)
     for record, r in rows:
         if r["agree"]:
@@ -171,7 +172,8 @@ def cmd_verify(args) -> int:
                 verdict += (f" (step {worst['step']}: a corner {worst['footprint_excess_m']:+.3f} m beyond the edge, "
                             f"enkmp's road excess {worst['road_excess_m']:.3f} m)")
         print(f"{record['key'][:12]:<12}  {record['planner']:<28} {r['steps']:>6}  "
-              f"{r['collisions']:>9} / {r['cr_collisions']:<7}  {r['off_road']:>8} / {r['cr_off_road']:<6}  {verdict}")
+              f"{r['collisions']:>9} / {r['cr_collisions']:<7}  {r['off_road']:>8} / {r['cr_off_road']:<6}  "
+              f"{'step ' + str(r['goal_reached_step']) if r['goal_reached_step'] is not None else 'not reached':>11}  {verdict}")
     return 0 if all(r["agree"] for _, r in rows) else 1
 
 

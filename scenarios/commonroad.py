@@ -23,16 +23,29 @@ time step, one state per file step; the file's dt must be a whole multiple of th
 other run names the export's made-up IDs.
 
 Import (`load_commonroad`, reached through ``scenarios.load("file.xml")``): a road-following
-scenario. The route starts at the lanelet holding the planning problem's initial position and
-runs along successors (back to where the ego's lane begins); every section has the same number
-of adjacent same-direction lanes (at least two). Its centre line (the middle of the road) is
-fitted by straights and arcs that join with a continuous heading (`fit_pieces`: breakpoints
-from Douglas-Peucker on heading against arc length, then least squares on the exact lateral
-offsets of `scenarios.road`), every centre point within `FIT_TOL` (5 cm), and every lanelet
-bound must lie within FIT_TOL of where the fitted road puts it. Refused with a `ScenarioError` naming the
-reason: an intersection or merge (a route lanelet with several successors or predecessors), a
-lane without an adjacent same-direction lane, lanes that end or split, a route that cannot be
-fitted, obstacles that are not rectangles with a trajectory.
+scenario, on one of two roads (both `scenarios.road.Road`, ``config["commonroad"]["road"]``):
+
+- "fitted": where the route runs along successors (back to where the ego's lane begins) with
+  the same number of equally wide adjacent same-direction lanes in every section (at least
+  two), the centre line (the middle of the road) is fitted by straights and arcs that join
+  with a continuous heading (`fit_pieces`: breakpoints from Douglas-Peucker on heading against
+  arc length, then least squares on the exact lateral offsets of `scenarios.road`), every
+  lanelet bound within FIT_TOL (5 cm) of where the fitted road puts it. enkmp's own exports
+  re-import so, exactly.
+- "corridor": every other road-following file, recorded maps included: `lanelet_route` (the
+  shortest route over the lanelet graph to the goal's lanelets, its longitudinal chain the
+  frame), `corridor_road` (the frame by `scenarios.road.arc_spline`; the corridor of the chain
+  lanelets and their same-direction neighbours, edges and lane centres measured from their
+  bounds; lanes of any width and number, on-ramps, merges), the frame continued straight past
+  the last lanelet by what the reference needs (past the corridor is off the road). Refused
+  with a `ScenarioError` naming the reason: successors that diverge (an intersection), a
+  lane that splits into two side by side, a bend under 10 m radius, a gap in the lanelets.
+
+The goal: the speed in its velocity interval nearest the initial one is the reference speed and its last time step the
+episode's end (within the corridor's room at the reference speed), unless a sidecar sets
+them. Static obstacles (centred rectangles) stand still all episode; obstacles of other shapes
+or with set-based predictions are refused. When the recorded start breaks the default safety
+margin (`_start_margin`), d_min is half of what the start keeps, with a warning.
 
 Time: enkmp's step k (k * dt after the start, dt the sidecar's or SCHEMA's 0.1 s, whatever
 the file's) is the file's time step t0 + k * dt / dt_file, t0 the planning problem's initial time
@@ -47,16 +60,18 @@ lane-change rule of `Scenario.reference_at` reads each obstacle's lane at its fi
 
 What the file holds and the scenario cannot honour (`unhonoured`: other planning problems,
 traffic lights and signs, stop lines, solid markings between the route's lanes, obstacles that are
-not road vehicles, environment and phantom obstacles, lanelets off the route) is named in a
-`CommonRoadWarning` each and listed in ``config["commonroad"]["warnings"]``; the goal region is
-not read (the ego follows the route at its reference speed).
+not road vehicles, environment and phantom obstacles, lanelets off the route, a margin taken
+from the start) is named in a `CommonRoadWarning` each and listed in
+``config["commonroad"]["warnings"]``.
 
 The NMPC settings (dt, steps, horizon, weights, bounds, d_min, reference speed, lane-change
 thresholds, the ego's size and axle distances or ``vehicle = "commonroad:N"``) are the defaults of
 `scenarios.scenario.SCHEMA`, overridden by an optional sidecar TOML next to the file
 (``file.enkmp.toml``: any SCHEMA field except road, obstacles and the ego's s, lane and speed,
-which come from the file). Unless the sidecar sets it, `steps` is the SCHEMA default, or fewer where the
-route is shorter than ego.s + reference_speed * dt * (steps + horizon).
+which come from the file). Unless the sidecar sets it, `steps` is the goal's end (else the SCHEMA
+default), or fewer where the road is too short (above).
+
+An imported file exports (`to_commonroad`) as itself: its own lanelets, obstacles and problems.
 """
 from __future__ import annotations
 
@@ -166,6 +181,14 @@ def to_commonroad(scenario, steps: int | None = None, obstacles=None):
     its last horizon). A scenario with idm vehicles has no trajectory but a run's (they reacted
     to the ego), so it is refused without them."""
     require()
+    source = getattr(scenario, "commonroad", None)
+    if source is not None:
+        # an imported file exports as itself: its lanelets, obstacles and planning problems,
+        # which enkmp's fitted road or corridor only approximates
+        if obstacles is not None:
+            raise ScenarioError(f"scenario {scenario.source}: an imported CommonRoad file exports as the file itself; "
+                                "its obstacles follow their recorded tracks, not a run's")
+        return copy.deepcopy(source[0]), copy.deepcopy(source[1])
     if obstacles is None and getattr(scenario, "reactive", False):
         idm = next(i for i, v in enumerate(scenario.vehicles) if getattr(v, "behaviour", "") == "idm")
         raise ScenarioError(f"scenario {scenario.source}: field obstacles[{idm}].behaviour = 'idm': the vehicle reacts "
@@ -522,6 +545,7 @@ def fit_pieces(points, tol: float):
 # --- import: the lanelet corridor ---------------------------------------------------------------
 CORRIDOR_SPACING = 1.0  # m: the grid on which the corridor's edges and lane centres are sampled
 FRAME_SPACING = 2.0     # m: the length of the frame's arcs (`scenarios.road.arc_spline`)
+CLASH_TOL = 1.0        # m: two lanelets of one lane number whose centres differ by more are side by side
 END_TOL = 1.0          # m: a lanelet's bounds are held this far past its ends (see corridor_road)
 DENSIFY = 1.0           # m: lanelet bounds are densified to this spacing before projection
 
@@ -677,6 +701,7 @@ def corridor_road(network, chain: list[int], where: str):
     G = len(grid)
     right, left = np.full(G, np.inf), np.full(G, -np.inf)
     lanes = np.full((count, G), np.nan)
+    owner = {}  # lanelet -> the lane whose centre it has filled
     for lid, lt in members.items():
         prof = {}
         for name in ("left", "right", "center"):
@@ -695,17 +720,26 @@ def corridor_road(network, chain: list[int], where: str):
         right[cover] = np.minimum(right[cover], e_right)
         left[cover] = np.maximum(left[cover], e_left)
         row = lanes[lane[lid]]
-        row[cover] = np.where(np.isnan(row[cover]), np.interp(g, *prof["center"]), row[cover])
+        centre = np.interp(g, *prof["center"])
+        clash = ~np.isnan(row[cover]) & (np.abs(row[cover] - centre) > CLASH_TOL)
+        if clash.any():  # two lanelets side by side drawn as one lane: a split the numbering cannot hold
+            other = next(k for k, v in owner.items() if v == lane[lid] and k != lid)
+            raise ScenarioError(f"scenario {where}: lanelets {other} and {lid} lie side by side at s = "
+                                f"{g[clash][0]:.1f} m but continue one lane (a split or fork into parallel lanes): "
+                                "not supported")
+        row[cover] = np.where(np.isnan(row[cover]), centre, row[cover])
+        owner[lid] = lane[lid]
     if not (np.all(np.isfinite(right)) and np.all(np.isfinite(left))):
         gap = grid[~(np.isfinite(right) & np.isfinite(left))]
         raise ScenarioError(f"scenario {where}: the route's lanelets leave a gap at s = {gap[0]:.1f} m of the frame")
+    present = ~np.isnan(lanes)
     for j in range(G):  # an absent lane takes its nearest present neighbour's centre
-        present = np.flatnonzero(~np.isnan(lanes[:, j]))
-        for i in np.flatnonzero(np.isnan(lanes[:, j])):
-            lanes[i, j] = lanes[present[np.argmin(np.abs(present - i))], j]
+        here = np.flatnonzero(present[:, j])
+        for i in np.flatnonzero(~present[:, j]):
+            lanes[i, j] = lanes[here[np.argmin(np.abs(here - i))], j]
     widths = [float(np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T)))
               for lt in members.values()]
-    corridor = Corridor(grid, right, left, lanes)
+    corridor = Corridor(grid, right, left, lanes, present)
     road = Road(frame.segments, float(np.median(widths)), count, frame.start, frame.heading, corridor)
     return road, lane, list(members.values())
 
@@ -911,7 +945,8 @@ def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
                     for m in (right.line_marking_left_vertices, left.line_marking_right_vertices))]
     if solid:
         out.append(f"solid lane markings between lanelets {_listed(solid)} are ignored: enkmp changes lanes across them")
-    odd = [f"{ob.obstacle_id} ({ob.obstacle_type.value})" for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id)
+    odd = [f"{ob.obstacle_id} ({ob.obstacle_type.value})"
+           for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id) + sorted(cr.static_obstacles, key=lambda o: o.obstacle_id)
            if ob.obstacle_type not in _vehicle_types()]
     if odd:
         out.append(f"obstacles {_listed(odd)} are not road vehicles: enkmp treats each as a vehicle "
@@ -1013,12 +1048,14 @@ def _start_margin(tracks, x0, config):
     return lo
 
 
-def _goal_speed(problem):
-    """The middle of the goal's velocity interval (m/s), or None when the goal sets no speed."""
+def _goal_speed(problem, v0: float):
+    """The speed in the goal's velocity interval nearest the initial speed v0 (m/s): the ego
+    keeps its speed where the goal allows it, else makes for the nearest speed it allows; None
+    when the goal sets no speed."""
     for state in problem.goal.state_list:
         v = getattr(state, "velocity", None)
         if v is not None and hasattr(v, "start"):
-            return float((v.start + v.end) / 2)
+            return float(np.clip(v0, v.start, v.end))
     return None
 
 
@@ -1078,24 +1115,38 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     raw["road"] = {"lane_width": lane_width, "lanes": lanes, "start": [float(start[0]), float(start[1])],
                    "heading": float(np.clip(heading, -2 * math.pi, 2 * math.pi)), "segments": segments}
     raw["ego"] = dict(side.get("ego", {}), s=max(0.0, float(s_ego)), lane=ego_lane, speed=float(x0[3]))
-    goal_speed = _goal_speed(problem)
+    goal_speed = _goal_speed(problem, float(x0[3]))
     if "reference_speed" not in raw["ego"] and goal_speed is not None:
         raw["ego"]["reference_speed"] = goal_speed
     if frame == "corridor" and "lane_change" not in side:
         # keep the lane the ego starts in, pass on the left (or the right from the leftmost lane)
         raw["lane_change"] = {"home_lane": ego_lane, "passing_lane": ego_lane + 1 if ego_lane + 1 < lanes else max(ego_lane - 1, 0)}
     raw["obstacles"] = []
+    dt = raw.get("dt", SCHEMA[""]["dt"][0])
+    v_ref = raw["ego"].get("reference_speed", SCHEMA["ego"]["reference_speed"][0])
+    H = raw.get("horizon", SCHEMA[""]["horizon"][0])
     if "steps" not in side:
-        dt = raw.get("dt", SCHEMA[""]["dt"][0])
-        v_ref = raw["ego"].get("reference_speed", SCHEMA["ego"]["reference_speed"][0])
-        H = raw.get("horizon", SCHEMA[""]["horizon"][0])
-        room = int(math.floor((road.length - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) - H if v_ref * dt > 0 else 10**6
+        goal_end = _goal_end(problem)
+        limit = SCHEMA[""]["steps"][0] if goal_end is None else max(1, int(math.floor((goal_end - t0) * cr.dt / dt + 1e-9)))
+        if frame == "corridor":
+            # to the goal's last time step, or until the ego at the reference speed would reach
+            # the end of the lanelets; the reference may look beyond it (the frame goes on below)
+            room = int(math.floor((road.corridor.grid[-1] - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) if v_ref * dt > 0 else 10**6
+        else:  # the fitted road: the reference, H steps ahead of the ego, stays on it
+            room = int(math.floor((road.length - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) - H if v_ref * dt > 0 else 10**6
         if room < 1:
             raise ScenarioError(f"scenario {where}: the route ({road.length:.1f} m) is too short for horizon {H} "
                                 f"at reference speed {v_ref} m/s")
-        goal_end = _goal_end(problem)
-        limit = SCHEMA[""]["steps"][0] if goal_end is None else max(1, int(math.floor((goal_end - t0) * cr.dt / dt + 1e-9)))
         raw["steps"] = min(limit, room)
+    if frame == "corridor":
+        # The frame continues straight past the last lanelet by what the reference needs (H steps
+        # at the reference speed after the last step): geometry to plan in, not road (the
+        # corridor ends where the lanelets do, and past it is off the road).
+        need = raw["ego"]["s"] + v_ref * dt * (raw["steps"] + H) + 1.0
+        if road.length < need:
+            road = Road(road.segments + ((need - road.length, 0.0),), road.lane_width, road.lanes, road.start,
+                        road.heading, road.corridor)
+            raw["road"]["segments"] = [[float(L), float(r)] for L, r in road.segments]
     config = parse(raw, where)
     tracks = _obstacle_tracks(cr, road, config["dt"], t0, where)
     start_margin = _start_margin(tracks, x0, config)
@@ -1108,6 +1159,10 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         raw.setdefault("safety", {})["d_min"] = margin_from_start
         config = parse(raw, where)
     notes = unhonoured(cr, problems, problem_id, sections)
+    if margin_from_start is not None:
+        notes.append(f"the safety margin d_min is {margin_from_start:g} m, not {SCHEMA['safety']['d_min'][0]:g} m, for the "
+                     f"whole episode and every obstacle: the recorded start keeps at most {start_margin:.3f} m under the "
+                     f"collision constraint, and enkmp gives half of that (a sidecar's safety.d_min overrides it)")
     for note in notes:
         warnings.warn(f"scenario {where}: {note}", CommonRoadWarning, stacklevel=3)
     config["commonroad"] = {

@@ -61,18 +61,25 @@ def lateral_offset(px, py, anchor, xp=numpy_ops):
 class Corridor:
     """The drivable corridor along a centre line, sampled at arc lengths `grid` (G,),
     increasing: the right and left edges' lateral offsets `right`, `left` (G,) (m, > 0 left),
-    and the lane centres `lanes` (L, G), lane 0 the rightmost at the start; a lane that is
-    absent at some s (it has ended, or not begun) holds its nearest present neighbour's
-    centre there, so that a reference in it moves over. Between grid points every figure is
+    and the lane centres `lanes` (L, G), lane 0 the rightmost anywhere along the road; a lane
+    that is absent at some s (it has ended, or not begun; `present` (L, G) says where each
+    exists) holds its nearest present neighbour's centre there, so that a reference in it
+    moves over (a step, where the lanelets end: not a smooth path). Between grid points every figure is
     interpolated linearly; the corridor ends at grid[0] and grid[-1]."""
 
     grid: np.ndarray
     right: np.ndarray
     left: np.ndarray
     lanes: np.ndarray
+    present: np.ndarray | None = None  # (L, G) bool: where each lane exists (all of it when None)
 
     def __post_init__(self):
         g, r, l, c = (np.array(a, dtype=float) for a in (self.grid, self.right, self.left, self.lanes))
+        present = np.ones(np.shape(c), dtype=bool) if self.present is None else np.array(self.present, dtype=bool)
+        if present.shape != np.shape(c) or not present.any(axis=0).all():
+            raise ValueError(f"Corridor: present must be (L, G) like lanes {np.shape(c)} with some lane at every s")
+        present.setflags(write=False)
+        object.__setattr__(self, "present", present)
         if g.ndim != 1 or len(g) < 2 or np.any(np.diff(g) <= 0):
             raise ValueError(f"Corridor: grid must be an increasing (G,) array with G >= 2, got shape {g.shape}")
         c = c.reshape(-1, len(g)) if c.size else c
@@ -94,6 +101,17 @@ class Corridor:
         """(right, left) offsets (...) at arc lengths s (...): held constant beyond the ends."""
         s = np.asarray(s, dtype=float)
         return np.interp(s, self.grid, self.right), np.interp(s, self.grid, self.left)
+
+    def envelope(self, s, reach: float):
+        """(right, left) (...): the innermost edges within `reach` m of arc length s (...) along
+        the road, the largest right edge and the smallest left one: a bound that holds for a
+        car anywhere in [s - reach, s + reach], also where an edge steps (a lane that joins
+        or ends between two lanelets)."""
+        s = np.asarray(s, dtype=float)
+        offsets = np.linspace(-reach, reach, max(2, int(np.ceil(2 * reach / (self.grid[1] - self.grid[0]))) + 1))
+        window = s[..., None] + offsets
+        return (np.interp(window, self.grid, self.right).max(axis=-1),
+                np.interp(window, self.grid, self.left).min(axis=-1))
 
     def slopes(self, s):
         """(d right / ds, d left / ds) (...) at arc lengths s, interpolated between grid points."""
@@ -182,7 +200,11 @@ class Road:
         if self.corridor is None:
             return np.clip(np.floor(n / self.lane_width + self.lanes / 2), 0, self.lanes - 1).astype(int)
         centres = np.stack([self.corridor.lane(i, s) for i in range(len(self.corridor.lanes))], axis=-1)
-        return np.argmin(np.abs(centres - n[..., None]), axis=-1)
+        # only the lanes that exist at s: an absent lane stands on its neighbour's centre
+        g = self.corridor.grid
+        near = np.clip(np.searchsorted(g, s), 0, len(g) - 1)
+        present = np.moveaxis(self.corridor.present[:, near], 0, -1)
+        return np.argmin(np.where(present, np.abs(centres - n[..., None]), np.inf), axis=-1)
 
     def bounds(self, s):
         """(right, left): the drivable corridor's edges, lateral offsets (m, > 0 left) at arc
@@ -191,6 +213,13 @@ class Road:
             return self.corridor.edges(s)
         s = np.asarray(s, dtype=float)
         return np.full(s.shape, -self.half_width), np.full(s.shape, self.half_width)
+
+    def bounds_within(self, s, reach: float):
+        """(right, left) edges that hold within `reach` m of s along the road (`Corridor.envelope`);
+        `bounds` on a road of equal lanes."""
+        if self.corridor is not None:
+            return self.corridor.envelope(s, reach)
+        return self.bounds(s)
 
     def bound_slopes(self, s):
         """(d right / ds, d left / ds) at arc length s: 0 on a road of equal lanes."""

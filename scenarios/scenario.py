@@ -98,6 +98,8 @@ def _ranges(v):
     return None
 
 
+BOUND_REACH = 2.0  # m beyond half the ego's length: how far along the road a corridor's edge binds a waypoint
+
 # table -> field -> (default, check); a check returns an error text, or None when the value is fine.
 SCHEMA = {
     "": {
@@ -591,10 +593,13 @@ class Scenario:
         if self.road.corridor is None:
             road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
         else:
-            right, left = self.road.bounds(s_ref)
-            slopes = np.column_stack(self.road.bound_slopes(s_ref))
+            # the corridor's innermost edges within BOUND_REACH of each waypoint, held over the
+            # step: recorded edges step where a lane joins or ends, which a slope (a first-order
+            # expansion) would carry metres past the step, judging a car in its lane off the road
+            # on one side of it and letting it past the real edge on the other
+            right, left = self.road.bounds_within(s_ref, self.ego_length / 2 + BOUND_REACH)
             half = self.ego_width / 2
-            road = RoadBoundaryConstraint(self.road.anchor(s_ref), left - half, right + half, slopes, reference[:, :2])
+            road = RoadBoundaryConstraint(self.road.anchor(s_ref), left - half, right + half)
         comfort = () if self.lat_accel_max is None else (
             LateralAccelerationConstraint(H, *self._axles, self.lat_accel_max),)
         if not self.vehicles:

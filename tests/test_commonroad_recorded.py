@@ -30,7 +30,7 @@ def us101():
 
 def test_every_shipped_recorded_file_imports_as_a_lanelet_corridor():
     files = sorted(DATA.glob("*.xml"))
-    assert len(files) >= 12
+    assert len(files) >= 9
     for f in files:
         sc = _load(f.stem)
         info = sc.config["commonroad"]
@@ -39,6 +39,8 @@ def test_every_shipped_recorded_file_imports_as_a_lanelet_corridor():
         s0, e0 = sc.road.project(sc.x0[:2])
         right, left = sc.road.bounds(s0)
         assert right < e0 < left, f.stem  # the ego starts inside the corridor
+        g = sc.road.corridor.grid  # in a lane that exists there (17_1: not the on-ramp lane that joins later)
+        assert sc.road.corridor.present[sc.config["ego"]["lane"], np.searchsorted(g, s0)], f.stem
         assert sc.steps >= 1
 
 
@@ -63,6 +65,20 @@ def test_a_lane_that_joins_changes_the_lane_count(tmp_path):
     sc = _load("USA_US101-15_1_T-1")  # an on-ramp lane joins on the right after about 107 m
     right, left = sc.road.bounds(np.array([20.0, 160.0]))
     assert (left - right)[1] - (left - right)[0] > 3.0  # one lane more after the junction
+    g = sc.road.corridor.grid
+    counts = sc.road.corridor.present.sum(axis=0)
+    assert counts[np.searchsorted(g, 20.0)] + 1 == counts[np.searchsorted(g, 160.0)]
+    # the road constraint holds the ego to the narrower edge until it is past the step, on both
+    # sides of it: a car in the middle of its lane near the join is inside, and never past the edge
+    lane = sc.config["ego"]["lane"]
+    for s in (100.0, 105.0, 106.5, 108.0, 112.0):
+        p, th = sc.road.point(s, sc.road.lane_offset(lane, s))
+        reference = np.tile([*p, th, 10.0], (2, 1))
+        road = next(c for c in sc.constraints_at(0, reference) if type(c).__name__ == "RoadBoundaryConstraint")
+        assert np.all(road(np.array([*p, th, 10.0]), np.zeros(2), 1) < 0), s
+        right_s, left_s = sc.road.bounds(s + np.linspace(-3, 3, 13))
+        outside = sc.road.point(s, right_s.max() - 0.05)[0]  # just right of the nearest edge around s
+        assert road(np.array([*outside, th, 10.0]), np.zeros(2), 1)[1] > 0, s
 
 
 def test_goal_sets_reference_speed_and_episode_length():
@@ -71,20 +87,37 @@ def test_goal_sets_reference_speed_and_episode_length():
     sc = _load("USA_US101-5_1_T-1")
     _, pps = CommonRoadFileReader(str(DATA / "USA_US101-5_1_T-1.xml")).open()
     goal = pps.planning_problem_dict[min(pps.planning_problem_dict)].goal.state_list[0]
-    assert sc.reference_speed == pytest.approx((goal.velocity.start + goal.velocity.end) / 2)
-    assert sc.steps == min(goal.time_step.end - sc.config["commonroad"]["initial_time_step"], sc.steps)
+    # the goal allows at most goal.velocity.end, the ego starts faster: it makes for that speed
+    assert sc.x0[3] > goal.velocity.end and sc.reference_speed == pytest.approx(goal.velocity.end)
+    inside = _load("USA_US101-11_4_T-1")  # starts within its goal's interval: keeps its speed
+    assert inside.reference_speed == pytest.approx(inside.x0[3])
+    assert sc.steps == goal.time_step.end - sc.config["commonroad"]["initial_time_step"]  # to the window's end
     assert sc.config["commonroad"]["goal_end_step"] == goal.time_step.end
+    # the frame runs on past the lanelets for the reference's horizon, the corridor does not
+    end = sc.road.corridor.grid[-1]
+    assert sc.road.length >= sc.config["ego"]["s"] + sc.reference_speed * sc.dt * (sc.steps + sc.horizon)
+    assert sc.road_excess(np.array([*sc.road.point(end + 5.0)[0], sc.road.point(end + 5.0)[1], 1.0])) > 0
 
 
-def test_static_obstacle_is_a_standing_vehicle():
-    sc = _load("C-DEU_B471-1_4_T-1")  # one static obstacle, no dynamic one
+def test_static_obstacle_is_a_standing_vehicle_and_its_type_is_named():
+    from commonroad.common.file_reader import CommonRoadFileReader
+
+    path = Path(__file__).parent / "data" / "C-DEU_B471-1_4_T-1.xml"  # one static obstacle (type unknown), no dynamic one
+    with pytest.warns(crio.CommonRoadWarning, match=r"obstacles 399 \(unknown\) are not road vehicles"):
+        sc = scenarios.load(str(path))
+    cr, _ = CommonRoadFileReader(str(path)).open()
+    static = cr.static_obstacles[0]
     assert len(sc.vehicles) == 1 and sc.vehicles[0].speed == 0.0
     a, b = sc.obstacles_at(0), sc.obstacles_at(300)
-    np.testing.assert_array_equal(a, b)
-    assert np.all(np.abs(a[:, :2]) < 1e5)  # present, not parked far away
-    # it is in the planner's collision constraint
+    np.testing.assert_array_equal(a, b)  # it stands still all episode, at the file's pose
+    np.testing.assert_allclose(a[0, :3], [*static.initial_state.position, static.initial_state.orientation])
+    np.testing.assert_allclose([sc.vehicles[0].length, sc.vehicles[0].width],
+                               [static.obstacle_shape.length, static.obstacle_shape.width])
+    # the planner's collision constraint keeps the ego off it: a pose on it violates, the start does not
     problem = sc.problem_at(0, sc.x0)
-    assert any(type(c).__name__ == "CollisionConstraint" for c in problem.constraints)
+    collision = next(c for c in problem.constraints if type(c).__name__ == "CollisionConstraint")
+    on_it = np.array([*a[0, :2], a[0, 2], 10.0])
+    assert collision(on_it, np.zeros(2), 5)[0] > 0 > collision(sc.x0, np.zeros(2), 0)[0]
 
 
 def test_verify_agrees_on_a_car_straddling_neighbouring_lanelets(us101):
@@ -98,7 +131,7 @@ def test_verify_agrees_on_a_car_straddling_neighbouring_lanelets(us101):
 
 
 def test_past_the_last_lanelet_is_off_road_for_enkmp_and_for_the_checker(us101):
-    end = us101.road.length
+    end = us101.road.corridor.grid[-1]  # the last lanelet's end (the frame runs on beyond it)
     s = np.linspace(end - 30.0, end + 20.0, 26)
     n = us101.road.lane_offset(2, s)
     p, th = us101.road.point(s, n)
@@ -133,14 +166,40 @@ def test_suite_entry_runs_the_recorded_files_each_to_its_own_end(tmp_path):
     from enkmp.store import ResultsStore
 
     entry = next(e for e in suite.SUITE if e.family == suite.RECORDED)
-    runs = suite.suite_specs(["sqp_rti"], (entry,), variants=2, seeds=1, steps=150, slacked=False)
+    runs = suite.suite_specs(["mppi"], (entry,), variants=2, seeds=1, ensembles=(20,), steps=150, slacked=False)
     assert [r.variant for r in runs] == [p.name[:-4] for p in suite.recorded_files()[:2]]
     assert all(r.spec.steps is None for r in runs)  # the file's own episode, not the suite's 150 steps
     with ResultsStore(tmp_path / "rec.db") as store:
-        suite.run_suite(["sqp_rti"], (entry,), variants=1, seeds=1, store=store, steps=150, progress=False,
-                        slacked=False)
+        suite.run_suite(["mppi"], (entry,), variants=1, seeds=1, ensembles=(20,), store=store, steps=150,
+                        progress=False, slacked=False)
         records, _ = suite.suite_records(runs[:1], store)
         driven = len(store.series(runs[0].spec.key)["states"]) - 1
     sc = _load(runs[0].variant)
     assert records[0]["entry"] == "commonroad" and np.isfinite(records[0]["total_cost"])
-    assert driven == sc.steps == 50  # B471-1_3: to its goal's last time step, not the suite's 150
+    assert driven == sc.steps == 72  # US101-11_4: to its goal's last time step, not the suite's 150
+
+
+def test_import_benchmark_times_the_files_it_is_given(capsys):
+    from benchmarks import commonroad_import
+
+    assert commonroad_import.main(["--repeat", "1", str(DATA / "USA_US101-1_1_T-1.xml")]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("USA_US101-1_1_T-1"))
+    assert row.split()[3:5] == ["corridor", "6"] and "slowest import" in out and "cores" in out
+
+
+def test_goal_reached_is_commonroads_own_test_on_the_files_time_steps(us101):
+    from enkmp.verify import goal_reached
+
+    problem = us101.commonroad[1].planning_problem_dict[us101.config["commonroad"]["planning_problem_id"]]
+    goal = problem.goal.state_list[0]  # a rectangle, a velocity and an orientation interval, time steps 62..72
+    centre = np.array([goal.position.center.x, goal.position.center.y])
+    heading = (goal.orientation.start + goal.orientation.end) / 2
+    speed = (goal.velocity.start + goal.velocity.end) / 2
+    standing = np.tile([*centre, heading, speed], (80, 1))  # at the goal from step 0 on
+    assert goal_reached(us101, standing) == goal.time_step.start  # not before its time window opens
+    assert goal_reached(us101, standing[:goal.time_step.start]) is None
+    too_fast = standing.copy()
+    too_fast[:, 3] = goal.velocity.end + 1.0
+    assert goal_reached(us101, too_fast) is None
+    assert us101.steps == goal.time_step.end  # the episode lasts the goal's whole window (t0 = 0)

@@ -216,3 +216,35 @@ def test_arc_spline_frame_follows_a_noisy_curved_polyline_with_a_smooth_curvatur
         assert np.max(np.abs(e)) < drift
         kappa = np.array([0.0 if r == 0 else 1.0 / r for _, r in segments])
         assert np.max(np.abs(kappa)) < 0.006  # no survey noise turned into curvature
+
+
+def test_corridor_import_refuses_a_lane_that_splits_into_two_side_by_side():
+    pytest.importorskip("commonroad", reason="needs the commonroad extra")
+    from types import SimpleNamespace
+
+    from scenarios import commonroad as crio
+    from scenarios.errors import ScenarioError
+
+    W = 3.5
+
+    def lanelet(i, x0, x1, n, succ=(), pred=(), left=None, right=None):
+        x = np.linspace(x0, x1, 21)
+        c = np.column_stack([x, np.full_like(x, n)])
+        return SimpleNamespace(lanelet_id=i, center_vertices=c, left_vertices=c + [0, W / 2], right_vertices=c - [0, W / 2],
+                               successor=list(succ), predecessor=list(pred), adj_left=left,
+                               adj_left_same_direction=True if left else None, adj_right=right,
+                               adj_right_same_direction=True if right else None)
+
+    # one lane (1) splits into two side by side (2 straight on, 3 on its left), both its successors
+    net = {1: lanelet(1, 0, 100, 0, succ=(2, 3)), 2: lanelet(2, 100, 200, 0, pred=(1,), left=3),
+           3: lanelet(3, 100, 200, W, pred=(1,), right=2)}
+    network = SimpleNamespace(find_lanelet_by_id=net.get, lanelets=list(net.values()))
+    with pytest.raises(ScenarioError, match="lie side by side .* continue one lane"):
+        crio.corridor_road(network, [1, 2], "split")
+    # without the split (3 its own lane from the start, beside 1) the corridor holds both lanes
+    net[3] = lanelet(3, 0, 200, W, right=1)
+    net[1].adj_left, net[1].adj_left_same_direction, net[1].successor = 3, True, [2]
+    net[2].adj_left = None
+    road, lanes, _ = crio.corridor_road(SimpleNamespace(find_lanelet_by_id=net.get, lanelets=list(net.values())), [1, 2], "ok")
+    assert road.lanes == 2 and lanes[1] == lanes[2] == 0 and lanes[3] == 1
+    np.testing.assert_allclose(road.bounds(150.0), (-W / 2, 1.5 * W), atol=0.02)
