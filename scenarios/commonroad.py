@@ -41,9 +41,10 @@ scenario, on one of two roads (both `scenarios.road.Road`, ``config["commonroad"
   with a `ScenarioError` naming the reason: successors that diverge (an intersection), a
   lane that splits into two side by side, a bend under 10 m radius, a gap in the lanelets.
 
-The goal: the speed in its velocity interval nearest the initial one is the reference speed and its last time step the
-episode's end (within the corridor's room at the reference speed), unless a sidecar sets
-them. Static obstacles (centred rectangles) stand still all episode; obstacles of other shapes
+The goal (`_goal_target`): on a corridor its lane is the home lane and the reference speed
+brings the ego to its position at the middle of its time window (within its velocity
+interval); its last time step is the episode's end (within the corridor's room at the
+reference speed), unless a sidecar sets them. Static obstacles (centred rectangles) stand still all episode; obstacles of other shapes
 or with set-based predictions are refused. When the recorded start breaks the default safety
 margin (`_start_margin`), d_min is half of what the start keeps, with a warning.
 
@@ -107,6 +108,7 @@ VEHICLE_TOL = 1e-6    # m: the ego's size and axle distances must match a Common
 LANE_CHANGE_COST = 50.0  # m: what a lane change costs the route search, in metres of driving
 FORK_ANGLE = math.radians(20)  # successors diverging more than this are an intersection or fork
 START_MARGIN = 0.5    # of the largest margin the start keeps: a recorded file's d_min when that is below the default
+SCHEMA_SPEED_MAX = 60.0  # m/s: the largest reference speed SCHEMA accepts
 STANDING = 1e9       # steps: how long a static obstacle's "track" lasts (for ever)
 STEP_TOL = 1e-6       # time steps: how close to a whole file time step an enkmp step must fall to be on it
 
@@ -1048,15 +1050,47 @@ def _start_margin(tracks, x0, config):
     return lo
 
 
-def _goal_speed(problem, v0: float):
-    """The speed in the goal's velocity interval nearest the initial speed v0 (m/s): the ego
-    keeps its speed where the goal allows it, else makes for the nearest speed it allows; None
-    when the goal sets no speed."""
+def _goal_interval(problem):
+    """(low, high) of the first goal state's velocity interval (m/s), or None."""
     for state in problem.goal.state_list:
         v = getattr(state, "velocity", None)
         if v is not None and hasattr(v, "start"):
-            return float(np.clip(v0, v.start, v.end))
+            return float(v.start), float(v.end)
     return None
+
+
+def _goal_target(problem, road, x0, t0: int, file_dt: float, dt: float):
+    """(speed, lane) the goal asks of the reference: for the first goal state with a position
+    (goal states are alternatives), the lane its centre lies in (among the lanes present there;
+    None off the corridor) and the constant speed that brings the ego from x0 to it at the
+    middle of its time window, within its velocity interval if it has one; without a position,
+    the speed in its velocity interval nearest the initial one, else the initial speed
+    (None lane: the ego keeps its own)."""
+    v0 = float(x0[3])
+    s_ego, _ = road.project(np.asarray(x0[:2], dtype=float))
+    interval = _goal_interval(problem)
+    for state in problem.goal.state_list:
+        pos, window = getattr(state, "position", None), getattr(state, "time_step", None)
+        shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
+        centre = next((getattr(sh, "center", None) for sh in shapes if getattr(sh, "center", None) is not None), None)
+        if centre is None:
+            continue
+        point = np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float)
+        s_goal, e_goal = road.project(point)
+        lane = None
+        if road.corridor is not None and road.end_excess(s_goal) == 0:
+            right, left = road.bounds(s_goal)
+            if right < e_goal < left:
+                lane = int(road.lane_at(s_goal, e_goal))
+        speed = v0
+        if hasattr(window, "start"):
+            steps = ((window.start + window.end) / 2 - t0) * file_dt / dt
+            if steps > 0 and s_goal > s_ego:
+                speed = float(s_goal - s_ego) / (steps * dt)
+        if interval is not None:
+            speed = float(np.clip(speed, *interval))
+        return speed, lane
+    return (float(np.clip(v0, *interval)) if interval is not None else v0), None
 
 
 def _goal_end(problem):
@@ -1115,12 +1149,16 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     raw["road"] = {"lane_width": lane_width, "lanes": lanes, "start": [float(start[0]), float(start[1])],
                    "heading": float(np.clip(heading, -2 * math.pi, 2 * math.pi)), "segments": segments}
     raw["ego"] = dict(side.get("ego", {}), s=max(0.0, float(s_ego)), lane=ego_lane, speed=float(x0[3]))
-    goal_speed = _goal_speed(problem, float(x0[3]))
+    goal_speed, goal_lane = _goal_target(problem, road, x0, t0, float(cr.dt), raw.get("dt", SCHEMA[""]["dt"][0]))
+    if frame != "corridor":  # a fitted road (exports, hand-made files): only a goal velocity sets the speed
+        goal_lane = None
+        goal_speed = goal_speed if _goal_interval(problem) is not None else None
     if "reference_speed" not in raw["ego"] and goal_speed is not None:
-        raw["ego"]["reference_speed"] = goal_speed
+        raw["ego"]["reference_speed"] = float(np.clip(goal_speed, 0.0, SCHEMA_SPEED_MAX))
     if frame == "corridor" and "lane_change" not in side:
         # keep the lane the ego starts in, pass on the left (or the right from the leftmost lane)
-        raw["lane_change"] = {"home_lane": ego_lane, "passing_lane": ego_lane + 1 if ego_lane + 1 < lanes else max(ego_lane - 1, 0)}
+        home = ego_lane if goal_lane is None else goal_lane  # the goal's lane, where it names one
+        raw["lane_change"] = {"home_lane": home, "passing_lane": home + 1 if home + 1 < lanes else max(home - 1, 0)}
     raw["obstacles"] = []
     dt = raw.get("dt", SCHEMA[""]["dt"][0])
     v_ref = raw["ego"].get("reference_speed", SCHEMA["ego"]["reference_speed"][0])
@@ -1131,7 +1169,9 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         if frame == "corridor":
             # to the goal's last time step, or until the ego at the reference speed would reach
             # the end of the lanelets; the reference may look beyond it (the frame goes on below)
-            room = int(math.floor((road.corridor.grid[-1] - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) if v_ref * dt > 0 else 10**6
+            half = raw["ego"].get("length", SCHEMA["ego"]["length"][0]) / 2  # the front stays on the last lanelet
+            room = (int(math.floor((road.corridor.grid[-1] - half - raw["ego"]["s"]) / (v_ref * dt) + 1e-9))
+                    if v_ref * dt > 0 else 10**6)
         else:  # the fitted road: the reference, H steps ahead of the ego, stays on it
             room = int(math.floor((road.length - raw["ego"]["s"]) / (v_ref * dt) + 1e-9)) - H if v_ref * dt > 0 else 10**6
         if room < 1:
@@ -1169,7 +1209,7 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         "sha256": hashlib.sha256(data).hexdigest(), "fit_tolerance_m": tol,
         "sidecar_sha256": hashlib.sha256(sidecar_of(path).read_bytes()).hexdigest() if side else None,
         "benchmark_id": str(cr.scenario_id), "planning_problem_id": int(problem_id), "dt": float(cr.dt),
-        "road": frame, "road_sha256": _road_digest(road), "start_margin_m": start_margin, "d_min_from_start": margin_from_start, "goal_speed": goal_speed, "goal_end_step": _goal_end(problem),
+        "road": frame, "road_sha256": _road_digest(road), "goal_lane": goal_lane, "start_margin_m": start_margin, "d_min_from_start": margin_from_start, "goal_speed": goal_speed, "goal_end_step": _goal_end(problem),
         "initial_time_step": t0, "warnings": notes,
         "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
                                           "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}

@@ -102,16 +102,21 @@ class Corridor:
         s = np.asarray(s, dtype=float)
         return np.interp(s, self.grid, self.right), np.interp(s, self.grid, self.left)
 
-    def envelope(self, s, reach: float):
-        """(right, left) (...): the innermost edges within `reach` m of arc length s (...) along
-        the road, the largest right edge and the smallest left one: a bound that holds for a
-        car anywhere in [s - reach, s + reach], also where an edge steps (a lane that joins
-        or ends between two lanelets)."""
-        s = np.asarray(s, dtype=float)
-        offsets = np.linspace(-reach, reach, max(2, int(np.ceil(2 * reach / (self.grid[1] - self.grid[0]))) + 1))
-        window = s[..., None] + offsets
-        return (np.interp(window, self.grid, self.right).max(axis=-1),
-                np.interp(window, self.grid, self.left).min(axis=-1))
+    def envelope(self, s_lo, s_hi):
+        """(right, left) (...): the innermost edges over the arc-length ranges [s_lo, s_hi]
+        (...), the largest right edge and the smallest left one: a bound that holds for a car
+        anywhere in the range, also where an edge steps (a lane that joins or ends between two
+        lanelets). Exact for the piecewise-linear edges: their grid points inside each range
+        and its two ends are compared."""
+        s_lo, s_hi = np.broadcast_arrays(np.asarray(s_lo, dtype=float), np.asarray(s_hi, dtype=float))
+        right, left = np.empty(s_lo.shape), np.empty(s_lo.shape)
+        g = self.grid
+        for idx in np.ndindex(s_lo.shape):
+            a, b = sorted((float(s_lo[idx]), float(s_hi[idx])))
+            inner = (g > a) & (g < b)
+            right[idx] = max(np.interp([a, b], g, self.right).max(), self.right[inner].max(initial=-np.inf))
+            left[idx] = min(np.interp([a, b], g, self.left).min(), self.left[inner].min(initial=np.inf))
+        return right, left
 
     def slopes(self, s):
         """(d right / ds, d left / ds) (...) at arc lengths s, interpolated between grid points."""
@@ -214,12 +219,12 @@ class Road:
         s = np.asarray(s, dtype=float)
         return np.full(s.shape, -self.half_width), np.full(s.shape, self.half_width)
 
-    def bounds_within(self, s, reach: float):
-        """(right, left) edges that hold within `reach` m of s along the road (`Corridor.envelope`);
-        `bounds` on a road of equal lanes."""
+    def bounds_within(self, s_lo, s_hi):
+        """(right, left) edges that hold over the arc lengths [s_lo, s_hi] (`Corridor.envelope`);
+        `bounds` on a road of equal lanes (constant edges)."""
         if self.corridor is not None:
-            return self.corridor.envelope(s, reach)
-        return self.bounds(s)
+            return self.corridor.envelope(s_lo, s_hi)
+        return self.bounds(s_lo)
 
     def bound_slopes(self, s):
         """(d right / ds, d left / ds) at arc length s: 0 on a road of equal lanes."""

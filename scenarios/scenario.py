@@ -98,7 +98,7 @@ def _ranges(v):
     return None
 
 
-BOUND_REACH = 2.0  # m beyond half the ego's length: how far along the road a corridor's edge binds a waypoint
+BOUND_REACH = 2.0  # m beyond half the ego's length: how far past the ego's span a corridor's edge binds a step
 
 # table -> field -> (default, check); a check returns an error text, or None when the value is fine.
 SCHEMA = {
@@ -585,10 +585,12 @@ class Scenario:
         candidates = np.flatnonzero(blockers.any(axis=0) & (s[0] > s_ego))
         return None if not len(candidates) else int(candidates[np.argmin(s[0, candidates])])
 
-    def constraints_at(self, k: int, reference: np.ndarray) -> tuple:
+    def constraints_at(self, k: int, reference: np.ndarray, x=None) -> tuple:
         """The collision (eq. 3) and road-boundary (eq. 4) constraints over the horizon; the
-        collision constraint is placed at the predicted poses (`prediction`)."""
+        collision constraint is placed at the predicted poses (`prediction`). x: the ego's state
+        now (default: the reference's first state), which a corridor's bounds follow."""
         H = reference.shape[0] - 1
+        x = reference[0] if x is None else np.asarray(x, dtype=float)
         s_ref, _ = self.road.project(reference[:, :2])
         if self.road.corridor is None:
             road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
@@ -597,7 +599,13 @@ class Scenario:
             # step: recorded edges step where a lane joins or ends, which a slope (a first-order
             # expansion) would carry metres past the step, judging a car in its lane off the road
             # on one side of it and letting it past the real edge on the other
-            right, left = self.road.bounds_within(s_ref, self.ego_length / 2 + BOUND_REACH)
+            # over where the ego may be at each step: from its waypoint to where it gets at its
+            # present speed (they part in follow mode and when the ego lags its reference), grown
+            # by half its length and BOUND_REACH
+            s_ego, _ = self.road.project(np.asarray(x[:2], dtype=float))
+            drift = s_ego + max(float(x[3]), 0.0) * self.dt * np.arange(H + 1)
+            reach = self.ego_length / 2 + BOUND_REACH
+            right, left = self.road.bounds_within(np.minimum(s_ref, drift) - reach, np.maximum(s_ref, drift) + reach)
             half = self.ego_width / 2
             road = RoadBoundaryConstraint(self.road.anchor(s_ref), left - half, right + half)
         comfort = () if self.lat_accel_max is None else (
@@ -618,7 +626,7 @@ class Scenario:
         reference = self.reference_at(k, x, horizon)
         return Problem(model=self.model, x0=x, reference=reference, state_weight=self.state_weight,
                        input_weight=self.input_weight, u_min=self.u_min, u_max=self.u_max,
-                       constraints=self.constraints_at(k, reference), warm_start=warm_start,
+                       constraints=self.constraints_at(k, reference, x), warm_start=warm_start,
                        u_prev=self.u_initial if u_prev is None else u_prev, du_max=self.du_max)
 
     # --- simulation and safety figures ----------------------------------------------------

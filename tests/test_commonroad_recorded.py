@@ -89,8 +89,15 @@ def test_goal_sets_reference_speed_and_episode_length():
     goal = pps.planning_problem_dict[min(pps.planning_problem_dict)].goal.state_list[0]
     # the goal allows at most goal.velocity.end, the ego starts faster: it makes for that speed
     assert sc.x0[3] > goal.velocity.end and sc.reference_speed == pytest.approx(goal.velocity.end)
-    inside = _load("USA_US101-11_4_T-1")  # starts within its goal's interval: keeps its speed
-    assert inside.reference_speed == pytest.approx(inside.x0[3])
+    # US101-11_4: its goal is a place, in a time window: the speed that gets there at the middle
+    sc = _load("USA_US101-11_4_T-1")
+    goal = sc.commonroad[1].planning_problem_dict[sc.config["commonroad"]["planning_problem_id"]].goal.state_list[0]
+    s_goal, e_goal = sc.road.project(np.array([goal.position.center.x, goal.position.center.y]))
+    s0, _ = sc.road.project(sc.x0[:2])
+    middle = (goal.time_step.start + goal.time_step.end) / 2 * sc.dt
+    assert sc.reference_speed == pytest.approx((s_goal - s0) / middle)
+    assert goal.velocity.start <= sc.reference_speed <= goal.velocity.end
+    assert sc.config["lane_change"]["home_lane"] == sc.road.lane_at(s_goal, e_goal)
     assert sc.steps == goal.time_step.end - sc.config["commonroad"]["initial_time_step"]  # to the window's end
     assert sc.config["commonroad"]["goal_end_step"] == goal.time_step.end
     # the frame runs on past the lanelets for the reference's horizon, the corridor does not
@@ -203,3 +210,44 @@ def test_goal_reached_is_commonroads_own_test_on_the_files_time_steps(us101):
     too_fast[:, 3] = goal.velocity.end + 1.0
     assert goal_reached(us101, too_fast) is None
     assert us101.steps == goal.time_step.end  # the episode lasts the goal's whole window (t0 = 0)
+
+
+def test_road_bound_covers_the_ego_behind_its_waypoint_at_a_lane_join():
+    # US101-17_1: a lane joins on the right at s = 84 m. The ego, lagging its reference, stands
+    # at s = 85.3 in the joining lane while its waypoint is at 88.8: its rear corners are before
+    # the join, off the road, and the road constraint must say so.
+    sc = _load("USA_US101-17_1_T-1")
+    g, present = sc.road.corridor.grid, sc.road.corridor.present
+    join = g[np.argmax(present[0])]  # where lane 0 begins
+    assert 80.0 < join < 90.0
+    s_ego, s_way = join + 1.3, join + 4.8
+    p, th = sc.road.point(s_ego, sc.road.lane_offset(0, s_ego))
+    x = np.array([*p, th, 0.0])
+    assert sc.road_excess(x) > 1.0  # the footprint sticks out before the join
+    q, th_q = sc.road.point(s_way, sc.road.lane_offset(0, s_way))
+    reference = np.tile([*q, th_q, 10.0], (3, 1))
+    road = next(c for c in sc.constraints_at(0, reference, x) if type(c).__name__ == "RoadBoundaryConstraint")
+    assert road(x, np.zeros(2), 1)[1] > 0  # below the lower bound: refused
+    # the same ego well past the join, in its lane, is inside
+    p2, th2 = sc.road.point(join + 12.0, sc.road.lane_offset(0, join + 12.0))
+    x2 = np.array([*p2, th2, 0.0])
+    q2, th_q2 = sc.road.point(join + 13.0, sc.road.lane_offset(0, join + 13.0))
+    road2 = next(c for c in sc.constraints_at(0, np.tile([*q2, th_q2, 10.0], (3, 1)), x2)
+                 if type(c).__name__ == "RoadBoundaryConstraint")
+    assert np.all(road2(x2, np.zeros(2), 1) < 0)
+
+
+def test_the_reference_makes_for_the_goal_lane_and_arrives_in_its_window():
+    from enkmp.verify import goal_reached
+
+    reached = 0
+    for f in sorted(DATA.glob("*.xml")):
+        sc = _load(f.stem)
+        home = sc.config["lane_change"]["home_lane"]
+        s0, _ = sc.road.project(sc.x0[:2])
+        s = s0 + sc.reference_speed * sc.dt * np.arange(sc.steps + 1)
+        p, th = sc.road.point(s, sc.road.lane_offset(home, s))  # the reference, followed exactly
+        ideal = np.column_stack([p, th, np.full_like(s, sc.reference_speed)])
+        reached += goal_reached(sc, ideal) is not None
+        assert sc.road_excess(ideal[-1]) == 0, f.stem  # the episode ends on the lanelets
+    assert reached >= 6  # of 9 (5_1 and 24_2 need speeds the constant reference cannot give)
