@@ -858,6 +858,17 @@ def _sidecar(path: Path) -> dict:
     return raw
 
 
+def _rectangle_of(obstacle, kind: str, where: str):
+    """The obstacle's shape, a centred rectangle, or a ScenarioError naming it."""
+    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
+
+    shape = obstacle.obstacle_shape
+    if not isinstance(shape, RectObstacleShape) or shape.origin_x_shift != 0:
+        raise ScenarioError(f"scenario {where}: {kind} {obstacle.obstacle_id} has shape {type(shape).__name__}; "
+                            "only centred rectangles are supported")
+    return shape
+
+
 def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
     """The file's dynamic obstacles, then its static ones, each by ID (`checked_obstacles`), as
     `TrackedVehicle`s on enkmp's clock: file time step j is enkmp step (j - t0) * cr.dt / dt
@@ -865,14 +876,9 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
     obstacle whose trajectory ends before t0 never shows and is left out. A static obstacle
     (a centred rectangle) stands still at its pose from step 0 on, speed 0, for ever: the
     collision constraint keeps the ego off it as off any vehicle."""
-    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
-
     tracks = []
     for ob in sorted(cr.static_obstacles, key=lambda o: o.obstacle_id):
-        shape = ob.obstacle_shape
-        if not isinstance(shape, RectObstacleShape) or shape.origin_x_shift != 0:
-            raise ScenarioError(f"scenario {where}: static obstacle {ob.obstacle_id} has shape {type(shape).__name__}; "
-                                "only centred rectangles are supported")
+        shape = _rectangle_of(ob, "static obstacle", where)
         st = ob.initial_state
         x = np.array([*np.asarray(st.position, dtype=float), float(st.orientation), 0.0])
         s0, e0 = road.project(x[:2])
@@ -882,10 +888,7 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
     statics = tracks
     tracks = []
     for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id):
-        shape = ob.obstacle_shape
-        if not isinstance(shape, RectObstacleShape) or shape.origin_x_shift != 0:
-            raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has shape {type(shape).__name__}; "
-                                "only centred rectangles are supported")
+        shape = _rectangle_of(ob, "obstacle", where)
         states = [ob.initial_state]
         if ob.prediction is not None:
             if not hasattr(ob.prediction, "trajectory"):
