@@ -90,6 +90,7 @@ def cmd_compare_suite(args) -> int:
     print(suite.markdown(rows))
     print(f"{len(runs)} runs: {len(entries)} families x {args.variants} variants x {args.seeds} seeds x "
           f"{len(planners)} planners (H = {','.join(map(str, horizons))}, N = {','.join(map(str, ensembles))}), "
-          f"{steps} steps each")
+          f"{steps} steps each" + ("; the commonroad entry's files each to their own end"
+                                   if any(e.family == suite.RECORDED for e in entries) else ""))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
