@@ -173,14 +173,9 @@ def checker_obstacles(scenario, k: int, commonroad=None) -> np.ndarray:
 
 def footprint_excess(scenario, x) -> float:
     """How far (m) the farthest corner of the ego's rectangle at x lies beyond the road edge
-    (negative: inside), from the road's closed-form projection: what enkmp's `road_excess`
-    would be if it looked at the corners rather than the centre."""
-    c, s = np.cos(x[2]), np.sin(x[2])
-    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([scenario.ego_length / 2, scenario.ego_width / 2])
-    corners = np.asarray(x[:2]) + half @ np.array([[c, s], [-s, c]])
-    s_c, e = scenario.road.project(corners)
-    right, left = scenario.road.bounds(s_c)
-    return float(np.max(np.maximum(np.maximum(e - left, right - e), scenario.road.end_excess(s_c))))
+    (negative: inside), from the road's closed-form projection (`Road.excess`): enkmp's
+    `road_excess` before it is clipped at 0."""
+    return scenario.road.excess(scenario.corners(x))
 
 
 def verify_episode(scenario, states, commonroad=None, obstacles=None) -> dict:

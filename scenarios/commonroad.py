@@ -560,6 +560,18 @@ def _densify(polyline, spacing: float = DENSIFY) -> np.ndarray:
     return np.column_stack([np.interp(q, s, P[:, 0]), np.interp(q, s, P[:, 1])])
 
 
+def _goal_centres(state) -> list:
+    """The centre points (2,) of a goal state's position shapes, in order; empty without one."""
+    pos = getattr(state, "position", None)
+    shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
+    out = []
+    for shape in shapes:
+        centre = getattr(shape, "center", None)
+        if centre is not None:
+            out.append(np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float))
+    return out
+
+
 def _goal_lanelets(network, problem) -> set:
     """The lanelets the planning problem's goal lies on (its goal lanelets, or those holding
     the centre of a goal shape); empty when the goal names no place."""
@@ -567,13 +579,7 @@ def _goal_lanelets(network, problem) -> set:
     for ids in (problem.goal.lanelets_of_goal_position or {}).values():
         out |= set(ids)
     for state in problem.goal.state_list:
-        pos = getattr(state, "position", None)
-        shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
-        for shape in shapes:
-            centre = getattr(shape, "center", None)
-            if centre is None:
-                continue
-            point = np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float)
+        for point in _goal_centres(state):
             out |= set(network.find_lanelet_by_position([point])[0])
     return out
 
@@ -1073,13 +1079,10 @@ def _goal_target(problem, road, x0, t0: int, file_dt: float, dt: float):
     s_ego, _ = road.project(np.asarray(x0[:2], dtype=float))
     interval = _goal_interval(problem)
     for state in problem.goal.state_list:
-        pos, window = getattr(state, "position", None), getattr(state, "time_step", None)
-        shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
-        centre = next((getattr(sh, "center", None) for sh in shapes if getattr(sh, "center", None) is not None), None)
-        if centre is None:
+        centres, window = _goal_centres(state), getattr(state, "time_step", None)
+        if not centres:
             continue
-        point = np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float)
-        s_goal, e_goal = road.project(point)
+        s_goal, e_goal = road.project(centres[0])
         lane = None
         if road.corridor is not None and road.end_excess(s_goal) == 0:
             right, left = road.bounds(s_goal)

@@ -233,6 +233,14 @@ class Road:
         s = np.asarray(s, dtype=float)
         return np.zeros(s.shape), np.zeros(s.shape)
 
+    def excess(self, p) -> float:
+        """How far (m) the farthest of the points p (..., 2) lies off the road: past the
+        corridor's edge at its arc length, or before the start or past the end of a road with
+        closed ends; negative when every point is inside (by the smallest margin)."""
+        s, e = self.project(np.asarray(p, dtype=float))
+        right, left = self.bounds(s)
+        return float(np.max(np.maximum(np.maximum(e - left, right - e), self.end_excess(s))))
+
     def end_excess(self, s) -> np.ndarray:
         """How far (m) arc length s lies before the road's start or past its end: 0 on a
         road with open ends (no corridor: its first and last segments continue)."""
@@ -334,7 +342,7 @@ def arc_spline(points, spacing: float = 2.0):
     constant. The line is a frame to measure offsets in, the corridor's edges are measured in
     it, so it need not pass through any bound: integrating the smoothed heading, it drifts
     from the polyline by the noise's random walk (0.17 m over 1 km of 2 cm noise; 1 mm
-    without noise), which `scenarios.commonroad` records."""
+    without noise)."""
     P = np.asarray(points, dtype=float)
     P = P[np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6])]
     if len(P) < 2:

@@ -595,13 +595,11 @@ class Scenario:
         if self.road.corridor is None:
             road = RoadBoundaryConstraint(self.road.anchor(s_ref), self.e_max)
         else:
-            # the corridor's innermost edges within BOUND_REACH of each waypoint, held over the
-            # step: recorded edges step where a lane joins or ends, which a slope (a first-order
-            # expansion) would carry metres past the step, judging a car in its lane off the road
-            # on one side of it and letting it past the real edge on the other
-            # over where the ego may be at each step: from its waypoint to where it gets at its
-            # present speed (they part in follow mode and when the ego lags its reference), grown
-            # by half its length and BOUND_REACH
+            # the corridor's innermost edges, held over the step, over where the ego may be then:
+            # from its waypoint to where it gets at its present speed (they part in follow mode
+            # and when the ego lags its reference), grown by half its length and BOUND_REACH.
+            # Recorded edges step where a lane joins or ends, which a slope (a first-order
+            # expansion) would carry metres past the step.
             s_ego, _ = self.road.project(np.asarray(x[:2], dtype=float))
             drift = s_ego + max(float(x[3]), 0.0) * self.dt * np.arange(H + 1)
             reach = self.ego_length / 2 + BOUND_REACH
@@ -686,9 +684,11 @@ class Scenario:
         centre's offset by the corridor less half the car's width, which a yawed car's
         front corner can exceed; this figure counts that, as CommonRoad's drivability
         checker does (`enkmp.verify` holds the two equal)."""
+        return max(0.0, self.road.excess(self.corners(x)))
+
+    def corners(self, x) -> np.ndarray:
+        """(4, 2) the corners of the ego's footprint at state x."""
         x = np.asarray(x, dtype=float)
         c, s = np.cos(x[2]), np.sin(x[2])
         half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([self.ego_length / 2, self.ego_width / 2])
-        s_c, e = self.road.project(x[:2] + half @ np.array([[c, s], [-s, c]]))
-        right, left = self.road.bounds(s_c)
-        return max(0.0, float(np.max(np.maximum(np.maximum(e - left, right - e), self.road.end_excess(s_c)))))
+        return x[:2] + half @ np.array([[c, s], [-s, c]])
