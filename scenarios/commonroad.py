@@ -37,9 +37,11 @@ scenario, on one of two roads (both `scenarios.road.Road`, ``config["commonroad"
   frame), `corridor_road` (the frame by `scenarios.road.arc_spline`; the corridor of the chain
   lanelets and their same-direction neighbours, edges and lane centres measured from their
   bounds; lanes of any width and number, on-ramps, merges), the frame continued straight past
-  the last lanelet by what the reference needs (past the corridor is off the road). Refused
-  with a `ScenarioError` naming the reason: successors that diverge (an intersection), a
-  lane that splits into two side by side, a bend under 10 m radius, a gap in the lanelets.
+  the last lanelet by what the reference needs (past the corridor is off the road). Where
+  the start's lane leaves the route's road (an off-ramp), the frame follows the goal's lane.
+  A lane that splits beside the route in a way no lane numbering holds is road but no lane
+  (warned). Refused with a `ScenarioError` naming the reason: successors that diverge (an
+  intersection), such a split on the route, a bend under 10 m radius, a gap in the lanelets.
 
 The goal (`_goal_target`): on a corridor its lane is the home lane and the reference speed
 brings the ego to its position within its time window, recomputed every step from where the
@@ -562,6 +564,7 @@ def fit_pieces(points, tol: float):
 # --- import: the lanelet corridor ---------------------------------------------------------------
 CORRIDOR_SPACING = 1.0  # m: the grid on which the corridor's edges and lane centres are sampled
 FRAME_SPACING = 2.0     # m: the length of the frame's arcs (`scenarios.road.arc_spline`)
+WINDOW_PAD = 50.0      # m: see corridor_road (a lanelet's points are projected onto its stretch of the frame)
 CLASH_TOL = 1.0        # m: two lanelets of one lane number whose centres differ by more are side by side
 END_TOL = 1.0          # m: a lanelet's bounds are held this far past its ends (see corridor_road)
 DENSIFY = 1.0           # m: lanelet bounds are densified to this spacing before projection
@@ -615,16 +618,19 @@ def _goal_lanelets(network, problem) -> set:
     return out
 
 
-def lanelet_route(network, start_id: int, goal_ids: set, where: str) -> list[int]:
-    """The route's longitudinal chain of lanelets (successor by successor), the frame's: back
-    along predecessors to where the start lanelet's lane begins, then forward from the start
-    to the goal. The lanelet graph (successor edges weighted by length, same-direction lane
-    changes by LANE_CHANGE_COST) gives the shortest route to a goal lanelet (networkx); the
-    chain follows that route's longitudinal moves, and where the route changes lanes the chain
-    goes on along the lane it is in (the corridor holds the neighbours). Without a goal, or
-    none reachable, the chain follows the straightest successor. An intersection on the way
-    (a chain lanelet whose successors diverge in heading by more than FORK_ANGLE) is refused,
-    naming it."""
+def lanelet_route(network, start_id: int, goal_ids: set, where: str) -> tuple[list[int], list[int]]:
+    """(chain, route): the route's longitudinal chain of lanelets (successor by successor), the
+    frame's, and the route itself. The lanelet graph (successor edges weighted by length,
+    same-direction lane changes by LANE_CHANGE_COST) gives the shortest route to a goal lanelet
+    (networkx). The chain runs back along predecessors to where the start lanelet's lane
+    begins, then forward from the start, following the route's longitudinal moves; where the
+    route changes lanes the chain goes on along the lane it is in (the corridor holds the
+    neighbours). Where that lane leaves the route's road (its continuation and their neighbours
+    do not hold the goal's lanelet: the ego starts on a lane that becomes an off-ramp), the
+    chain is the goal's lane instead, back along predecessors from the goal's lanelet and on
+    past it, and the route's lanelets join the corridor. Without a goal, or none reachable, the
+    chain follows the straightest successor. An intersection on the way (a chain lanelet whose
+    successors diverge in heading by more than FORK_ANGLE) is refused, naming it."""
     import networkx as nx
 
     def get(i):
@@ -651,33 +657,40 @@ def lanelet_route(network, start_id: int, goal_ids: set, where: str) -> list[int
         reachable = [g for g in goal_ids if g in lengths]
         if reachable:
             path = paths[min(reachable, key=lambda g: lengths[g])]
-    chain, seen = [start_id], {start_id}
-    lt = get(start_id)
-    while len(lt.predecessor) >= 1:
-        pred = [p for p in lt.predecessor if p not in seen]
-        if not pred:
-            break
-        # the predecessor that continues this lanelet most straightly
-        lt = min((get(p) for p in pred), key=lambda q: abs(math.remainder(heading(q, True) - heading(get(chain[0]), False), 2 * math.pi)))
-        chain.insert(0, lt.lanelet_id)
-        seen.add(lt.lanelet_id)
     on_route = set(path or [])
-    lt = get(start_id)
-    while lt.successor:
-        options = [get(i) for i in lt.successor if i not in seen]
-        if not options:
-            break
-        turns = [math.remainder(heading(o, False) - heading(lt, True), 2 * math.pi) for o in options]
-        spread = max(turns) - min(turns)
-        if len(options) > 1 and spread > FORK_ANGLE:
-            raise ScenarioError(f"scenario {where}: lanelet {lt.lanelet_id} leads into an intersection or fork "
-                                f"(successors {_listed(lt.successor)} diverge by {math.degrees(spread):.0f} deg): "
-                                "only road-following routes can be imported")
-        routed = [o for o in options if o.lanelet_id in on_route]
-        lt = routed[0] if routed else options[int(np.argmin(np.abs(turns)))]
-        chain.append(lt.lanelet_id)
-        seen.add(lt.lanelet_id)
-    return chain
+
+    def walk(first):
+        chain, seen = [first], {first}
+        lt = get(first)
+        while len(lt.predecessor) >= 1:
+            pred = [p for p in lt.predecessor if p not in seen]
+            if not pred:
+                break
+            # the predecessor that continues this lanelet most straightly
+            lt = min((get(p) for p in pred), key=lambda q: abs(math.remainder(heading(q, True) - heading(get(chain[0]), False), 2 * math.pi)))
+            chain.insert(0, lt.lanelet_id)
+            seen.add(lt.lanelet_id)
+        lt = get(first)
+        while lt.successor:
+            options = [get(i) for i in lt.successor if i not in seen]
+            if not options:
+                break
+            turns = [math.remainder(heading(o, False) - heading(lt, True), 2 * math.pi) for o in options]
+            spread = max(turns) - min(turns)
+            if len(options) > 1 and spread > FORK_ANGLE:
+                raise ScenarioError(f"scenario {where}: lanelet {lt.lanelet_id} leads into an intersection or fork "
+                                    f"(successors {_listed(lt.successor)} diverge by {math.degrees(spread):.0f} deg): "
+                                    "only road-following routes can be imported")
+            routed = [o for o in options if o.lanelet_id in on_route]
+            lt = routed[0] if routed else options[int(np.argmin(np.abs(turns)))]
+            chain.append(lt.lanelet_id)
+            seen.add(lt.lanelet_id)
+        return chain
+
+    chain = walk(start_id)
+    if path and path[-1] not in {n.lanelet_id for i in chain for n in _neighbours(network, get(i))}:
+        chain = walk(path[-1])
+    return chain, list(path or [])
 
 
 def _neighbours(network, lanelet) -> list:
@@ -694,17 +707,22 @@ def _neighbours(network, lanelet) -> list:
     return walk(lanelet, "right")[::-1] + [lanelet] + walk(lanelet, "left")
 
 
-def corridor_road(network, chain: list[int], where: str):
-    """(Road with a `Corridor`, lane of each corridor lanelet, corridor lanelets) for a route
-    chain (`lanelet_route`): the frame is `arc_spline` along the chain's centre vertices; the
+def corridor_road(network, chain: list[int], where: str, extra=()):
+    """(Road with a `Corridor`, lane of each corridor lanelet, corridor lanelets, the lanelets
+    that are road but no lane) for a route chain (`lanelet_route`): the frame is `arc_spline` along the chain's centre vertices; the
     corridor holds every lanelet of the chain and its same-direction neighbours (not those of
-    the other direction). Each corridor lanelet's left, right and centre vertices (densified)
+    the other direction), and the lanelets in `extra` (the route's). Each corridor lanelet's
+    left, right and centre vertices (densified)
     are projected into the frame; on a CORRIDOR_SPACING grid over the chain the corridor's
     edges are the outermost bounds of the lanelets that cover each s, and lane centres are
     each lane's lanelet centre. Lanes are numbered by the lanelet graph: a successor or
     predecessor keeps its lane, a left neighbour is one lane up, a right neighbour one down
-    (then shifted so that the rightmost is lane 0); where a lane is absent its nearest
-    present lane's centre stands in (`Corridor`)."""
+    (adjacency first, so a lane that splits into two side by side becomes two lanes; then
+    shifted so that the rightmost is lane 0); where a lane is absent its nearest
+    present lane's centre stands in (`Corridor`). Where a lane off the chain and the route
+    splits so that a lane number would hold two lanelets side by side (a lane opening between
+    two: no numbering by the graph holds it), the later one is road (its bounds count for the
+    edges) but no lane; on the chain or the route it is refused."""
     get = network.find_lanelet_by_id
     centre = np.vstack([np.asarray(get(i).center_vertices, dtype=float) for i in chain])
     start, heading, segments = arc_spline(centre, FRAME_SPACING)
@@ -716,18 +734,32 @@ def corridor_road(network, chain: list[int], where: str):
     for i in chain:
         for lt in _neighbours(network, get(i)):
             members.setdefault(lt.lanelet_id, lt)
-    # lanes from the graph: breadth-first from the chain's first lanelet
+    for i in extra:  # the route's own lanelets where they are nobody's neighbour (an on-ramp's start)
+        members.setdefault(i, get(i))
+    # lanes from the graph, from the chain's first lanelet: a neighbour is one lane over, a
+    # successor or predecessor keeps the lane. Neighbours are numbered before any successor
+    # is, so that a lane which splits into two side by side (a turn pocket opening) numbers
+    # the new one by its adjacency and not as the lane it came from; among a lanelet's
+    # successors the chain's comes first.
+    on_chain = set(chain)
     lane = {chain[0]: 0}
-    queue = [chain[0]]
-    while queue:
-        lt = members[queue.pop(0)]
-        moves = [(j, 0) for j in lt.successor + lt.predecessor] + [
-            (lt.adj_left, 1) if lt.adj_left_same_direction else (None, 0),
-            (lt.adj_right, -1) if lt.adj_right_same_direction else (None, 0)]
-        for j, step in moves:
-            if j in members and j not in lane:
-                lane[j] = lane[lt.lanelet_id] + step
-                queue.append(j)
+    near, far = [chain[0]], []  # far: (lanelet, lane) by succession, used only where adjacency leaves it open
+    while near or far:
+        if near:
+            lt = members[near.pop(0)]
+        else:
+            j, k = far.pop(0)
+            if j in lane:
+                continue
+            lane[j] = k
+            lt = members[j]
+        here = lane[lt.lanelet_id]
+        for j, step, same in ((lt.adj_left, 1, lt.adj_left_same_direction), (lt.adj_right, -1, lt.adj_right_same_direction)):
+            if same and j in members and j not in lane:
+                lane[j] = here + step
+                near.append(j)
+        nxt = sorted((j for j in lt.successor + lt.predecessor if j in members), key=lambda j: j not in on_chain)
+        far.extend((j, here) for j in nxt)
     low = min(lane.values())
     lane = {k: v - low for k, v in lane.items() if k in members}
     count = max(lane.values()) + 1
@@ -740,11 +772,18 @@ def corridor_road(network, chain: list[int], where: str):
     G = len(grid)
     right, left = np.full(G, np.inf), np.full(G, -np.inf)
     lanes = np.full((count, G), np.nan)
-    owner = {}  # lanelet -> the lane whose centre it has filled
-    for lid, lt in members.items():
+    filler = np.zeros((count, G), dtype=np.int64)  # the lanelet whose centre filled each lane's grid point
+    kept = on_chain | set(extra)
+    unlaned = []  # lanelets that are road but no lane of the corridor's (see the clash below)
+    # the chain's and the route's lanelets fill their lanes first
+    for lid, lt in sorted(members.items(), key=lambda item: item[0] not in kept):
         prof = {}
+        # the stretch of the frame this lanelet runs beside (its ends' projections, WINDOW_PAD
+        # either side): its points are projected onto those segments only
+        ends, _ = frame.project(np.asarray(lt.center_vertices, dtype=float)[[0, -1]])
+        window = (float(ends.min()) - WINDOW_PAD, float(ends.max()) + WINDOW_PAD)
         for name in ("left", "right", "center"):
-            s, e = frame.project(_densify(getattr(lt, f"{name}_vertices")))
+            s, e = frame.project(_densify(getattr(lt, f"{name}_vertices")), window)
             order = np.argsort(s)
             prof[name] = (s[order], e[order])
         s_lo = max(prof["left"][0][0], prof["right"][0][0])
@@ -762,12 +801,17 @@ def corridor_road(network, chain: list[int], where: str):
         centre = np.interp(g, *prof["center"])
         clash = ~np.isnan(row[cover]) & (np.abs(row[cover] - centre) > CLASH_TOL)
         if clash.any():  # two lanelets side by side drawn as one lane: a split the numbering cannot hold
-            other = next(k for k, v in owner.items() if v == lane[lid] and k != lid)
+            if lid not in kept:
+                # a lane that splits into two beside the route (a new lane opening between two,
+                # a turn pocket): its area stays road (the edges above), its centre is no lane's
+                unlaned.append(lid)
+                continue
+            other = int(filler[lane[lid], np.flatnonzero(cover)[clash][0]])
             raise ScenarioError(f"scenario {where}: lanelets {other} and {lid} lie side by side at s = "
-                                f"{g[clash][0]:.1f} m but continue one lane (a split or fork into parallel lanes): "
-                                "not supported")
+                                f"{g[clash][0]:.1f} m but continue one lane (a split or fork into parallel lanes "
+                                "on the route): not supported")
+        filler[lane[lid], cover] = np.where(np.isnan(row[cover]), lid, filler[lane[lid], cover])
         row[cover] = np.where(np.isnan(row[cover]), centre, row[cover])
-        owner[lid] = lane[lid]
     if not (np.all(np.isfinite(right)) and np.all(np.isfinite(left))):
         gap = grid[~(np.isfinite(right) & np.isfinite(left))]
         raise ScenarioError(f"scenario {where}: the route's lanelets leave a gap at s = {gap[0]:.1f} m of the frame")
@@ -780,7 +824,7 @@ def corridor_road(network, chain: list[int], where: str):
               for lt in members.values()]
     corridor = Corridor(grid, right, left, lanes, present)
     road = Road(frame.segments, float(np.median(widths)), count, frame.start, frame.heading, corridor)
-    return road, lane, list(members.values())
+    return road, lane, list(members.values()), sorted(unlaned)
 
 
 # --- import: the scenario ----------------------------------------------------------------------
@@ -866,9 +910,9 @@ class CommonRoadScenario(Scenario):
 
     def reference_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
         """Aiming at the goal (``commonroad.goal_arrival``), recomputed every step from where
-        the ego is: its own speed v_ego where that brings it from s_ego into the goal's region
-        (its extent along the road, ``s_in`` .. ``s_out``) within the inner half of the goal's
-        time window (ARRIVAL_MARGIN of it off each end), else the nearest speed that does: an ego that fell behind (slowed by traffic, or
+        the ego is: its own speed v_ego where that brings it from s_ego into the inner half of
+        the goal's region (its extent along the road, ``s_in`` .. ``s_out``, ARRIVAL_MARGIN of
+        it off each end) within the inner half of the goal's time window (the same), else the nearest speed that does: an ego that fell behind (slowed by traffic, or
         tracking its speed loosely) catches up, one ahead waits. Among those speeds, the ones in
         the goal's velocity interval where some are (a constant speed over the horizon cannot
         both wait and arrive fast: timing comes first, and once the window is open every speed
@@ -881,6 +925,10 @@ class CommonRoadScenario(Scenario):
         to_in, to_out = arrival["s_in"] - s_ego, arrival["s_out"] - s_ego
         if to_out <= 0 or k >= arrival["end"]:
             return self.reference_speed
+        # the inner half of the region too: an ego aimed at its edge stops on the edge (US101-like
+        # goals with a one-step window, urban ones starting from standstill)
+        inset = ARRIVAL_MARGIN * (arrival["s_out"] - arrival["s_in"])
+        to_in, to_out = to_in + inset, max(to_out - inset, to_in + inset)
         margin = ARRIVAL_MARGIN * (arrival["end"] - arrival["start"])
         # past the inner window's end, the rest of the window: a late ego is not asked to race
         # into the region within one step
@@ -956,13 +1004,26 @@ def _rectangle_of(obstacle, kind: str, where: str):
     return shape
 
 
-def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
+def _exact(value):
+    """(value, uncertain): a state's exact value, or the middle of an uncertain one: an
+    interval's midpoint, a region's (a rectangle, circle or polygon of possible positions) centre."""
+    if hasattr(value, "start") and hasattr(value, "end"):
+        return (float(value.start) + float(value.end)) / 2, True
+    if hasattr(value, "center"):
+        c = value.center
+        return (np.array([c.x, c.y], dtype=float) if hasattr(c, "x") else np.asarray(c, dtype=float)), True
+    return value, False
+
+
+def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: list | None = None) -> list:
     """The file's dynamic obstacles, then its static ones, each by ID (`checked_obstacles`), as
     `TrackedVehicle`s on enkmp's clock: file time step j is enkmp step (j - t0) * cr.dt / dt
     (t0: the planning problem's initial time step). States before t0 are not read; an
     obstacle whose trajectory ends before t0 never shows and is left out. A static obstacle
     (a centred rectangle) stands still at its pose from step 0 on, speed 0, for ever: the
-    collision constraint keeps the ego off it as off any vehicle."""
+    collision constraint keeps the ego off it as off any vehicle. A state given with uncertainty
+    (positions as regions, orientation or velocity as intervals: BMW's A9 recordings) counts at
+    its middle (`_exact`); such obstacles' IDs are appended to `uncertain`."""
     tracks = []
     for ob in sorted(cr.static_obstacles, key=lambda o: o.obstacle_id):
         shape = _rectangle_of(ob, "static obstacle", where)
@@ -985,11 +1046,15 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str) -> list:
         if not states:
             continue
         steps = np.array([st.time_step for st in states], dtype=float)
-        pos = np.array([np.asarray(st.position, dtype=float) for st in states])
-        psi = np.unwrap([float(st.orientation) for st in states])
         vel = [getattr(st, "velocity", None) for st in states]
         if any(v is None for v in vel):
             raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has states without a velocity")
+        exact = [[_exact(getattr(st, name)) for name in ("position", "orientation", "velocity")] for st in states]
+        if uncertain is not None and any(flag for row in exact for _, flag in row):
+            uncertain.append(int(ob.obstacle_id))
+        pos = np.array([np.asarray(row[0][0], dtype=float) for row in exact])
+        psi = np.unwrap([float(row[1][0]) for row in exact])
+        vel = [row[2][0] for row in exact]
         x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
         s0, e0 = road.project(x[0, :2])
         lane = int(road.lane_at(s0, e0))
@@ -1238,7 +1303,7 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         raise ScenarioError(f"scenario {where}: the initial position {x0[:2].tolist()} lies on no lanelet")
     start_id = min(found, key=lambda i: abs(math.remainder(_lanelet_heading(network.find_lanelet_by_id(i), x0[:2]) - x0[2],
                                                           2 * math.pi)))
-    road, sections, frame = None, None, "fitted"
+    road, sections, frame, unlaned = None, None, "fitted", []
     try:
         sections = _route(network, start_id, where)
     except ScenarioError:
@@ -1246,8 +1311,8 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     if sections is not None and _equal_widths(sections, tol):
         road = _fitted_road(sections, tol, where)
     if road is None:
-        chain = lanelet_route(network, start_id, _goal_lanelets(network, problem), where)
-        road, lane_of, members = corridor_road(network, chain, where)
+        chain, route = lanelet_route(network, start_id, _goal_lanelets(network, problem), where)
+        road, lane_of, members, unlaned = corridor_road(network, chain, where, extra=route)
         sections, frame = [members], "corridor"
     lanes, lane_width = road.lanes, road.lane_width
     s_ego, e_ego = road.project(x0[:2])
@@ -1305,7 +1370,8 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
                         road.heading, road.corridor)
             raw["road"]["segments"] = [[float(L), float(r)] for L, r in road.segments]
     config = parse(raw, where)
-    tracks = _obstacle_tracks(cr, road, config["dt"], t0, where)
+    uncertain = []
+    tracks = _obstacle_tracks(cr, road, config["dt"], t0, where, uncertain)
     start_margin = _start_margin(tracks, x0, config)
     margin_from_start = None
     if "d_min" not in side.get("safety", {}) and start_margin is not None and start_margin < config["safety"]["d_min"]:
@@ -1319,6 +1385,13 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     if frame == "corridor" and goal_lane is None and any(_goal_centres(st) for st in problem.goal.state_list):
         notes.append("the goal's position lies outside the route's corridor (no lane holds its centre): the ego "
                      "keeps the lane it starts in (or the sidecar's [lane_change]), and the goal may be out of its reach")
+    if uncertain:
+        notes.append(f"obstacles {_listed(uncertain)} have uncertain states (positions as regions, orientations or "
+                     "velocities as intervals): enkmp predicts and constrains each at the region's centre and the "
+                     "interval's middle, with the obstacle's own shape")
+    if unlaned:
+        notes.append(f"lanelets {_listed(unlaned)} split off a lane beside the route (a lane that opens between two, a "
+                     "turn pocket): they are road to enkmp, but no lane of its corridor, and no reference follows them")
     if margin_from_start is not None:
         notes.append(f"the safety margin d_min is {margin_from_start:g} m, not {SCHEMA['safety']['d_min'][0]:g} m, for the "
                      f"whole episode and every obstacle: the recorded start keeps at most {start_margin:.3f} m under the "

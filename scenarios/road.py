@@ -264,28 +264,37 @@ class Road:
         th0 = self._th0[j]
         return np.stack([self._p0[j, ..., 0], self._p0[j, ..., 1], np.cos(th0), np.sin(th0), self._kappa[j]], axis=-1)
 
-    def project(self, p):
+    def project(self, p, window=None):
         """Arc length s (...) and signed lateral offset e (...) of points p (..., 2).
 
-        Each segment's closed form is tried; the nearest one whose arc covers the point wins."""
+        Each segment's closed form is tried; the nearest one whose arc covers the point wins.
+        window = (s_lo, s_hi) tries only the segments that overlap it (points known to lie
+        alongside that stretch: the answer is the same, in a fraction of the time on a long road)."""
         p = np.asarray(p, dtype=float)
         px, py = p[..., 0][..., None], p[..., 1][..., None]
-        th0 = self._th0[:-1]
-        c, s_, k = np.cos(th0), np.sin(th0), self._kappa
-        e = lateral_offset(px, py, (self._p0[:-1, 0], self._p0[:-1, 1], c, s_, k))
-        dx, dy = px - self._p0[:-1, 0], py - self._p0[:-1, 1]
+        idx = np.arange(len(self._kappa))
+        if window is not None:
+            s_end = self._s0[:-1] + self._len
+            idx = idx[(s_end >= window[0]) & (self._s0[:-1] <= window[1])]
+            if not len(idx):
+                idx = np.arange(len(self._kappa))
+        th0 = self._th0[idx]
+        c, s_, k = np.cos(th0), np.sin(th0), self._kappa[idx]
+        x0, y0 = self._p0[idx, 0], self._p0[idx, 1]
+        e = lateral_offset(px, py, (x0, y0, c, s_, k))
+        dx, dy = px - x0, py - y0
         b, a = c * dx + s_ * dy, c * dy - s_ * dx
         curved = np.abs(k) > 1e-12
         k_safe = np.where(curved, k, 1.0)
         along = np.where(curved, np.arctan2(k * b, 1 - k * a) / k_safe, b)
         # Outside its own arc a segment answers with the distance to its nearer end.
-        first, last = np.arange(len(k)) == 0, np.arange(len(k)) == len(k) - 1
-        clipped = np.clip(along, np.where(first, -np.inf, 0.0), np.where(last, np.inf, self._len))
+        first, last = idx == 0, idx == len(self._kappa) - 1
+        clipped = np.clip(along, np.where(first, -np.inf, 0.0), np.where(last, np.inf, self._len[idx]))
         outside = np.abs(along - clipped)
         score = np.hypot(e, outside)
         j = np.argmin(score, axis=-1)
         pick = lambda arr: np.take_along_axis(arr, j[..., None], axis=-1)[..., 0]  # noqa: E731
-        return self._s0[j] + pick(clipped), pick(e)
+        return self._s0[idx][j] + pick(clipped), pick(e)
 
 
 def _local_cubic(X, window: int):

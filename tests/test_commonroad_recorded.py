@@ -31,7 +31,7 @@ def us101():
 
 def test_every_shipped_recorded_file_imports_as_a_lanelet_corridor():
     files = sorted(DATA.glob("*.xml"))
-    assert len(files) >= 9
+    assert len(files) >= 20
     for f in files:
         sc = _load(f.stem)
         info = sc.config["commonroad"]
@@ -186,13 +186,14 @@ def test_the_reference_speed_aims_at_the_goal_from_where_the_ego_is(us101):
     s_in, s_out, start, end = arrival["s_in"], arrival["s_out"], arrival["start"], arrival["end"]
     assert arrival["s_in"] < arrival["s"] < arrival["s_out"] < arrival["s"] + 2.2  # a 2.2 m long rectangle
     earliest, latest = start + 0.25 * (end - start), end - 0.25 * (end - start)  # the part of the window aimed at
+    inner_in, inner_out = s_in + 0.25 * (s_out - s_in), s_out - 0.25 * (s_out - s_in)  # the part of the region aimed at
     k, dt = 10, us101.dt
-    on_time = s_in - 15.0 * (earliest + 1 - k) * dt  # at 15 m/s it is in the region inside the window
+    on_time = inner_in - 15.0 * (earliest + 1 - k) * dt  # at 15 m/s it is in the region's inner half inside the window
     assert us101.reference_speed_at(k, on_time, 15.0) == pytest.approx(15.0)  # it keeps its own speed
     behind = s_in - 15.0 * (end - k) * dt  # at 15 m/s it would get there at the window's end: too late
-    assert us101.reference_speed_at(k, behind, 15.0) == pytest.approx((s_in - behind) / ((latest - k) * dt))
+    assert us101.reference_speed_at(k, behind, 15.0) == pytest.approx((inner_in - behind) / ((latest - k) * dt))
     ahead = s_out - 15.0 * (start - k) * dt  # it would be through when the window opens: too early
-    assert us101.reference_speed_at(k, ahead, 15.0) == pytest.approx((s_out - ahead) / ((earliest - k) * dt))
+    assert us101.reference_speed_at(k, ahead, 15.0) == pytest.approx((inner_out - ahead) / ((earliest - k) * dt))
     # among the speeds that arrive in time, those in the goal's velocity interval
     assert us101.reference_speed_at(int(start), s_in - 10.0, 25.0) == arrival["high"] < 25.0
     assert us101.reference_speed_at(k, s_in - 100.0, 0.0) > 0  # far off, a stopped ego is asked to go
@@ -242,7 +243,10 @@ def test_suite_entry_runs_the_recorded_files_each_to_its_own_end(tmp_path):
     assert records[0]["cr_success"] == row["success"]
     table = suite.markdown(suite.suite_rows(records, times))
     assert "goal reached [95 % Wilson]" in table.splitlines()[0] and table.count("|") > 20
-    assert driven == sc.steps == 72  # US101-11_4: to its goal's last time step, not the suite's 150
+    # DEU_A9-3_1 (the first by name): to its goal's last time step, 30 at the file's 0.2 s, 60 of
+    # enkmp's 0.1 s steps, not the suite's 150
+    assert runs[0].variant == "DEU_A9-3_1_T-1" and sc.config["commonroad"]["dt"] == 0.2
+    assert driven == sc.steps == 60
 
 
 def test_import_benchmark_times_the_files_it_is_given(capsys):
@@ -328,3 +332,42 @@ def test_a_goal_outside_the_corridor_is_named_in_a_warning(tmp_path):
         warnings.simplefilter("always", crio.CommonRoadWarning)
         assert scenarios.load(str(DATA / "USA_US101-15_1_T-1.xml")).config["commonroad"]["goal_lane"] == 1
     assert caught and not [w for w in caught if "goal's position" in str(w.message)]
+
+
+def test_a_start_lane_that_becomes_an_off_ramp_puts_the_frame_on_the_goals_lane():
+    """US101-23_1: the ego starts in the rightmost lane (124), whose successor (29) is an
+    off-ramp; the goal (lanelet 11) lies three lanes over on the main road. The frame follows
+    the goal's lane, so the goal is in the corridor and the off-ramp is not. US101-22_1: the ego
+    starts on an on-ramp (21) that is nobody's neighbour; the route's lanelets join the corridor."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", crio.CommonRoadWarning)
+        sc = scenarios.load(str(DATA / "USA_US101-23_1_T-1.xml"))
+    messages = [str(w.message) for w in caught]
+    assert sc.config["commonroad"]["goal_lane"] is not None
+    assert not [m for m in messages if "goal's position" in m]
+    assert [m for m in messages if "lanelets 29 are off the route" in m]
+    cr, problems = sc.commonroad
+    goal_lanelet = cr.lanelet_network.find_lanelet_by_id(11)
+    s_goal, e_goal = sc.road.project(np.asarray(goal_lanelet.center_vertices)[len(goal_lanelet.center_vertices) // 2])
+    right, left = sc.road.bounds(s_goal)
+    assert right < e_goal < left
+    ramp = _load("USA_US101-22_1_T-1")
+    s0, e0 = ramp.road.project(ramp.x0[:2])
+    assert ramp.road.bounds(s0)[0] < e0 < ramp.road.bounds(s0)[1] and ramp.config["commonroad"]["goal_lane"] is not None
+
+
+def test_uncertain_obstacle_states_count_at_their_middle():
+    """BMW's A9-3_1 (dt 0.2 s) gives obstacles' positions as rectangles and speeds as
+    intervals: each counts at the rectangle's centre and the interval's middle, on enkmp's
+    0.1 s steps, and the obstacles are named in a warning."""
+    with pytest.warns(crio.CommonRoadWarning, match=r"obstacles 3536, .* have uncertain states"):
+        sc = scenarios.load(str(DATA / "DEU_A9-3_1_T-1.xml"))
+    cr, _ = sc.commonroad
+    ob = cr.obstacle_by_id(3536)
+    st = ob.prediction.trajectory.state_list[4]  # file step 5
+    centre = st.position.center
+    i = [v.obstacle_id for v in sc.vehicles].index(3536)
+    x = sc.obstacles_at(2 * st.time_step)[i]  # enkmp step 10 is the file's step 5
+    np.testing.assert_allclose(x[:2], [centre.x, centre.y], atol=1e-9)
+    assert x[3] == pytest.approx((st.velocity.start + st.velocity.end) / 2)
+    assert sc.config["model"] == "bicycle"  # its sidecar: the ego's 28 m/s is beyond the network's range

@@ -219,7 +219,7 @@ def test_arc_spline_frame_follows_a_noisy_curved_polyline_with_a_smooth_curvatur
         assert np.max(np.abs(kappa)) < 0.006  # no survey noise turned into curvature
 
 
-def test_corridor_import_refuses_a_lane_that_splits_into_two_side_by_side():
+def test_corridor_numbers_a_split_by_adjacency_and_refuses_it_only_on_the_route():
     pytest.importorskip("commonroad", reason="needs the commonroad extra")
     from types import SimpleNamespace
 
@@ -228,27 +228,44 @@ def test_corridor_import_refuses_a_lane_that_splits_into_two_side_by_side():
 
     W = 3.5
 
-    def lanelet(i, x0, x1, n, succ=(), pred=(), left=None, right=None):
+    def lanelet(i, x0, x1, n0, n1=None, succ=(), pred=(), left=None, right=None):
         x = np.linspace(x0, x1, 21)
-        c = np.column_stack([x, np.full_like(x, n)])
+        c = np.column_stack([x, np.linspace(n0, n0 if n1 is None else n1, 21)])
         return SimpleNamespace(lanelet_id=i, center_vertices=c, left_vertices=c + [0, W / 2], right_vertices=c - [0, W / 2],
                                successor=list(succ), predecessor=list(pred), adj_left=left,
                                adj_left_same_direction=True if left else None, adj_right=right,
                                adj_right_same_direction=True if right else None)
 
-    # one lane (1) splits into two side by side (2 straight on, 3 on its left), both its successors
+    def network(net):
+        return SimpleNamespace(find_lanelet_by_id=net.get, lanelets=list(net.values()))
+
+    # one lane (1) splits into two side by side (2 straight on, 3 on its left, a lane opening):
+    # the adjacency numbers 3 one lane up, where succession alone would put it in 2's lane
     net = {1: lanelet(1, 0, 100, 0, succ=(2, 3)), 2: lanelet(2, 100, 200, 0, pred=(1,), left=3),
            3: lanelet(3, 100, 200, W, pred=(1,), right=2)}
-    network = SimpleNamespace(find_lanelet_by_id=net.get, lanelets=list(net.values()))
-    with pytest.raises(ScenarioError, match="lie side by side .* continue one lane"):
-        crio.corridor_road(network, [1, 2], "split")
-    # without the split (3 its own lane from the start, beside 1) the corridor holds both lanes
-    net[3] = lanelet(3, 0, 200, W, right=1)
-    net[1].adj_left, net[1].adj_left_same_direction, net[1].successor = 3, True, [2]
-    net[2].adj_left = None
-    road, lanes, _ = crio.corridor_road(SimpleNamespace(find_lanelet_by_id=net.get, lanelets=list(net.values())), [1, 2], "ok")
-    assert road.lanes == 2 and lanes[1] == lanes[2] == 0 and lanes[3] == 1
+    road, lanes, _, unlaned = crio.corridor_road(network(net), [1, 2], "split")
+    assert road.lanes == 2 and lanes == {1: 0, 2: 0, 3: 1} and unlaned == []
     np.testing.assert_allclose(road.bounds(150.0), (-W / 2, 1.5 * W), atol=0.02)
+    np.testing.assert_allclose(road.bounds(50.0), (-W / 2, W / 2), atol=0.02)
+    assert road.corridor.present[1, 150] and not road.corridor.present[1, 50]
+
+    # beside the route (the chain 4 -> 5, on the left), lane 6 splits into 7 and 8, and 8 opens
+    # between 7 and the right lane 9 -> 10, which moves over for it (BMW's A9-3_1): no lane
+    # numbering holds that (9's lane is 8's by adjacency from the left and 10's by succession),
+    # so 8 is road (the edges hold it) but no lane, and the rest keep their lanes
+    net = {4: lanelet(4, 0, 100, 0, succ=(5,), right=6), 5: lanelet(5, 100, 200, 0, pred=(4,), right=7),
+           6: lanelet(6, 0, 100, -W, succ=(7, 8), left=4, right=9), 7: lanelet(7, 100, 200, -W, pred=(6,), left=5, right=8),
+           8: lanelet(8, 100, 200, -W, -2 * W, pred=(6,), left=7, right=10),
+           9: lanelet(9, 0, 100, -2 * W, succ=(10,), left=6), 10: lanelet(10, 100, 200, -2 * W, -3 * W, pred=(9,), left=8)}
+    road, lanes, _, unlaned = crio.corridor_road(network(net), [4, 5], "beside")
+    assert unlaned == [8]
+    np.testing.assert_allclose(road.bounds(199.0)[0], -3 * W - W / 2 + 0.0525, atol=0.05)  # 10's right bound
+    assert lanes[4] == lanes[5] == lanes[9] + 2 == lanes[10] + 3  # 10 numbered beside 8, a lane below 9
+    # 9's lane is absent past the split, and the nearest present lane's centre there is 10's
+    assert road.lane_offset(lanes[9], 150.0) == pytest.approx(-2.5 * W, abs=0.05)
+    # where the route changes lanes through it (9 to 8), it is refused, naming both lanelets
+    with pytest.raises(ScenarioError, match=r"lanelets 9 and 8 lie side by side .* on the route"):
+        crio.corridor_road(network(net), [4, 5], "on the route", extra=(9, 6, 8))
 
 
 def test_lane_at_asks_the_nearest_grid_point_which_lanes_are_present():
@@ -259,3 +276,17 @@ def test_lane_at_asks_the_nearest_grid_point_which_lanes_are_present():
                         np.array([np.full_like(grid, -1.75), np.full_like(grid, 1.75)]), present)
     road = Road(((20.0, 0.0),), 3.5, 2, corridor=corridor)
     np.testing.assert_array_equal(road.lane_at([9.2, 9.6, 10.0, 0.0, 20.0], [-1.75] * 5), [1, 0, 0, 1, 0])
+
+
+def test_project_in_a_window_answers_as_on_the_whole_road():
+    """Road.project(p, window) tries only the segments overlapping the window, and gives the
+    same (s, e) as the whole road for points alongside it, on arcs and straights alike."""
+    road = Road(((40.0, 0.0), (60.0, 80.0), (50.0, -60.0), (30.0, 0.0)), 3.5, 2)
+    s = np.linspace(45.0, 140.0, 200)
+    p, _ = road.point(s, np.linspace(-4.0, 4.0, 200))
+    whole, window = road.project(p), road.project(p, (s.min() - 20.0, s.max() + 20.0))
+    np.testing.assert_allclose(window[0], whole[0], atol=1e-12)
+    np.testing.assert_allclose(window[1], whole[1], atol=1e-12)
+    np.testing.assert_allclose(whole[0], s, atol=1e-9)
+    # a window that misses the points answers from its own segments' nearer ends: not the same
+    assert np.max(np.abs(road.project(p, (0.0, 10.0))[0] - s)) > 30.0
