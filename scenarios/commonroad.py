@@ -687,7 +687,12 @@ def lanelet_route(network, start_id: int, goal_ids: set, where: str) -> tuple[li
             seen.add(lt.lanelet_id)
         return chain
 
-    chain = walk(start_id)
+    try:
+        chain = walk(start_id)
+    except ScenarioError:
+        if not path:
+            raise
+        chain = []  # the start's lane forks off the route (an off-ramp at a sharp angle): the goal's lane below
     if path and path[-1] not in {n.lanelet_id for i in chain for n in _neighbours(network, get(i))}:
         chain = walk(path[-1])
     return chain, list(path or [])
@@ -801,25 +806,34 @@ def corridor_road(network, chain: list[int], where: str, extra=()):
         centre = np.interp(g, *prof["center"])
         clash = ~np.isnan(row[cover]) & (np.abs(row[cover] - centre) > CLASH_TOL)
         if clash.any():  # two lanelets side by side drawn as one lane: a split the numbering cannot hold
-            if lid not in kept:
-                # a lane that splits into two beside the route (a new lane opening between two,
-                # a turn pocket): its area stays road (the edges above), its centre is no lane's
+            # a branch of a split beside the route (a new lane opening between two, a turn
+            # pocket: its predecessor has two successors): its area stays road (the edges above),
+            # its centre is no lane's. A plain lane (a merge's through lane) is not dropped so.
+            branch = any(len(get(q).successor) > 1 for q in lt.predecessor if q in members)
+            if lid not in kept and branch:
                 unlaned.append(lid)
                 continue
             other = int(filler[lane[lid], np.flatnonzero(cover)[clash][0]])
             raise ScenarioError(f"scenario {where}: lanelets {other} and {lid} lie side by side at s = "
-                                f"{g[clash][0]:.1f} m but continue one lane (a split or fork into parallel lanes "
-                                "on the route): not supported")
+                                f"{g[clash][0]:.1f} m but continue one lane (a merge, or a split or fork into "
+                                "parallel lanes on the route): not supported")
         filler[lane[lid], cover] = np.where(np.isnan(row[cover]), lid, filler[lane[lid], cover])
         row[cover] = np.where(np.isnan(row[cover]), centre, row[cover])
     if not (np.all(np.isfinite(right)) and np.all(np.isfinite(left))):
         gap = grid[~(np.isfinite(right) & np.isfinite(left))]
         raise ScenarioError(f"scenario {where}: the route's lanelets leave a gap at s = {gap[0]:.1f} m of the frame")
     present = ~np.isnan(lanes)
+    own = lanes.copy()
     for j in range(G):  # an absent lane takes its nearest present neighbour's centre
         here = np.flatnonzero(present[:, j])
         for i in np.flatnonzero(~present[:, j]):
-            lanes[i, j] = lanes[here[np.argmin(np.abs(here - i))], j]
+            d = np.abs(here - i)
+            near = here[d == d.min()]
+            if len(near) > 1:  # a tie, one lane each side: the one nearer where this lane last was
+                seen = np.flatnonzero(present[i])
+                last = own[i, seen[np.argmin(np.abs(seen - j))]] if len(seen) else own[near[0], j]
+                near = near[np.argmin(np.abs(own[near, j] - last)):]
+            lanes[i, j] = lanes[near[0], j]
     widths = [float(np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T)))
               for lt in members.values()]
     corridor = Corridor(grid, right, left, lanes, present)
@@ -917,7 +931,8 @@ class CommonRoadScenario(Scenario):
         the goal's velocity interval where some are (a constant speed over the horizon cannot
         both wait and arrive fast: timing comes first, and once the window is open every speed
         arrives in time, so the interval applies). Within the planning model's speed range and
-        what full acceleration reaches by the latest arrival. Once the goal is passed or
+        what full acceleration reaches by the latest arrival. In the region with the window
+        open, its own speed within the goal's velocity interval. Once the goal is passed or
         its window has closed, or without a goal to aim at: ``ego.reference_speed``."""
         arrival = self.config["commonroad"].get("goal_arrival")
         if arrival is None:
@@ -927,8 +942,16 @@ class CommonRoadScenario(Scenario):
             return self.reference_speed
         # the inner half of the region too: an ego aimed at its edge stops on the edge (US101-like
         # goals with a one-step window, urban ones starting from standstill)
+        lo, hi = getattr(self.model, "ranges", {}).get("v", (0.0, SCHEMA_SPEED_MAX))
+        if to_in <= 0 and k >= arrival["start"]:
+            # in the region with the window open: the goal holds now if its other conditions do;
+            # no arrival to aim at (a constant speed that stays in the region would be a crawl),
+            # only the goal's velocity interval
+            low, high = (arrival["low"], arrival["high"]) if arrival["low"] is not None else (lo, hi)
+            return float(np.clip(np.clip(v_ego, low, high), lo, max(hi, lo)))
         inset = ARRIVAL_MARGIN * (arrival["s_out"] - arrival["s_in"])
-        to_in, to_out = to_in + inset, max(to_out - inset, to_in + inset)
+        if to_out - inset > 0:  # past the inner half's end (still in the region) the region's own end counts
+            to_in, to_out = to_in + inset, to_out - inset
         margin = ARRIVAL_MARGIN * (arrival["end"] - arrival["start"])
         # past the inner window's end, the rest of the window: a late ego is not asked to race
         # into the region within one step
@@ -941,7 +964,6 @@ class CommonRoadScenario(Scenario):
         fastest = max(to_out / earliest, slowest)
         if arrival["low"] is not None and max(slowest, arrival["low"]) <= min(fastest, arrival["high"]):
             slowest, fastest = max(slowest, arrival["low"]), min(fastest, arrival["high"])
-        lo, hi = getattr(self.model, "ranges", {}).get("v", (0.0, SCHEMA_SPEED_MAX))
         hi = min(hi, max(v_ego, 0.0) + float(self.u_max[0]) * latest)  # no faster than it can get by then
         return float(np.clip(np.clip(v_ego, slowest, fastest), lo, max(hi, lo)))
 
@@ -1316,6 +1338,9 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         sections, frame = [members], "corridor"
     lanes, lane_width = road.lanes, road.lane_width
     s_ego, e_ego = road.project(x0[:2])
+    if frame == "corridor" and s_ego < 0:  # the frame (the goal's lane, see lanelet_route) begins ahead of the ego
+        raise ScenarioError(f"scenario {where}: the route's frame begins {-float(s_ego):.1f} m ahead of the ego's start "
+                            "(the goal's lane begins after it): not supported")
     ego_lane = int(road.lane_at(s_ego, e_ego))
     start, heading = road.start, road.heading
     segments = [[float(L), float(r)] for L, r in road.segments]

@@ -202,6 +202,10 @@ def test_the_reference_speed_aims_at_the_goal_from_where_the_ego_is(us101):
     assert us101.reference_speed_at(int(end) - 1, s_in - 15.0, 15.0) == pytest.approx(15.0 + us101.u_max[0] * dt)
     assert us101.reference_speed_at(int(end), 0.0, 3.0) == us101.reference_speed  # the window has closed
     assert us101.reference_speed_at(k, s_out + 1.0, 3.0) == us101.reference_speed  # the goal is passed
+    # in the region's last quarter while the window is open: it keeps a speed in the goal's
+    # interval (the region's own end counts there, not the inner half's: it is not told to stop)
+    v_in = (arrival["low"] + arrival["high"]) / 2
+    assert us101.reference_speed_at(int(earliest) + 1, s_out - 0.1 * (s_out - s_in), v_in) == pytest.approx(v_in)
     x = np.array([*us101.road.point(behind, 0.0)[0], -0.7, 15.0])
     s_x = float(us101.road.project(x[:2])[0])
     bare = copy.copy(us101)
@@ -335,25 +339,25 @@ def test_a_goal_outside_the_corridor_is_named_in_a_warning(tmp_path):
 
 
 def test_a_start_lane_that_becomes_an_off_ramp_puts_the_frame_on_the_goals_lane():
-    """US101-23_1: the ego starts in the rightmost lane (124), whose successor (29) is an
-    off-ramp; the goal (lanelet 11) lies three lanes over on the main road. The frame follows
-    the goal's lane, so the goal is in the corridor and the off-ramp is not. US101-22_1: the ego
-    starts on an on-ramp (21) that is nobody's neighbour; the route's lanelets join the corridor."""
+    """US101-22_1: the ego starts on an on-ramp (lanelet 21, nobody's neighbour) whose lane
+    goes on as an auxiliary lane (20) and leaves as an off-ramp (19); the goal (lanelet 28)
+    lies four lanes over on the main road. The frame follows the goal's lane, the route's
+    lanelets (the on-ramp among them) join the corridor, and the off-ramp is off the route."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", crio.CommonRoadWarning)
-        sc = scenarios.load(str(DATA / "USA_US101-23_1_T-1.xml"))
+        sc = scenarios.load(str(DATA / "USA_US101-22_1_T-1.xml"))
     messages = [str(w.message) for w in caught]
     assert sc.config["commonroad"]["goal_lane"] is not None
     assert not [m for m in messages if "goal's position" in m]
-    assert [m for m in messages if "lanelets 29 are off the route" in m]
-    cr, problems = sc.commonroad
-    goal_lanelet = cr.lanelet_network.find_lanelet_by_id(11)
-    s_goal, e_goal = sc.road.project(np.asarray(goal_lanelet.center_vertices)[len(goal_lanelet.center_vertices) // 2])
-    right, left = sc.road.bounds(s_goal)
-    assert right < e_goal < left
-    ramp = _load("USA_US101-22_1_T-1")
-    s0, e0 = ramp.road.project(ramp.x0[:2])
-    assert ramp.road.bounds(s0)[0] < e0 < ramp.road.bounds(s0)[1] and ramp.config["commonroad"]["goal_lane"] is not None
+    assert [m for m in messages if "lanelets 19 are off the route" in m]
+    cr, _ = sc.commonroad
+    for lanelet_id in (28, 21):  # the goal's lanelet and the on-ramp the ego starts on
+        lt = cr.lanelet_network.find_lanelet_by_id(lanelet_id)
+        s_mid, e_mid = sc.road.project(np.asarray(lt.center_vertices)[len(lt.center_vertices) // 2])
+        right, left = sc.road.bounds(s_mid)
+        assert right < e_mid < left, lanelet_id
+    s0, e0 = sc.road.project(sc.x0[:2])
+    assert sc.road.bounds(s0)[0] < e0 < sc.road.bounds(s0)[1]
 
 
 def test_uncertain_obstacle_states_count_at_their_middle():

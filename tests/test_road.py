@@ -261,8 +261,29 @@ def test_corridor_numbers_a_split_by_adjacency_and_refuses_it_only_on_the_route(
     assert unlaned == [8]
     np.testing.assert_allclose(road.bounds(199.0)[0], -3 * W - W / 2 + 0.0525, atol=0.05)  # 10's right bound
     assert lanes[4] == lanes[5] == lanes[9] + 2 == lanes[10] + 3  # 10 numbered beside 8, a lane below 9
-    # 9's lane is absent past the split, and the nearest present lane's centre there is 10's
+    # 9's lane is absent past the split; of the two lanes beside it there, the one nearer where
+    # it last was stands in: 10's centre, on the road and on its mirror image alike
     assert road.lane_offset(lanes[9], 150.0) == pytest.approx(-2.5 * W, abs=0.05)
+
+    def mirrored(lt):
+        flip = np.array([1.0, -1.0])
+        return SimpleNamespace(lanelet_id=lt.lanelet_id, center_vertices=lt.center_vertices * flip,
+                               left_vertices=lt.right_vertices * flip, right_vertices=lt.left_vertices * flip,
+                               successor=lt.successor, predecessor=lt.predecessor, adj_left=lt.adj_right,
+                               adj_left_same_direction=lt.adj_right_same_direction, adj_right=lt.adj_left,
+                               adj_right_same_direction=lt.adj_left_same_direction)
+
+    mirror = {i: mirrored(lt) for i, lt in net.items()}
+    road_m, lanes_m, _, unlaned_m = crio.corridor_road(network(mirror), [4, 5], "mirrored")
+    assert unlaned_m == [8]
+    assert road_m.lane_offset(lanes_m[9], 150.0) == pytest.approx(2.5 * W, abs=0.05)
+    # an ordinary merge (lanes 11 and 12 into 14, lane 13 going on as 15 on its left) is no split:
+    # its through lane is not dropped, the import is refused as before
+    merge = {11: lanelet(11, 0, 100, 0, succ=(14,), left=12), 12: lanelet(12, 0, 100, W, succ=(14,), left=13, right=11),
+             13: lanelet(13, 0, 100, 2 * W, succ=(15,), right=12), 14: lanelet(14, 100, 200, 0.5 * W, pred=(11, 12), left=15),
+             15: lanelet(15, 100, 200, 2 * W, pred=(13,), right=14)}
+    with pytest.raises(ScenarioError, match="lie side by side"):
+        crio.corridor_road(network(merge), [11, 14], "merge")
     # where the route changes lanes through it (9 to 8), it is refused, naming both lanelets
     with pytest.raises(ScenarioError, match=r"lanelets 9 and 8 lie side by side .* on the route"):
         crio.corridor_road(network(net), [4, 5], "on the route", extra=(9, 6, 8))
