@@ -578,6 +578,11 @@ def _densify(polyline, spacing: float = DENSIFY) -> np.ndarray:
     return np.column_stack([np.interp(q, s, P[:, 0]), np.interp(q, s, P[:, 1])])
 
 
+def _point(centre) -> np.ndarray:
+    """A shape's centre as (2,): commonroad-io gives a shapely Point or an array."""
+    return np.array([centre.x, centre.y], dtype=float) if hasattr(centre, "x") else np.asarray(centre, dtype=float)
+
+
 def _goal_centres(state) -> list:
     """The centre points (2,) of a goal state's position shapes, in order; empty without one."""
     pos = getattr(state, "position", None)
@@ -586,7 +591,7 @@ def _goal_centres(state) -> list:
     for shape in shapes:
         centre = getattr(shape, "center", None)
         if centre is not None:
-            out.append(np.array([centre.x, centre.y]) if hasattr(centre, "x") else np.asarray(centre, dtype=float))
+            out.append(_point(centre))
     return out
 
 
@@ -829,11 +834,12 @@ def corridor_road(network, chain: list[int], where: str, extra=()):
         for i in np.flatnonzero(~present[:, j]):
             d = np.abs(here - i)
             near = here[d == d.min()]
+            pick = near[0]
             if len(near) > 1:  # a tie, one lane each side: the one nearer where this lane last was
                 seen = np.flatnonzero(present[i])
-                last = own[i, seen[np.argmin(np.abs(seen - j))]] if len(seen) else own[near[0], j]
-                near = near[np.argmin(np.abs(own[near, j] - last)):]
-            lanes[i, j] = lanes[near[0], j]
+                last = own[i, seen[np.argmin(np.abs(seen - j))]] if len(seen) else own[pick, j]
+                pick = near[np.argmin(np.abs(own[near, j] - last))]
+            lanes[i, j] = lanes[pick, j]
     widths = [float(np.median(np.hypot(*(np.asarray(lt.left_vertices)[[0, -1]] - np.asarray(lt.right_vertices)[[0, -1]]).T)))
               for lt in members.values()]
     corridor = Corridor(grid, right, left, lanes, present)
@@ -940,8 +946,6 @@ class CommonRoadScenario(Scenario):
         to_in, to_out = arrival["s_in"] - s_ego, arrival["s_out"] - s_ego
         if to_out <= 0 or k >= arrival["end"]:
             return self.reference_speed
-        # the inner half of the region too: an ego aimed at its edge stops on the edge (US101-like
-        # goals with a one-step window, urban ones starting from standstill)
         lo, hi = getattr(self.model, "ranges", {}).get("v", (0.0, SCHEMA_SPEED_MAX))
         if to_in <= 0 and k >= arrival["start"]:
             # in the region with the window open: the goal holds now if its other conditions do;
@@ -949,6 +953,8 @@ class CommonRoadScenario(Scenario):
             # only the goal's velocity interval
             low, high = (arrival["low"], arrival["high"]) if arrival["low"] is not None else (lo, hi)
             return float(np.clip(np.clip(v_ego, low, high), lo, max(hi, lo)))
+        # the inner half of the region too: an ego aimed at its edge stops on the edge (US101-like
+        # goals with a one-step window, urban ones starting from standstill)
         inset = ARRIVAL_MARGIN * (arrival["s_out"] - arrival["s_in"])
         if to_out - inset > 0:  # past the inner half's end (still in the region) the region's own end counts
             to_in, to_out = to_in + inset, to_out - inset
@@ -1032,8 +1038,7 @@ def _exact(value):
     if hasattr(value, "start") and hasattr(value, "end"):
         return (float(value.start) + float(value.end)) / 2, True
     if hasattr(value, "center"):
-        c = value.center
-        return (np.array([c.x, c.y], dtype=float) if hasattr(c, "x") else np.asarray(c, dtype=float)), True
+        return _point(value.center), True
     return value, False
 
 
