@@ -210,9 +210,10 @@ def group_statistics(runs: list[dict], solve_times: list[np.ndarray], seed: int 
     in (safe, clean, safe_and_clean: both in the same run) the count ``v``, ``v_rate`` and its
     Wilson interval ``v_lo``, ``v_hi``; ``rejected_mean`` and ``rejected_total``, with the
     bootstrap interval of the mean ``rejected_lo``, ``rejected_hi`` from `MIN_BOOTSTRAP_RUNS`
-    runs on (None below)."""
+    runs on (None below); ``timed_alone``: how many of the runs were timed alone (a run's
+    ``timed_alone`` flag, `suite_records`; a run without one counts as alone)."""
     n = len(runs)
-    out = {"runs": n}
+    out = {"runs": n, "timed_alone": sum(1 for r in runs if r.get("timed_alone", True))}
     joint = [dict(r, safe_and_clean=int(bool(r["safe"]) and bool(r["clean"]))) for r in runs]
     verdicts_here = ["safe", "clean", "safe_and_clean"]
     if runs and all(r.get("goal") is not None for r in runs):  # CommonRoad files: their goal test too
@@ -410,20 +411,24 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
 def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: int = DEFAULT_SEEDS,
               horizons=(40,), ensembles=(200,), store=None, workers: int = 1, steps: int | None = DEFAULT_STEPS,
               progress: bool = True, slacked: bool = True, comfort: bool = True,
-              plant: str = "single_track", certify: bool = True) -> list[SuiteRun]:
+              plant: str = "single_track", certify: bool = True, timed: bool = True) -> list[SuiteRun]:
     """Run (through `store`, skipping what is there) every planner on K eval variants of every
     entry with `seeds` seeds; returns the `SuiteRun`s. H and N are given by `horizons` and
     `ensembles`; `steps` per run (None: each family file's own); `comfort`: the `COMFORT`
     limits on every variant; `plant`: the scripted families' (`PLANTS`); `certify`: run the
-    oracle of every variant too (`certificate_runs`; its runs are not in the returned list)."""
+    oracle of every variant too (`certificate_runs`; its runs are not in the returned list);
+    `timed`: rerun alone every run that was timed beside others (`enkmp.store.timed_alone`),
+    so that the time column holds times taken alone; without it the runs stand as they ran
+    (with `workers` > 1: about 1/workers of the wall time) and the time cells say how many
+    of their runs were timed alone. The verdicts, costs and metrics do not depend on it."""
     from .sweep import run_sweep
 
     runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps, slacked, comfort, plant)
     if certify:  # untimed: only whether the oracle got through counts
         run_sweep([r.spec for r in certificate_runs(runs)], store, workers=workers, progress=progress)
     run_sweep([r.spec for r in runs], store, workers=workers, progress=progress)
-    # the suite reports times: any run timed beside others is rerun alone before it counts
-    run_sweep([r.spec for r in runs], store, workers=1, progress=progress, alone=True)
+    if timed:  # the suite reports times: any run timed beside others is rerun alone before it counts
+        run_sweep([r.spec for r in runs], store, workers=1, progress=progress, alone=True)
     return runs
 
 
@@ -439,6 +444,7 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
     import scenarios
 
     from .metrics import driving_metrics
+    from .store import timed_alone
 
     certs = certificates(runs, store) if certify else {}
     by_key = {r["key"]: r for r in store.runs()}
@@ -455,7 +461,8 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
         planner = planner_label(run.spec.planner, run.spec.options)
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
-               "seed": run.spec.seed, "total_cost": row["total_cost"], **verdicts(row)}
+               "seed": run.spec.seed, "total_cost": row["total_cost"], "timed_alone": timed_alone(row),
+               **verdicts(row)}
         rec.update(goal_verdicts(row))
         cert = certificate_key(run)
         rec["certificate_seed"], rec["certified"] = cert[1], certs.get(cert)
@@ -526,13 +533,22 @@ def _rejected_cell(r: dict) -> str:
     return f"{r['rejected_mean']:.2f} [{r['rejected_lo']:.2f}, {r['rejected_hi']:.2f}]"
 
 
+def _time_cell(r: dict) -> str:
+    """Median / p95 time per step in ms, and, when some of the row's runs were timed beside
+    others (`run_suite` without `timed`), how many were timed alone."""
+    cell = (f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / "
+            f"{_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}")
+    alone = r.get("timed_alone", r["runs"])
+    return cell if alone >= r["runs"] else f"{cell} ({alone} of {r['runs']} runs timed alone)"
+
+
 def _cells(r: dict) -> list[str]:
     ratio = "1 (ref.)" if r["planner"] == REFERENCE else (
         "---" if r["ratio_median"] is None else f"{r['ratio_median']:.3f} [{r['ratio_lo']:.3f}, {r['ratio_hi']:.3f}]")
     rate = lambda v: f"{r[f'{v}_rate']:.2f} [{r[f'{v}_lo']:.2f}, {r[f'{v}_hi']:.2f}]"  # noqa: E731
     return [r["entry"], r["planner"], str(r["horizon"]), str(r["runs"]), r.get("certified", "---"), rate("safe"), rate("clean"),
             rate("safe_and_clean"), _rejected_cell(r), ratio,
-            f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / {_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}",
+            _time_cell(r),
             _fmt(r["progress_ratio"], ".3f"), _fmt(r["min_ttc_s"], ".2f"), _fmt(r["min_rear_ttc_s"], ".2f"),
             _fmt(r["traffic_max_decel"], ".2f"), _fmt(r["max_abs_lon_jerk"], ".2f"),
             _fmt(r["max_abs_lat_accel"], ".2f"), _fmt(r["uncomfortable_steps"], ".0f")]

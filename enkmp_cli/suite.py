@@ -24,7 +24,8 @@ class _DefaultList(list):
 
 
 def add_suite_options(parser: argparse.ArgumentParser) -> None:
-    """Add --suite, --variants, --seeds, --families, --hard-only, --no-comfort, --no-certify and --plant to the `compare` parser."""
+    """Add --suite, --variants, --seeds, --families, --hard-only, --no-comfort, --no-certify, --untimed and
+    --plant to the `compare` parser."""
     parser.add_argument("--suite", action="store_true",
                         help="run the scenario suite instead of Table I: every planner on K evaluation variants of "
                              "every family; prints safe and clean rates, rejected plans, paired cost ratio, time and driving metrics")
@@ -45,6 +46,10 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
                         help="with --suite: skip the feasibility certificates (enkmp.suite.certificates: a variant is "
                              "certified by any safe run within the limits, a planner's or an oracle's, Ipopt over H = 60 "
                              "told the true futures); every variant then counts, and the certified column reads ---")
+    parser.add_argument("--untimed", action="store_true",
+                        help="with --suite: keep the runs as they ran with --workers, without rerunning alone those "
+                             "timed beside others; the time cells then say how many of their runs were timed alone "
+                             "(the verdicts, costs and metrics do not depend on it)")
     parser.add_argument("--plant", choices=PLANTS, default=PLANTS[0],
                         help="with --suite: the plant the scripted families drive: the dynamic single-track model of "
                              "the BMW 320i planned on its seven-state network (single_track, the default; the "
@@ -91,7 +96,8 @@ def cmd_compare_suite(args) -> int:
     with store:
         runs = suite.run_suite(planners, entries, args.variants, args.seeds, horizons, ensembles, store,
                                workers=args.workers, steps=steps, progress=not args.quiet, slacked=not args.hard_only,
-                               comfort=not args.no_comfort, plant=args.plant, certify=not args.no_certify)
+                               comfort=not args.no_comfort, plant=args.plant, certify=not args.no_certify,
+                               timed=not args.untimed)
         records, times = suite.suite_records(runs, store, certify=not args.no_certify)
     rows = suite.suite_rows(records, times)
     out = Path(args.out)

@@ -87,11 +87,13 @@ def make_figures(rows: list[dict], out) -> list[Path]:
         written += save(fig, out, fname)
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    shared = 0  # runs of the plotted rows timed beside others (enkmp.suite.run_suite without timed)
     for j, (planner, H) in enumerate(configs):
         r = next((r for r in rows if r["entry"] == "all" and r["planner"] == planner and r["horizon"] == H), None)
         if r is None or r["ratio_median"] is None or r["time_median_s"] is None:
             continue
         t, p95 = r["time_median_s"] * 1e3, r["time_p95_s"] * 1e3
+        shared += r["runs"] - r.get("timed_alone", r["runs"])
         ax.errorbar([t], [r["ratio_median"]], xerr=[[0.0], [p95 - t]],
                     yerr=[[r["ratio_median"] - r["ratio_lo"]], [r["ratio_hi"] - r["ratio_median"]]],
                     fmt=MARKERS[j % len(MARKERS)], capsize=3, label=_name(planner, H, many_h))
@@ -103,7 +105,8 @@ def make_figures(rows: list[dict], out) -> list[Path]:
         axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
         axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         axis.set_minor_formatter(NullFormatter())
-    ax.set_xlabel("time per planning step (ms): median, bar to p95")
+    ax.set_xlabel("time per planning step (ms): median, bar to p95"
+                  + (f"\n({shared} runs timed beside other runs, not alone)" if shared else ""))
     ax.set_ylabel("cost / Ipopt's over all families\n(median, 95 % bootstrap interval)")
     ax.set_title("Cost against compute over the suite: lower left is better")
     if ax.get_legend_handles_labels()[0]:

@@ -381,3 +381,30 @@ def test_every_suite_variant_is_held_to_the_comfort_limits():
     specs = suite.suite_specs(["sqp_rti"], entries=entries[:1], variants=1, steps=3, slacked=False)
     off = suite.suite_specs(["sqp_rti"], entries=entries[:1], variants=1, steps=3, slacked=False, comfort=False)
     assert specs[0].spec.key != off[0].spec.key  # one key per condition
+
+
+def test_untimed_runs_stand_as_they_ran_and_their_time_cells_say_so(tmp_path, monkeypatch):
+    """`run_suite(timed=False)` (--untimed) keeps a run timed under load and its time cell
+    says how many runs were timed alone; the default reruns it alone and the cell is plain."""
+    import os
+
+    from enkmp.store import ResultsStore
+
+    entries = [e for e in suite.SUITE if e.name == "cut_in"]
+    kwargs = dict(variants=1, seeds=2, horizons=(5,), ensembles=(10,), steps=3, progress=False, certify=False,
+                  plant="bicycle")
+    monkeypatch.setattr(os, "getloadavg", lambda: (3.0, 3.0, 3.0))  # a busy machine
+    with ResultsStore(tmp_path / "r.db") as store:
+        runs = suite.run_suite(["random_shooting"], entries, store=store, timed=False, **kwargs)
+        assert len(runs) == 2 and {r["load_before"] for r in store.runs()} == {3.0}
+        rows = suite.suite_rows(*suite.suite_records(runs, store))
+        assert {r["timed_alone"] for r in rows} == {0}
+        assert all(c.split(" | ")[10].endswith("(0 of 2 runs timed alone)")
+                   for c in suite.markdown(rows).splitlines()[2:])
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.5, 0.5, 0.5))  # idle now
+        assert suite.run_suite(["random_shooting"], entries, store=store, timed=False, **kwargs) == runs
+        assert {r["load_before"] for r in store.runs()} == {3.0}  # untimed: nothing reruns
+        assert suite.run_suite(["random_shooting"], entries, store=store, **kwargs) == runs
+        assert {r["load_before"] for r in store.runs()} == {0.5}
+        rows = suite.suite_rows(*suite.suite_records(runs, store))
+        assert {r["timed_alone"] for r in rows} == {2} and "timed alone" not in suite.markdown(rows)
