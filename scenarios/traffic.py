@@ -314,6 +314,7 @@ class Traffic:
         s_next, v_next = ballistic(S[i], V[i], a, self.dt)
         self._mobil_decisions(k, S, N, V, half_len, width, a)
         n_next, dn_next = self._lateral(k + 1, S[i])
+        self._end_changes(k + 1)
         if self.step + 1 >= len(self._hist_s):
             self._hist_s, self._hist_v, self._hist_n, self._hist_dn = (
                 np.concatenate([h, np.empty_like(h)]) for h in (self._hist_s, self._hist_v, self._hist_n, self._hist_dn))
@@ -411,22 +412,31 @@ class Traffic:
                 self._started[w] = k
                 self._decided[w] = k
 
+    def _change_progress(self, k):
+        """The idm vehicles changing lanes (indices) and how far each change is at step k:
+        tau = elapsed / change_duration (1 and over: done)."""
+        on = np.flatnonzero(self._started >= 0)
+        return on, (k - self._started[on]) * self.dt / self._change_T[on]
+
     def _lateral(self, k, s):
         """(n, dn/dt) of the idm vehicles at step k: the minimum-jerk move of a change under way
         (from where it started to its target lane's centre over change_duration), else the
-        lane's centre; a change that ends at k frees the vehicle to decide again."""
+        lane's centre. A query: `_end_changes` frees the vehicles whose change is over."""
         target = self.road.lane_offset(self._lane, s)
         n, dn = np.array(target, dtype=float), np.zeros(len(self._idm))
-        on = self._started >= 0
-        if on.any():
-            tau = (k - self._started[on]) * self.dt / self._change_T[on]
+        on, tau = self._change_progress(k)
+        if len(on):
             p, dp = quintic(tau)
             n[on] = self._from_n[on] + (target[on] - self._from_n[on]) * p
             dn[on] = (target[on] - self._from_n[on]) * dp / self._change_T[on]
-            done = np.flatnonzero(on)[tau >= 1.0]
-            self._started[done] = -1
-            self._decided[done] = k
         return n, dn
+
+    def _end_changes(self, k) -> None:
+        """A change that is over at step k frees its vehicle to decide again (MOBIL_DELAY from k)."""
+        on, tau = self._change_progress(k)
+        done = on[tau >= 1.0]
+        self._started[done] = -1
+        self._decided[done] = k
 
     def states(self, k) -> np.ndarray:
         """(..., M, 4) the true [px, py, psi, v] of every vehicle at step k (scalar or array).
