@@ -260,6 +260,26 @@ def pending(specs: list[RunSpec], store: ResultsStore, alone: bool = False) -> l
     return [s for s in specs if s.key not in done or s.key in shared]
 
 
+PARENT_POLL_S = 1.0  # how often a sweep's worker process checks that the sweep is still there
+
+
+def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> None:
+    """A local worker's initializer: a daemon thread that ends the worker when the sweep's
+    process `parent` is gone (killed: it cannot shut its pool down), so that no orphaned run
+    goes on burning a core and spoiling the next sweep's timings. A killed sweep still loses
+    only the runs in flight; run it again to resume."""
+    import os
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, scheduler: str | None = None,
               progress: bool = True, alone: bool = False) -> int:
     """Run every spec not yet in `store`; returns how many ran. Parallel on `workers` local
@@ -328,7 +348,10 @@ def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, sched
             from concurrent.futures import ProcessPoolExecutor, as_completed as done
             from concurrent.futures.process import BrokenProcessPool
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            import os
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(execute, spec): spec for spec in todo}
                 for future in done(futures):
                     try:

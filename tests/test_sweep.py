@@ -5,6 +5,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -405,3 +406,37 @@ def test_a_failed_rerun_keeps_the_result_and_a_foreign_worker_is_refused(tmp_pat
         run_sweep([c], store, workers=1, progress=False)
         (error,) = store.runs(errors=True, key=c.key)
         assert error["error"] is not None and "differs" in error["error"]
+
+
+ORPHAN_SCRIPT = '''
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from enkmp.sweep import exit_with_parent
+
+def sleeper(path):
+    with open(path, "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(60)
+
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent,
+                               initargs=(os.getpid(), 0.1))
+    pool.submit(sleeper, sys.argv[1])
+    while not (os.path.exists(sys.argv[1]) and open(sys.argv[1]).read()):
+        time.sleep(0.05)
+    os._exit(9)  # killed: no pool shutdown
+'''
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads the worker's state from /proc")
+def test_a_sweeps_worker_ends_when_the_sweep_is_killed(tmp_path):
+    """The pool's workers watch the sweep's process: when it is killed mid-run, its worker
+    stops within a poll or two instead of running its episode on as an orphan."""
+    script, marker = tmp_path / "orphan.py", tmp_path / "pid.txt"
+    script.write_text(ORPHAN_SCRIPT)
+    assert subprocess.run([sys.executable, str(script), str(marker)], timeout=60).returncode == 9
+    status = Path(f"/proc/{int(marker.read_text())}/status")
+    deadline = time.monotonic() + 10.0
+    while status.exists() and "(zombie)" not in status.read_text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not status.exists() or "(zombie)" in status.read_text()  # ended (this container's init may not reap it)
