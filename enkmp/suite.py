@@ -182,6 +182,76 @@ def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | 
     return out
 
 
+def stratified_bootstrap_mean(values, strata, seed: int = 0, resamples: int = 2000,
+                              level: float = 0.95) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean of `values` (n,) resampled within each
+    stratum (`strata` (n,), labels): per resample each stratum's values are drawn with
+    replacement, as many as it has, by one ``default_rng(seed)`` in the strata's order of
+    first appearance. With one stratum this is `bootstrap_interval` of the mean, draw for draw."""
+    values, strata = np.asarray(values, dtype=float), np.asarray(strata)
+    if values.ndim != 1 or len(values) == 0 or strata.shape != values.shape:
+        raise ValueError(f"stratified bootstrap: values and strata must be equal non-empty 1-D arrays, got "
+                         f"{values.shape} and {strata.shape}")
+    rng = np.random.default_rng(seed)
+    total = np.zeros(resamples)
+    for label in dict.fromkeys(strata.tolist()):
+        part = values[strata == label]
+        total += part[rng.integers(0, len(part), (resamples, len(part)))].sum(axis=1)
+    lo, hi = np.quantile(total / len(values), [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+PAIRED = ("safe", "clean", "rejected")  # what `paired_differences` compares
+
+
+def paired_differences(records: list[dict], seed: int = 0, resamples: int = 2000) -> list[dict]:
+    """Planner against planner on the same variants, for each entry and over all ("all"):
+    for each pair of labels (a, b) at one horizon and each verdict v in `PAIRED`, the mean over
+    the variants both ran of d = (a's mean v over its runs there) - (b's), with a 95 %
+    bootstrap interval that resamples variants (within each entry for "all",
+    `stratified_bootstrap_mean`). The variant is the unit: seeds on one variant are not
+    independent draws of the family, so run-level intervals (Wilson over runs) are too
+    narrow to rank two planners by. Runs on a variant without a certificate (``certified``
+    False) are left out, as in the table's "all"."""
+    kept = [r for r in records if r.get("certified") is not False]
+    per: dict = {}
+    for r in kept:
+        per.setdefault((r["label"], r["horizon"], r["entry"], r["variant"]), []).append(r)
+    configs = list(dict.fromkeys((r["label"], r["horizon"]) for r in kept))
+    entries = list(dict.fromkeys(r["entry"] for r in kept)) + ["all"]
+    out = []
+    for entry in entries:
+        for i, (a, H) in enumerate(configs):
+            for b, H_b in configs[i + 1:]:
+                if H_b != H:
+                    continue
+                cells = sorted({(e, v) for (lab, h, e, v) in per if lab == a and h == H and entry in ("all", e)}
+                               & {(e, v) for (lab, h, e, v) in per if lab == b and h == H and entry in ("all", e)})
+                if not cells:
+                    continue
+                row = {"entry": entry, "a": a, "b": b, "horizon": H, "variants": len(cells)}
+                for verdict in PAIRED:
+                    d = [np.mean([r[verdict] for r in per[(a, H, e, v)]]) - np.mean([r[verdict] for r in per[(b, H, e, v)]])
+                         for e, v in cells]
+                    lo, hi = stratified_bootstrap_mean(d, [e for e, _ in cells], seed, resamples)
+                    row.update({verdict: float(np.mean(d)), f"{verdict}_lo": lo, f"{verdict}_hi": hi})
+                out.append(row)
+    return out
+
+
+def paired_markdown(rows: list[dict]) -> str:
+    """`paired_differences` as a table; "separated" names the verdicts whose interval excludes 0."""
+    head = ["family", "a", "b", "H", "variants"] + [f"{v}: a - b, mean [95 % bootstrap over variants]" for v in PAIRED]
+    head.append("separated")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [f"{r[v]:+.2f} [{r[f'{v}_lo']:+.2f}, {r[f'{v}_hi']:+.2f}]" for v in PAIRED]
+        apart = [v for v in PAIRED if r[f"{v}_lo"] > 0 or r[f"{v}_hi"] < 0]
+        lines.append("| " + " | ".join([r["entry"], r["a"], r["b"], str(r["horizon"]), str(r["variants"])] + cells
+                                       + [", ".join(apart) or "---"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 GOAL_VERDICTS = ("goal", "cr_success")  # on CommonRoad files (`goal_verdicts`)
 
 
@@ -420,7 +490,9 @@ def run_suite(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds: 
     `timed`: rerun alone every run that was timed beside others (`enkmp.store.timed_alone`),
     so that the time column holds times taken alone; without it the runs stand as they ran
     (with `workers` > 1: about 1/workers of the wall time) and the time cells say how many
-    of their runs were timed alone. The verdicts, costs and metrics do not depend on it."""
+    of their runs were timed alone. Verdicts, costs and metrics do not read the clock, except
+    through Ipopt's CPU cap (`SUITE_OPTIONS`: runs sharing the cores' caches get fewer
+    iterations per CPU second)."""
     from .sweep import run_sweep
 
     runs = suite_specs(planners, entries, variants, seeds, horizons, ensembles, steps, slacked, comfort, plant)

@@ -49,7 +49,7 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--untimed", action="store_true",
                         help="with --suite: keep the runs as they ran with --workers, without rerunning alone those "
                              "timed beside others; the time cells then say how many of their runs were timed alone "
-                             "(the verdicts, costs and metrics do not depend on it)")
+                             "(the verdicts do not read the clock, but Ipopt's CPU cap gets fewer iterations beside another run)")
     parser.add_argument("--plant", choices=PLANTS, default=PLANTS[0],
                         help="with --suite: the plant the scripted families drive: the dynamic single-track model of "
                              "the BMW 320i planned on its seven-state network (single_track, the default; the "
@@ -106,7 +106,9 @@ def cmd_compare_suite(args) -> int:
     (out / "suite.tex").write_text(suite.latex(rows))
     from paper_figures.suite import make_figures
 
-    written = [out / "suite.md", out / "suite.tex"] + make_figures(rows, out)
+    # planner against planner on the same variants: the differences the table's intervals cannot show
+    (out / "suite_pairs.md").write_text(suite.paired_markdown(suite.paired_differences(records)))
+    written = [out / "suite.md", out / "suite.tex", out / "suite_pairs.md"] + make_figures(rows, out)
     print(suite.markdown(rows))
     print(f"{len(runs)} runs: {len(entries)} families x {args.variants} variants x {args.seeds} seeds x "
           f"{len(planners)} planners (H = {','.join(map(str, horizons))}, N = {','.join(map(str, ensembles))}), "

@@ -408,3 +408,56 @@ def test_untimed_runs_stand_as_they_ran_and_their_time_cells_say_so(tmp_path, mo
         assert {r["load_before"] for r in store.runs()} == {0.5}
         rows = suite.suite_rows(*suite.suite_records(runs, store))
         assert {r["timed_alone"] for r in rows} == {2} and "timed alone" not in suite.markdown(rows)
+
+
+def test_stratified_bootstrap_resamples_within_each_stratum():
+    # one stratum all 0, the other all 1: within-stratum draws always give 0.5, pooled ones would not
+    assert suite.stratified_bootstrap_mean([0, 0, 1, 1], ["A", "A", "B", "B"]) == (0.5, 0.5)
+    assert bootstrap_interval([0, 0, 1, 1], np.mean) != (0.5, 0.5)
+    values = [0.2, 1.0, -0.5, 0.7, 0.1]
+    assert suite.stratified_bootstrap_mean(values, [1] * 5, seed=4) == bootstrap_interval(values, np.mean, seed=4)
+    with pytest.raises(ValueError, match="strata"):
+        suite.stratified_bootstrap_mean([1.0, 2.0], [1])
+
+
+def test_paired_differences_take_the_variant_as_the_unit():
+    """p over 3 seeds per variant, q once; d per variant = p's mean over its seeds - q's; the
+    interval resamples variants; an uncertified variant is left out; "all" pools the entries."""
+    def rec(entry, variant, label, safe, rejected=0, certified=True):
+        return dict(entry=entry, variant=variant, label=label, horizon=40, safe=safe, clean=int(rejected == 0),
+                    rejected=rejected, certified=certified)
+
+    records = [rec("e", "e~0", "p", s) for s in (1, 0, 0)] + [rec("e", "e~0", "q", 1)]
+    records += [rec("e", "e~1", "p", s, rejected=2) for s in (1, 1, 1)] + [rec("e", "e~1", "q", 0)]
+    records += [rec("e", "e~2", "p", 0, certified=False), rec("e", "e~2", "q", 1, certified=False)]
+    records += [rec("f", "f~0", "p", 1, rejected=3), rec("f", "f~0", "q", 1), rec("f", "f~1", "p", 1, rejected=3),
+                rec("f", "f~1", "q", 1)]
+    rows = {r["entry"]: r for r in suite.paired_differences(records, seed=2)}
+    assert list(rows) == ["e", "f", "all"] and {(r["a"], r["b"]) for r in rows.values()} == {("p", "q")}
+    e = rows["e"]
+    d = [1 / 3 - 1, 1 - 0]  # e~2 has no certificate
+    assert e["variants"] == 2 and e["safe"] == pytest.approx(np.mean(d))
+    assert (e["safe_lo"], e["safe_hi"]) == pytest.approx(bootstrap_interval(d, np.mean, seed=2))
+    assert e["rejected"] == pytest.approx(1.0) and e["clean"] == pytest.approx(-0.5)
+    every = rows["all"]
+    assert every["variants"] == 4 and every["safe"] == pytest.approx(np.mean(d + [0, 0]))
+    assert (every["safe_lo"], every["safe_hi"]) == suite.stratified_bootstrap_mean(d + [0, 0], ["e", "e", "f", "f"],
+                                                                                   seed=2)
+    table = suite.paired_markdown([rows["e"], rows["f"]]).splitlines()
+    assert table[2] == "| e | p | q | 40 | 2 | +0.17 [-0.67, +1.00] | -0.50 [-1.00, +0.00] | +1.00 [+0.00, +2.00] | --- |"
+    # f: p rejects 3 plans a run on both variants, q none; the same safety
+    assert table[3] == "| f | p | q | 40 | 2 | +0.00 [+0.00, +0.00] | -1.00 [-1.00, -1.00] | +3.00 [+3.00, +3.00] | clean, rejected |"
+
+
+def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, capsys):
+    from enkmp_cli import main
+
+    out = tmp_path / "out"
+    assert main(["compare", "--suite", "--families", "cut_in", "--variants", "2", "--planners", "random_shooting,mppi",
+                 "--horizons", "5", "--ensembles", "10", "--steps", "3", "--plant", "bicycle", "--no-certify",
+                 "--untimed", "--quiet", "--db", str(tmp_path / "r.db"), "--out", str(out)]) == 0
+    assert "suite_pairs.md" in capsys.readouterr().out
+    pairs = (out / "suite_pairs.md").read_text().splitlines()
+    assert [line.split(" | ")[:5] for line in pairs[2:]] == [["| cut_in", "random_shooting[N=10]", "mppi[N=10]", "5", "2"],
+                                                             ["| all", "random_shooting[N=10]", "mppi[N=10]", "5", "2"]]
+    assert (out / "suite.md").read_text().count("\n") == 2 + 4
