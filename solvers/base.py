@@ -91,7 +91,8 @@ class Problem:
     u_min, u_max: (nu,) control bounds, u_min <= u_max.
     constraints:  `Constraint` objects, each evaluated at t = 0..H.
     warm_start:   (H+1, nu) the previous plan shifted by one step, or None.
-    u_prev:       (nu,) the control applied at the step before this one, or None (none known).
+    u_prev:       (nu,) the control applied at the step before this one, within the bounds, or
+                  None (none known).
     du_max:       (nu,) the largest change of each input from one step to the next,
                   |u_t - u_{t-1}| <= du_max for t = 1..H, and at t = 0 against u_prev when
                   it is given (an actuator's rate limit times dt: steering rate, jerk);
@@ -137,6 +138,13 @@ class Problem:
             set_("warm_start", _as_array("warm_start", self.warm_start, (horizon + 1, nu)))
         if self.u_prev is not None:
             set_("u_prev", _as_array("u_prev", self.u_prev, (nu,)))
+            # an actuator's last control lies within its bounds; one outside them would make the
+            # rate rows at t = 0 and the bounds infeasible together (`limit_rates` assumes it)
+            out = np.flatnonzero((self.u_prev < self.u_min) | (self.u_prev > self.u_max))
+            if out.size:
+                i = int(out[0])
+                raise ValueError(f"Problem.u_prev: u_prev[{i}] = {self.u_prev[i]} outside the bounds "
+                                 f"[{self.u_min[i]}, {self.u_max[i]}]")
         if self.du_max is not None:
             try:
                 du = np.array(self.du_max, dtype=np.float64)

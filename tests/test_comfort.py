@@ -97,6 +97,17 @@ def test_bad_rate_limits_are_refused(comfy, du_max, why):
         Problem(**{**vars(p), "u_prev": [0.0]})
 
 
+def test_a_last_control_outside_the_bounds_is_refused(comfy):
+    """u_prev is an actuator's last control: outside the bounds, u_0 could not meet both its
+    rate limit and the bounds, and the problem names the input and the value."""
+    p = comfy.problem_at(0, comfy.x0, 5)
+    at_edge = p.u_max.copy()
+    assert np.array_equal(Problem(**{**vars(p), "u_prev": at_edge}).u_prev, at_edge)  # the bound itself is fine
+    beyond = at_edge + np.array([0.0, 0.1])
+    with pytest.raises(ValueError, match=r"Problem.u_prev: u_prev\[1\] = 0.6 outside the bounds \[-0.5, 0.5\]"):
+        Problem(**{**vars(p), "u_prev": beyond})
+
+
 def test_the_judge_holds_rates_within_their_tolerance(comfy):
     p = comfy.problem_at(0, comfy.x0, 5, u_prev=np.array([0.0, 0.0]))
     U = np.zeros((6, 2))
