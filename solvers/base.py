@@ -309,8 +309,10 @@ class Planner(Protocol):
 
     A planner may also define ``prepare(problem) -> None``: untimed work that depends only on
     a problem's structure (an NLP graph, compiled code). The closed loop calls it once
-    before the first step. A plan is applied only when its status is "ok"; any other
-    status says why not, and the caller falls back.
+    before the first step. The status says what the planner itself found: "ok", or why
+    not ("infeasible": its plan breaks a constraint; "nan"; a solver's return status). The
+    closed loop records it but judges every plan by one rule of its own
+    (`enkmp.closed_loop.judge`), whatever the status says.
     """
 
     name: str
@@ -347,6 +349,23 @@ def check_number(planner: str, key: str, value, strict: bool = True) -> float:
     if bad or (value <= 0 if strict else value < 0):
         raise ValueError(f"{planner}: {key} must be a finite number {'>' if strict else '>='} 0, got {value!r}")
     return float(value)
+
+
+RATE_ROUNDING = 1e-12
+"""What `limit_rates` leaves past a rate limit: it sets u_t to u_{t-1} +- du_max, whose
+difference can round a few ulps above du_max. Ignored where a sampling planner reads its own
+plan's violation (`own_violation`; in the units of the inputs and of the constraints: far
+below either's tolerance)."""
+
+
+def own_violation(problem: Problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """`Problem.violation` of (batches of) states and controls, taken as 0 where a
+    rate-limited problem's is at most `RATE_ROUNDING` (what `limit_rates` leaves): how a
+    sampling planner tells whether its own plan meets the constraints."""
+    violation = problem.violation(states, controls)
+    if problem.rate_limited:
+        violation = np.where(violation <= RATE_ROUNDING, 0.0, violation)
+    return violation
 
 
 def limit_rates(problem: Problem, controls: np.ndarray) -> np.ndarray:

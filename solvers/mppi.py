@@ -6,7 +6,7 @@ import functools
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number, limit_rates
+from .base import Plan, Problem, check_integer, check_number, limit_rates, own_violation
 
 
 def limit_rates_torch(actions, u_min, u_max, du_max=None, u_prev=None):
@@ -72,7 +72,9 @@ class MPPI:
     the nominal sequence with u_H = 0 appended (only the cost sees u_H), passed through
     `limit_rates` (the bounds; with rate limits u_H goes towards 0 as far as they let it,
     and rounding is cleaned up); its states and cost come from ``problem.rollout`` and
-    ``problem.cost`` like every other planner's. Consecutive solves keep the library's
+    ``problem.cost`` like every other planner's. The status is "infeasible" when that plan's
+    own prediction breaks a constraint (the penalty makes them soft; ``info["violation"]``
+    says by how much), "ok" otherwise. Consecutive solves keep the library's
     controller, so its own shift warm-starts them; a problem without a warm start starts
     from zero controls. With rate limits, the nominal sequence a solve starts from (shifted,
     the problem's warm start, or zeros) is first projected against this problem's u_prev.
@@ -202,4 +204,9 @@ class MPPI:
             ctrl.command(torch.tensor(problem.x0, dtype=dtype), shift_nominal_trajectory=False)
         U = ctrl.U.detach().to(torch.float64).numpy()
         controls = limit_rates(problem, np.vstack([U, np.zeros((1, problem.nu))]))
-        return Plan.from_controls(problem, controls, samples=self.ensemble)
+        states = problem.rollout(controls)
+        # the penalty makes constraints soft: say so when the plan breaks one ("infeasible", as
+        # random shooting does); the closed loop judges every plan by its own rule regardless
+        violation = float(own_violation(problem, states, controls))
+        return Plan.from_controls(problem, controls, status="ok" if violation <= 0 else "infeasible", states=states,
+                                  samples=self.ensemble, violation=violation)

@@ -4,12 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number, limit_rates
-
-RATE_ROUNDING = 1e-12
-"""What `limit_rates` leaves past a rate limit: it sets u_t to u_{t-1} +- du_max, whose
-difference can round a few ulps above du_max. Ignored in the violation of a rate-limited
-problem (in the units of the inputs and of the constraints: far below either's tolerance)."""
+from .base import Plan, Problem, check_integer, check_number, limit_rates, own_violation
 
 
 class RandomShooting:
@@ -24,7 +19,8 @@ class RandomShooting:
 
         score = problem.cost(states, controls) + penalty * problem.violation(states, controls),
 
-    the violation of a rate-limited problem taken as 0 where it is at most RATE_ROUNDING.
+    the violation of a rate-limited problem taken as 0 where it is at most RATE_ROUNDING
+    (`solvers.base.own_violation`).
     The status is "infeasible" when even the best candidate violates a constraint.
 
     ensemble: N, the number of random sequences (>= 1).
@@ -53,9 +49,7 @@ class RandomShooting:
             # the bounds, which this planner has always scored as it was given
             controls = limit_rates(problem, controls)
         states = problem.rollout(controls)
-        violation = problem.violation(states, controls)
-        if problem.rate_limited:
-            violation = np.where(violation <= RATE_ROUNDING, 0.0, violation)
+        violation = own_violation(problem, states, controls)
         score = problem.cost(states, controls) + self.penalty * violation
         score = np.where(np.isfinite(score), score, np.inf)
         best = int(np.argmin(score))
