@@ -931,7 +931,21 @@ class CommonRoadScenario(Scenario):
         self.x0.setflags(write=False)
         self.commonroad = commonroad
 
+    def speed_limit_ahead(self, s_ego: float, v_ego: float) -> float:
+        """The lowest speed limit (m/s; ``commonroad.speed_limits``, the MAX_SPEED signs of the
+        corridor's lanelets) on the road from s_ego to where the ego gets within the horizon at
+        v_ego (H dt v_ego ahead): a lower limit ahead is met by the time the ego reaches it.
+        inf where no limit applies."""
+        reach = s_ego + max(v_ego, 0.0) * self.horizon * self.dt
+        caps = [v for lo, hi, v in self.config["commonroad"].get("speed_limits", ()) if lo <= reach and hi >= s_ego]
+        return min(caps, default=math.inf)
+
     def reference_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
+        """`goal_speed_at`, held to the speed limits ahead (`speed_limit_ahead`): the law
+        before the goal's timing or velocity interval."""
+        return min(self.goal_speed_at(k, s_ego, v_ego), self.speed_limit_ahead(s_ego, v_ego))
+
+    def goal_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
         """Aiming at the goal (``commonroad.goal_arrival``), recomputed every step from where
         the ego is: its own speed v_ego where that brings it from s_ego into the inner half of
         the goal's region (its extent along the road, ``s_in`` .. ``s_out``, ARRIVAL_MARGIN of
@@ -1100,10 +1114,10 @@ def _listed(items, most: int = 8) -> str:
     return ", ".join(map(str, items[:most])) + (f" and {len(items) - most} more" if len(items) > most else "")
 
 
-def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
+def unhonoured(cr, problems, problem_id: int, sections, honoured=()) -> list[str]:
     """What the CommonRoad file holds that an enkmp scenario cannot honour, one sentence each
-    (`load_commonroad` warns with each): other planning problems, traffic lights, traffic signs,
-    stop lines, solid markings between the route's lanes, obstacles that are not road vehicles,
+    (`load_commonroad` warns with each): other planning problems, traffic lights, traffic signs
+    other than `honoured` (the IDs of the speed limits read, `speed_limits`), stop lines, solid markings between the route's lanes, obstacles that are not road vehicles,
     environment and phantom obstacles, lanelets off the route."""
     out = []
     network = cr.lanelet_network
@@ -1120,8 +1134,11 @@ def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
             return " ".join(" ".join([e.traffic_sign_element_id.name, ",".join(e.additional_values)]).strip()
                             for e in sign.traffic_sign_elements)
 
-        signs = [f"{t.traffic_sign_id} ({named(t)})" for t in sorted(network.traffic_signs, key=lambda t: t.traffic_sign_id)]
-        out.append(f"traffic signs {_listed(signs)} are ignored: enkmp drives at its reference speed and obeys no sign")
+        signs = [f"{t.traffic_sign_id} ({named(t)})" for t in sorted(network.traffic_signs, key=lambda t: t.traffic_sign_id)
+                 if t.traffic_sign_id not in set(honoured)]
+        if signs:
+            out.append(f"traffic signs {_listed(signs)} are ignored: enkmp obeys no sign but a speed limit on the "
+                       "corridor's lanelets")
     stops = [lt.lanelet_id for lt in route if lt.stop_line is not None]
     if stops:
         out.append(f"stop lines on lanelets {_listed(stops)} are ignored: enkmp does not stop")
@@ -1147,6 +1164,35 @@ def unhonoured(cr, problems, problem_id: int, sections) -> list[str]:
         out.append(f"lanelets {_listed(sorted(off))} are off the route and are no road to enkmp "
                    "(enkmp verify's checker counts every lanelet as road)")
     return out
+
+
+def speed_limits(cr, lanelet_ids, road) -> tuple[list, list]:
+    """The MAX_SPEED signs on the given lanelets (the corridor's, same direction as the ego)
+    as commonroad-io's `TrafficSignInterpreter` reads them, each lanelet's lowest: a list of
+    [s_from, s_to, v_max] (m, m, m/s) over the arc length its centre line spans on `road`,
+    sorted; and the IDs of the signs read. Both empty when the scenario's country has no
+    sign catalogue in commonroad-io."""
+    from commonroad.scenario.traffic_sign import SupportedTrafficSignCountry
+    from commonroad.scenario.traffic_sign_interpreter import TrafficSignInterpreter
+
+    network = cr.lanelet_network
+    try:
+        interpreter = TrafficSignInterpreter(SupportedTrafficSignCountry(cr.scenario_id.country_id), network)
+    except ValueError:
+        return [], []
+    limits, signs = [], []
+    for i in sorted(set(lanelet_ids)):
+        lanelet = network.find_lanelet_by_id(i)
+        v = interpreter.speed_limit(frozenset({i}))
+        if v is None:
+            continue
+        s, _ = road.project(np.asarray(lanelet.center_vertices, dtype=float))
+        limits.append([float(np.min(s)), float(np.max(s)), float(v)])
+        for sign_id in lanelet.traffic_signs:
+            elements = network.find_traffic_sign_by_id(sign_id).traffic_sign_elements
+            if all(e.traffic_sign_element_id == interpreter.traffic_sign_ids.MAX_SPEED for e in elements):
+                signs.append(sign_id)
+    return sorted(limits), sorted(set(signs))
 
 
 def _vehicle_types() -> frozenset:
@@ -1414,7 +1460,8 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         margin_from_start = round(START_MARGIN * start_margin, 3)
         raw.setdefault("safety", {})["d_min"] = margin_from_start
         config = parse(raw, where)
-    notes = unhonoured(cr, problems, problem_id, sections)
+    limits, read = speed_limits(cr, [lt.lanelet_id for sec in sections for lt in sec], road)
+    notes = unhonoured(cr, problems, problem_id, sections, read)
     if frame == "corridor" and goal_lane is None and any(_goal_centres(st) for st in problem.goal.state_list):
         notes.append("the goal's position lies outside the route's corridor (no lane holds its centre): the ego "
                      "keeps the lane it starts in (or the sidecar's [lane_change]), and the goal may be out of its reach")
@@ -1436,7 +1483,7 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         "sidecar_sha256": hashlib.sha256(sidecar_of(path).read_bytes()).hexdigest() if side else None,
         "benchmark_id": str(cr.scenario_id), "planning_problem_id": int(problem_id), "dt": float(cr.dt),
         "road": frame, "road_sha256": _road_digest(road), "goal_lane": goal_lane, "start_margin_m": start_margin, "d_min_from_start": margin_from_start, "goal_speed": goal_speed, "goal_arrival": arrival,
-        "goal_end_step": _goal_end(problem),
+        "goal_end_step": _goal_end(problem), "speed_limits": limits,
         "initial_time_step": t0, "warnings": notes,
         "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
                                           "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}

@@ -515,7 +515,7 @@ def test_a_solution_names_no_vehicle_type_the_ego_was_not(tmp_path, overtake, ca
 
 # --- what the importer cannot honour -------------------------------------------------------------
 def _unhonoured_extras(sc, problems):
-    """A traffic sign, a traffic light, a stop line, a solid marking between the two lanes, a
+    """A traffic sign (and a speed limit, which is read), a traffic light, a stop line, a solid marking between the two lanes, a
     pedestrian, a second planning problem and a lanelet off the route."""
     import copy
 
@@ -531,7 +531,9 @@ def _unhonoured_extras(sc, problems):
     right.line_marking_left_vertices = left.line_marking_right_vertices = LineMarking.SOLID
     right.stop_line = StopLine(right.left_vertices[100], right.right_vertices[100], LineMarking.SOLID)
     net.add_traffic_sign(TrafficSign(500, [TrafficSignElement(TrafficSignIDGermany.MAX_SPEED, ["20"])], {10},
-                                     np.array([30.0, -4.0])), {10})
+                                     np.array([30.0, -4.0])), {10})  # read: a speed limit (`speed_limits`)
+    net.add_traffic_sign(TrafficSign(501, [TrafficSignElement(TrafficSignIDGermany.YIELD, [])], {10},
+                                     np.array([40.0, -4.0])), {10})
     cycle = TrafficLightCycle([TrafficLightCycleElement(TrafficLightState.GREEN, 10),
                                TrafficLightCycleElement(TrafficLightState.RED, 10)])
     net.add_traffic_light(TrafficLight(600, np.array([100.0, -4.0]), cycle), {10})
@@ -545,7 +547,7 @@ def _unhonoured_extras(sc, problems):
 
 
 UNHONOURED = ("planning problems 2 are ignored", "traffic lights 600 are ignored",
-              "traffic signs 500 (MAX_SPEED 20) are ignored", "stop lines on lanelets 10 are ignored",
+              "traffic signs 501 (YIELD) are ignored", "stop lines on lanelets 10 are ignored",
               "solid lane markings between lanelets 10|20 are ignored", "obstacles 1001 (pedestrian) are not road vehicles",
               "lanelets 77 are off the route")
 
@@ -664,3 +666,37 @@ def test_an_exports_goal_is_reached_by_an_ego_that_keeps_the_reference_speed(ove
     reached = goal_reached(overtake, along(overtake.reference_speed))
     assert reached is not None and reached >= 0.85 * steps
     assert goal_reached(overtake, along(0.5 * overtake.reference_speed)) is None
+
+
+def test_a_speed_limit_on_the_corridor_caps_the_reference_speed_ahead_of_it(tmp_path):
+    """A MAX_SPEED sign on a lanelet of the road (commonroad-io's TrafficSignInterpreter reads
+    it) holds the reference speed to its value over the lanelet's stretch, from the moment
+    that stretch comes within the horizon's reach (H dt v ahead); signs of other kinds are
+    named in the warning and not obeyed."""
+    from commonroad.scenario.traffic_sign import TrafficSign, TrafficSignElement, TrafficSignIDGermany
+
+    def limit(sc, problems):
+        sc.lanelet_network.add_traffic_sign(
+            TrafficSign(700, [TrafficSignElement(TrafficSignIDGermany.MAX_SPEED, ["9.5"])], {20}, np.array([5.0, 4.0])),
+            {20})
+
+    import warnings
+
+    free = scenarios.load(str(_write_cr(tmp_path / "free.xml")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", crio.CommonRoadWarning)  # a speed limit read is no warning
+        sc = scenarios.load(str(_write_cr(tmp_path / "limited.xml", extras=limit)))
+    assert free.config["commonroad"]["speed_limits"] == []
+    ((lo, hi, v),) = sc.config["commonroad"]["speed_limits"]  # lanelet 20 (the left lane), whole road
+    assert v == 9.5 and lo == pytest.approx(0.0, abs=0.5) and hi > 200.0
+    assert free.reference_speed > 9.5 and sc.reference_speed == free.reference_speed  # the nominal speed is the file's
+    for k, s_ego in ((0, 10.0), (5, 60.0)):
+        assert free.reference_speed_at(k, s_ego, 12.0) > 9.5
+        assert sc.reference_speed_at(k, s_ego, 12.0) == 9.5
+    problem = sc.problem_at(0, sc.x0, 10)
+    np.testing.assert_array_equal(problem.reference[:, 3], 9.5)
+    # ahead: a limit from s = 100 m on reaches the reference once s + H dt v >= 100
+    sc.config["commonroad"]["speed_limits"] = [[100.0, 200.0, 5.0]]
+    reach = sc.horizon * sc.dt * 10.0
+    assert sc.speed_limit_ahead(100.0 - reach - 1.0, 10.0) == math.inf
+    assert sc.speed_limit_ahead(100.0 - reach + 1.0, 10.0) == 5.0 and sc.speed_limit_ahead(201.0, 10.0) == math.inf
