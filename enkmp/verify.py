@@ -34,7 +34,9 @@ shrink by TOUCH_TOL is touching, not a disagreement; for the road (enkmp's exces
 tolerance, the checker's verdict flipping within it) the tolerance is
 `ROAD_TOL` (1e-3 m: the lanelet polylines' chords lie up to 1e-4 m inside the true arcs and the
 buffer adds 5e-5 m). enkmp's road figure (`Scenario.road_excess`) measures the footprint's
-farthest corner against the road's half width, as the checker's enclosure test does; until
+farthest corner against the road's half width, as the checker's enclosure test does (on an
+imported file, where that leaves the corridor, against the union of every lanelet,
+`CommonRoadScenario.road_excess`, the checker's road); until
 2026-12-14 it measured the centre and missed yawed cars' corners, which is how this check
 earned its keep. A disagreeing step is reported with both figures.
 
@@ -49,7 +51,6 @@ import numpy as np
 TOUCH_TOL = 1e-9
 ROAD_TOL = 1e-3
 BUFFER = 5e-5
-SLIVER = 0.05  # m: holes in the lanelets' union narrower than this are slivers between neighbours (_road_polygons)
 STEP_TOL = 1e-6   # file time steps: how close t0 + k * dt / dt_file must be to a whole step to be read there
 
 
@@ -70,6 +71,8 @@ def _road_polygons(network):
     holes (islands between carriageways)."""
     import commonroad_dc.pycrcc as pycrcc
     import shapely
+
+    from scenarios.commonroad import SLIVER
 
     group = pycrcc.ShapeGroup()
     outlines = [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]

@@ -930,6 +930,27 @@ class CommonRoadScenario(Scenario):
         self.x0 = self.at_rest(x0)
         self.x0.setflags(write=False)
         self.commonroad = commonroad
+        self._union = None  # the lanelets' union (`road_excess`), built when first needed
+
+    def road_excess(self, x) -> float:
+        """How far (m) the ego's footprint sticks out beyond the road, CommonRoad's road: the
+        union of every lanelet of the file (`lanelet_union`), as its drivability checker
+        reads it (`enkmp.verify`). Where the corridor (`Scenario.road_excess`, the road the
+        planners are held to) has the ego on it, 0 without more; off the corridor, the
+        farthest point of the footprint outside the union from it (0 on an off-route lanelet,
+        the gore beside an on-ramp, the other carriageway; positive past the last lanelet)."""
+        corridor = super().road_excess(x)
+        if corridor <= 0.0 or self.commonroad is None:
+            return corridor
+        import shapely
+
+        if self._union is None:
+            self._union = lanelet_union(self.commonroad[0].lanelet_network)
+        outside = shapely.Polygon(self.corners(x)).difference(self._union)
+        if outside.is_empty:
+            return 0.0
+        points = shapely.get_coordinates(outside)
+        return float(shapely.distance(self._union, shapely.points(points)).max())
 
     def speed_limit_ahead(self, s_ego: float, v_ego: float) -> float:
         """The lowest speed limit (m/s; ``commonroad.speed_limits``, the MAX_SPEED signs of the
@@ -1164,6 +1185,25 @@ def unhonoured(cr, problems, problem_id: int, sections, honoured=()) -> list[str
         out.append(f"lanelets {_listed(sorted(off))} are off the route and are no road to enkmp "
                    "(enkmp verify's checker counts every lanelet as road)")
     return out
+
+
+SLIVER = 0.05  # m: holes in the lanelets' union narrower than this are slivers between neighbours (`lanelet_union`)
+
+
+def lanelet_union(network):
+    """The union of every lanelet of `network` (shapely), without the slivers between
+    neighbours: recorded maps draw each lanelet's bounds apart, so neighbouring lanes overlap
+    and leave slivers between them (USA_US101-11_4: 79 holes, at most 4 mm wide), where a car
+    in the middle of the road would be "off road". Holes narrower than SLIVER (by 2 area /
+    perimeter) are filled; what is left is the road's outline and its real holes (islands
+    between carriageways). `enkmp.verify` builds the checker's road the same way."""
+    import shapely
+
+    outlines = [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]
+    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])
+    slivers = [shapely.Polygon(hole) for part in getattr(union, "geoms", [union]) for hole in getattr(part, "interiors", [])]
+    slivers = [h for h in slivers if 2 * h.area / max(h.length, 1e-12) < SLIVER]
+    return shapely.union_all([union, *slivers]) if slivers else union
 
 
 def speed_limits(cr, lanelet_ids, road) -> tuple[list, list]:

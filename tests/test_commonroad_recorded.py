@@ -156,6 +156,31 @@ def test_past_the_last_lanelet_is_off_road_for_enkmp_and_for_the_checker(us101):
     assert report["off_road"] > 0 and report["cr_off_road"] > 0 and report["agree"]
 
 
+@pytest.mark.parametrize("name, lanelet", [("USA_US101-22_1_T-1", 19), ("USA_Lanker-1_3_T-1", 3489)])
+def test_a_lanelet_off_the_corridor_is_road_for_enkmp_as_for_the_checker(name, lanelet):
+    """The corridor is the road the planners are held to; a car on a lanelet off it (22_1's
+    off-ramp beside the on-ramp's route, a Lankershim lane off the route) is still on
+    CommonRoad's road, so enkmp's off-road count is 0 there, as the checker's, and a car
+    beside every lanelet is off the road for both, by how far it sticks out."""
+    from scenarios.scenario import Scenario
+
+    sc = _load(name)
+    centre = sc.commonroad[0].lanelet_network.find_lanelet_by_id(lanelet).center_vertices
+    m = len(centre) // 2
+    along = centre[m + 1] - centre[m - 1]
+    x = np.array([*centre[m], np.arctan2(along[1], along[0]), 10.0])
+    assert Scenario.road_excess(sc, x) > 3.0  # off the corridor
+    assert sc.road_excess(x) == 0.0
+    normal = np.array([-along[1], along[0]]) / np.linalg.norm(along)
+    far = x.copy()
+    far[:2] += 60.0 * normal  # beside the whole road: well off every lanelet
+    while sc.road_excess(far) == 0.0:
+        far[:2] += 20.0 * normal
+    report = verify_episode(sc, np.array([x, far]))
+    assert (report["off_road"], report["cr_off_road"], report["agree"]) == (1, 1, True)
+    assert sc.road_excess(far) <= Scenario.road_excess(sc, far)
+
+
 def test_a_planner_drives_a_recorded_file_and_verify_agrees(us101):
     episode = closed_loop(us101, solvers.make("enks", ensemble=50), steps=20, seed=0)
     assert np.all(np.isfinite(episode.states))
@@ -290,7 +315,11 @@ def test_road_bound_covers_the_ego_behind_its_waypoint_at_a_lane_join():
     s_ego, s_way = join + 1.3, join + 4.8
     p, th = sc.road.point(s_ego, sc.road.lane_offset(0, s_ego))
     x = np.array([*p, th, 0.0])
-    assert sc.road_excess(x) > 1.0  # the footprint sticks out before the join
+    from scenarios.scenario import Scenario
+
+    # the footprint sticks out of the corridor before the join (onto the on-ramp's lanelet 9,
+    # off the route: CommonRoad's road, so not off-road for the metric, `CommonRoadScenario.road_excess`)
+    assert Scenario.road_excess(sc, x) > 1.0 and sc.road_excess(x) == 0.0
     q, th_q = sc.road.point(s_way, sc.road.lane_offset(0, s_way))
     reference = np.tile([*q, th_q, 10.0], (3, 1))
     road = next(c for c in sc.constraints_at(0, reference, x) if type(c).__name__ == "RoadBoundaryConstraint")
