@@ -306,6 +306,12 @@ def _cross_checks(cfg: dict, source: str) -> None:
             fail(f"bounds.u_min[{i}]", u_min[i], f"must not exceed bounds.u_max[{i}] = {u_max[i]}")
     if u_min[0] >= 0:
         fail("bounds.u_min[0]", u_min[0], "must be negative: the vehicle has to be able to brake")
+    if u_min[1] > 0 or u_max[1] < 0:
+        # the episode starts with the wheel straight (Scenario.u_initial), which its first steps' rate rows link to
+        fail("bounds.u_min[1]" if u_min[1] > 0 else "bounds.u_max[1]", u_min[1] if u_min[1] > 0 else u_max[1],
+             "must let the steering be 0 (the wheel straight, as every episode starts)")
+    if u_max[0] < 0:
+        fail("bounds.u_max[0]", u_max[0], "must be at least 0: the episode starts with no acceleration")
     road_length = sum(seg[0] for seg in cfg["road"]["segments"])
     need = cfg["ego"]["s"] + cfg["ego"]["reference_speed"] * cfg["dt"] * (cfg["steps"] + cfg["horizon"])
     if road_length < need:

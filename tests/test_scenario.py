@@ -83,6 +83,9 @@ def test_reference_changes_lane_to_pass(overtake):
     ("u_min = [-5.0, -0.5]", "u_min = [-5.0]", "bounds.u_min"),
     ("u_min = [-5.0, -0.5]", "u_min = [-5.0, 0.9]", "bounds.u_min[1]"),
     ("u_max = [3.0, 0.5]", "u_max = [3.0, 0.9]", "bounds.u_max[1]"),  # outside the NN training range
+    ("u_min = [-5.0, -0.5]", "u_min = [-5.0, 0.1]", "bounds.u_min[1] = 0.1 must let the steering be 0"),
+    ("u_max = [3.0, 0.5]", "u_max = [3.0, -0.1]", "bounds.u_max[1] = -0.1 must let the steering be 0"),
+    ("u_max = [3.0, 0.5]", "u_max = [-1.0, 0.5]", "bounds.u_max[0] = -1.0 must be at least 0"),
     ("state = [1.0, 1.0, 5.0, 1.0]", "state = [1.0, -1.0, 5.0, 1.0]", "weights.state"),
     ("s = 40.0\nlane = 0", "s = 40.0\nlane = 5", "obstacles[0].lane"),
     ("speed = 9.0", "speed = 'fast'", "obstacles[1].speed"),
