@@ -202,17 +202,55 @@ def stratified_bootstrap_mean(values, strata, seed: int = 0, resamples: int = 20
 
 
 PAIRED = ("safe", "clean", "rejected")  # what `paired_differences` compares
+EXACT_FLIPS = 16  # up to this many nonzero differences the sign-flip test enumerates every sign vector
+FLIP_DRAWS = 20000  # above it, this many random sign vectors (seeded)
+SEPARATED = 0.05  # the family-wise level of "separated" (Holm within each entry and verdict)
+
+
+def sign_flip_p(d, seed: int = 0, draws: int = FLIP_DRAWS) -> float:
+    """Two-sided p-value of the paired sign-flip (permutation) test of mean(d) = 0, d the
+    per-variant differences: under the null that the two planners are exchangeable on each
+    variant, each d's sign is a fair coin, and p is the share of sign vectors whose |sum|
+    reaches the observed one. Exact over all 2^n vectors of the nonzero d for n <=
+    EXACT_FLIPS, else over `draws` seeded random ones ((1 + hits) / (1 + draws)). With n
+    nonzero differences p is at least 2 / 2^n: two variants can never separate two planners."""
+    d = np.asarray(d, dtype=float)
+    d = d[d != 0]
+    if len(d) == 0:
+        return 1.0
+    observed = abs(d.sum()) - 1e-12 * np.abs(d).sum()  # ties count as reaching it
+    if len(d) <= EXACT_FLIPS:
+        signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)
+        return float(np.mean(np.abs(signs @ d) >= observed))
+    signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(draws, len(d)))
+    return float((1 + np.sum(np.abs(signs @ d) >= observed)) / (1 + draws))
+
+
+def holm(p_values) -> list[float]:
+    """Holm's step-down adjusted p-values (Holm 1979), in the input's order: the family-wise
+    error rate is at most the level at which an adjusted p is called significant."""
+    p = np.asarray(p_values, dtype=float)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
+    out = np.empty_like(p)
+    out[order] = adjusted
+    return out.tolist()
 
 
 def paired_differences(records: list[dict], seed: int = 0, resamples: int = 2000) -> list[dict]:
     """Planner against planner on the same variants, for each entry and over all ("all"):
-    for each pair of labels (a, b) at one horizon and each verdict v in `PAIRED`, the mean over
-    the variants both ran of d = (a's mean v over its runs there) - (b's), with a 95 %
-    bootstrap interval that resamples variants (within each entry for "all",
-    `stratified_bootstrap_mean`). The variant is the unit: seeds on one variant are not
-    independent draws of the family, so run-level intervals (Wilson over runs) are too
+    for each pair of labels (a, b) at one horizon (a the one whose records come first) and each
+    verdict v in `PAIRED`, over the variants both ran, d = (a's mean v over its runs there) -
+    (b's). The row has the mean of d, a 95 % bootstrap interval that resamples variants
+    (within each entry for "all", `stratified_bootstrap_mean`; descriptive, and no interval
+    below MIN_BOOTSTRAP_RUNS variants), the sign-flip test's p-value (`sign_flip_p`) and its
+    Holm adjustment over the pairs of the same entry and verdict (``v_p_holm``); a pair is
+    separated on v when that is below SEPARATED. The variant is the unit: seeds on one variant
+    are not independent draws of the family, so run-level intervals (Wilson over runs) are too
     narrow to rank two planners by. Runs on a variant without a certificate (``certified``
-    False) are left out, as in the table's "all"."""
+    False) are left out, as in the table's "all": the estimand is the mean difference over
+    the certified variants both planners ran, each variant weighted equally (so "all" weights
+    each entry by its number of such variants)."""
     kept = [r for r in records if r.get("certified") is not False]
     per: dict = {}
     for r in kept:
@@ -233,20 +271,31 @@ def paired_differences(records: list[dict], seed: int = 0, resamples: int = 2000
                 for verdict in PAIRED:
                     d = [np.mean([r[verdict] for r in per[(a, H, e, v)]]) - np.mean([r[verdict] for r in per[(b, H, e, v)]])
                          for e, v in cells]
-                    lo, hi = stratified_bootstrap_mean(d, [e for e, _ in cells], seed, resamples)
-                    row.update({verdict: float(np.mean(d)), f"{verdict}_lo": lo, f"{verdict}_hi": hi})
+                    lo = hi = None
+                    if len(d) >= MIN_BOOTSTRAP_RUNS:
+                        lo, hi = stratified_bootstrap_mean(d, [e for e, _ in cells], seed, resamples)
+                    row.update({verdict: float(np.mean(d)), f"{verdict}_lo": lo, f"{verdict}_hi": hi,
+                                f"{verdict}_p": sign_flip_p(d, seed)})
                 out.append(row)
+    for entry in entries:  # Holm over the pairs of one entry, per verdict
+        rows = [r for r in out if r["entry"] == entry]
+        for verdict in PAIRED:
+            for r, p in zip(rows, holm([r[f"{verdict}_p"] for r in rows])):
+                r[f"{verdict}_p_holm"] = p
     return out
 
 
 def paired_markdown(rows: list[dict]) -> str:
-    """`paired_differences` as a table; "separated" names the verdicts whose interval excludes 0."""
-    head = ["family", "a", "b", "H", "variants"] + [f"{v}: a - b, mean [95 % bootstrap over variants]" for v in PAIRED]
-    head.append("separated")
+    """`paired_differences` as a table; "separated" names the verdicts whose Holm-adjusted
+    sign-flip p-value is below SEPARATED."""
+    head = (["family", "a", "b", "H", "variants"]
+            + [f"{v}: a - b, mean [95 % bootstrap over variants] (Holm p)" for v in PAIRED]
+            + [f"separated (sign-flip test, Holm over the family's pairs, {SEPARATED:g})"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [f"{r[v]:+.2f} [{r[f'{v}_lo']:+.2f}, {r[f'{v}_hi']:+.2f}]" for v in PAIRED]
-        apart = [v for v in PAIRED if r[f"{v}_lo"] > 0 or r[f"{v}_hi"] < 0]
+        cells = [(f"{r[v]:+.2f}" + ("" if r[f"{v}_lo"] is None else f" [{r[f'{v}_lo']:+.2f}, {r[f'{v}_hi']:+.2f}]")
+                  + f" ({r[f'{v}_p_holm']:.3g})") for v in PAIRED]
+        apart = [v for v in PAIRED if r[f"{v}_p_holm"] < SEPARATED]
         lines.append("| " + " | ".join([r["entry"], r["a"], r["b"], str(r["horizon"]), str(r["variants"])] + cells
                                        + [", ".join(apart) or "---"]) + " |")
     return "\n".join(lines) + "\n"

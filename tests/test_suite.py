@@ -420,33 +420,60 @@ def test_stratified_bootstrap_resamples_within_each_stratum():
         suite.stratified_bootstrap_mean([1.0, 2.0], [1])
 
 
-def test_paired_differences_take_the_variant_as_the_unit():
-    """p over 3 seeds per variant, q once; d per variant = p's mean over its seeds - q's; the
-    interval resamples variants; an uncertified variant is left out; "all" pools the entries."""
-    def rec(entry, variant, label, safe, rejected=0, certified=True):
-        return dict(entry=entry, variant=variant, label=label, horizon=40, safe=safe, clean=int(rejected == 0),
-                    rejected=rejected, certified=certified)
+def _rec(entry, variant, label, safe, rejected=0, certified=True):
+    return dict(entry=entry, variant=variant, label=label, horizon=40, safe=safe, clean=int(rejected == 0),
+                rejected=rejected, certified=certified)
 
-    records = [rec("e", "e~0", "p", s) for s in (1, 0, 0)] + [rec("e", "e~0", "q", 1)]
-    records += [rec("e", "e~1", "p", s, rejected=2) for s in (1, 1, 1)] + [rec("e", "e~1", "q", 0)]
-    records += [rec("e", "e~2", "p", 0, certified=False), rec("e", "e~2", "q", 1, certified=False)]
-    records += [rec("f", "f~0", "p", 1, rejected=3), rec("f", "f~0", "q", 1), rec("f", "f~1", "p", 1, rejected=3),
-                rec("f", "f~1", "q", 1)]
+
+def test_paired_differences_take_the_variant_as_the_unit():
+    """p over 3 seeds per variant, q once; d per variant = p's mean over its seeds - q's; an
+    uncertified variant is left out; "all" pools the entries; below MIN_BOOTSTRAP_RUNS variants
+    no interval, and the sign-flip test cannot separate two variants."""
+    records = [_rec("e", "e~0", "p", s) for s in (1, 0, 0)] + [_rec("e", "e~0", "q", 1)]
+    records += [_rec("e", "e~1", "p", s, rejected=2) for s in (1, 1, 1)] + [_rec("e", "e~1", "q", 0)]
+    records += [_rec("e", "e~2", "p", 0, certified=False), _rec("e", "e~2", "q", 1, certified=False)]
+    records += [_rec("f", "f~0", "p", 1, rejected=3), _rec("f", "f~0", "q", 1), _rec("f", "f~1", "p", 1, rejected=3),
+                _rec("f", "f~1", "q", 1)]
     rows = {r["entry"]: r for r in suite.paired_differences(records, seed=2)}
     assert list(rows) == ["e", "f", "all"] and {(r["a"], r["b"]) for r in rows.values()} == {("p", "q")}
     e = rows["e"]
-    d = [1 / 3 - 1, 1 - 0]  # e~2 has no certificate
-    assert e["variants"] == 2 and e["safe"] == pytest.approx(np.mean(d))
-    assert (e["safe_lo"], e["safe_hi"]) == pytest.approx(bootstrap_interval(d, np.mean, seed=2))
+    assert e["variants"] == 2 and e["safe"] == pytest.approx(np.mean([1 / 3 - 1, 1 - 0]))  # e~2 has no certificate
     assert e["rejected"] == pytest.approx(1.0) and e["clean"] == pytest.approx(-0.5)
-    every = rows["all"]
-    assert every["variants"] == 4 and every["safe"] == pytest.approx(np.mean(d + [0, 0]))
-    assert (every["safe_lo"], every["safe_hi"]) == suite.stratified_bootstrap_mean(d + [0, 0], ["e", "e", "f", "f"],
-                                                                                   seed=2)
-    table = suite.paired_markdown([rows["e"], rows["f"]]).splitlines()
-    assert table[2] == "| e | p | q | 40 | 2 | +0.17 [-0.67, +1.00] | -0.50 [-1.00, +0.00] | +1.00 [+0.00, +2.00] | --- |"
-    # f: p rejects 3 plans a run on both variants, q none; the same safety
-    assert table[3] == "| f | p | q | 40 | 2 | +0.00 [+0.00, +0.00] | -1.00 [-1.00, -1.00] | +3.00 [+3.00, +3.00] | clean, rejected |"
+    assert e["safe_lo"] is None and e["safe_hi"] is None  # 2 variants: no interval
+    f = rows["f"]  # p rejects 3 plans a run on both variants, q none: the most two variants can show
+    assert (f["rejected"], f["rejected_p"], f["rejected_p_holm"]) == (3.0, 0.5, 0.5)
+    assert rows["all"]["variants"] == 4
+    table = suite.paired_markdown([e, f]).splitlines()
+    assert table[3] == "| f | p | q | 40 | 2 | +0.00 (1) | -1.00 (0.5) | +3.00 (0.5) | --- |"
+
+
+def test_twelve_variants_that_agree_separate_two_planners_and_two_do_not():
+    """Twelve variants on which p is unsafe and q safe: exact sign-flip p = 2 / 2^12, below
+    0.05 after Holm over the three pairs; the same on two variants gives p = 0.5. The
+    interval is the stratified bootstrap over the variants."""
+    records = []
+    for i in range(12):
+        records += [_rec("e", f"e~{i}", "p", 0), _rec("e", f"e~{i}", "q", 1), _rec("e", f"e~{i}", "r", i % 2)]
+    rows = {(r["a"], r["b"]): r for r in suite.paired_differences(records) if r["entry"] == "e"}
+    pq = rows[("p", "q")]
+    assert pq["safe"] == -1.0 and pq["safe_p"] == pytest.approx(2 / 2 ** 12) and (pq["safe_lo"], pq["safe_hi"]) == (-1.0, -1.0)
+    ps = [rows[k]["safe_p"] for k in (("p", "q"), ("p", "r"), ("q", "r"))]
+    assert [rows[k]["safe_p_holm"] for k in (("p", "q"), ("p", "r"), ("q", "r"))] == pytest.approx(suite.holm(ps))
+    assert pq["safe_p_holm"] == pytest.approx(3 * 2 / 2 ** 12)
+    assert suite.paired_markdown([pq]).splitlines()[2].endswith("| safe |")
+    assert rows[("p", "r")]["safe_p_holm"] > 0.05  # half the variants: r is unsafe on six, like p
+    two = [r for r in records if r["variant"] in ("e~0", "e~1")]
+    assert suite.paired_differences(two)[0]["safe_p"] == 0.5
+
+
+def test_sign_flip_p_and_holm_by_hand():
+    assert suite.sign_flip_p([1.0, 1.0]) == 0.5 and suite.sign_flip_p([0.0, 0.0]) == 1.0
+    assert suite.sign_flip_p([1.0, -1.0, 0.5]) == 1.0  # every sign vector's |sum| reaches 0.5
+    # [2, 1]: |sums| 3, 1, 1, 3 -> p(|S| >= 3) = 1/2; [3, 1, 1]: |sums| 5,3,3,1 twice -> p(>= 5) = 2/8
+    assert suite.sign_flip_p([2.0, 1.0]) == 0.5 and suite.sign_flip_p([3.0, 1.0, 1.0]) == 0.25
+    # above EXACT_FLIPS, random flips: close to the exact 2 / 2^20, never below 1 / (1 + draws)
+    assert suite.sign_flip_p([1.0] * 20, seed=1) == pytest.approx(1 / (1 + suite.FLIP_DRAWS))
+    assert suite.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
 
 
 def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, capsys):
