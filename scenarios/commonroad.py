@@ -937,8 +937,12 @@ class CommonRoadScenario(Scenario):
         union of every lanelet of the file (`lanelet_union`), as its drivability checker
         reads it (`enkmp.verify`). Where the corridor (`Scenario.road_excess`, the road the
         planners are held to) has the ego on it, 0 without more; off the corridor, the
-        farthest point of the footprint outside the union from it (0 on an off-route lanelet,
-        the gore beside an on-ramp, the other carriageway; positive past the last lanelet)."""
+        part of the footprint outside the union, by the larger of its farthest point from the
+        union (its vertices, every 1 cm along its edges) and its width (2 area / perimeter of
+        each outside part): an island under the car or a gore's tip between its corners has
+        no point far from the union, and is off the road all the same. 0 on an off-route
+        lanelet, the gore beside an on-ramp, the other carriageway; positive past the last
+        lanelet. `Scenario.road_excess` is the corridor's figure."""
         corridor = super().road_excess(x)
         if corridor <= 0.0 or self.commonroad is None:
             return corridor
@@ -946,25 +950,24 @@ class CommonRoadScenario(Scenario):
 
         if self._union is None:
             self._union = lanelet_union(self.commonroad[0].lanelet_network)
-        outside = shapely.Polygon(self.corners(x)).difference(self._union)
-        if outside.is_empty:
-            return 0.0
-        points = shapely.get_coordinates(outside)
-        return float(shapely.distance(self._union, shapely.points(points)).max())
+            shapely.prepare(self._union)
+        return outside_extent(self._union, self.corners(x))
 
-    def speed_limit_ahead(self, s_ego: float, v_ego: float) -> float:
+    def speed_limit_ahead(self, s_ego: float, v_ego: float, horizon: int | None = None) -> float:
         """The lowest speed limit (m/s; ``commonroad.speed_limits``, the MAX_SPEED signs of the
-        corridor's lanelets) on the road from s_ego to where the ego gets within the horizon at
-        v_ego (H dt v_ego ahead): a lower limit ahead is met by the time the ego reaches it.
-        inf where no limit applies."""
-        reach = s_ego + max(v_ego, 0.0) * self.horizon * self.dt
+        road's lanelets) from s_ego to where the ego gets within the horizon at v_ego (H dt
+        v_ego ahead, H = `horizon`, default the scenario's): the reference slows for a lower
+        limit before the ego reaches it. A tracking target, not a constraint: the planners
+        may drive faster than their reference. inf where no limit applies."""
+        H = self.horizon if horizon is None else horizon
+        reach = s_ego + max(v_ego, 0.0) * H * self.dt
         caps = [v for lo, hi, v in self.config["commonroad"].get("speed_limits", ()) if lo <= reach and hi >= s_ego]
         return min(caps, default=math.inf)
 
-    def reference_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
-        """`goal_speed_at`, held to the speed limits ahead (`speed_limit_ahead`): the law
-        before the goal's timing or velocity interval."""
-        return min(self.goal_speed_at(k, s_ego, v_ego), self.speed_limit_ahead(s_ego, v_ego))
+    def reference_speed_at(self, k: int, s_ego: float, v_ego: float, horizon: int | None = None) -> float:
+        """`goal_speed_at`, held to the speed limits ahead (`speed_limit_ahead` over `horizon`):
+        the law before the goal's timing or velocity interval."""
+        return min(self.goal_speed_at(k, s_ego, v_ego), self.speed_limit_ahead(s_ego, v_ego, horizon))
 
     def goal_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
         """Aiming at the goal (``commonroad.goal_arrival``), recomputed every step from where
@@ -1151,12 +1154,16 @@ def unhonoured(cr, problems, problem_id: int, sections, honoured=()) -> list[str
         out.append(f"traffic lights {_listed(sorted(t.traffic_light_id for t in network.traffic_lights))} are ignored: "
                    "enkmp stops for no light")
     if network.traffic_signs:
+        def unread(sign):  # its elements but the speed limit, where that was read
+            return [e for e in sign.traffic_sign_elements
+                    if not (sign.traffic_sign_id in set(honoured) and e.traffic_sign_element_id.name == "MAX_SPEED")]
+
         def named(sign):
             return " ".join(" ".join([e.traffic_sign_element_id.name, ",".join(e.additional_values)]).strip()
-                            for e in sign.traffic_sign_elements)
+                            for e in unread(sign))
 
         signs = [f"{t.traffic_sign_id} ({named(t)})" for t in sorted(network.traffic_signs, key=lambda t: t.traffic_sign_id)
-                 if t.traffic_sign_id not in set(honoured)]
+                 if unread(t)]
         if signs:
             out.append(f"traffic signs {_listed(signs)} are ignored: enkmp obeys no sign but a speed limit on the "
                        "corridor's lanelets")
@@ -1206,12 +1213,31 @@ def lanelet_union(network):
     return shapely.union_all([union, *slivers]) if slivers else union
 
 
-def speed_limits(cr, lanelet_ids, road) -> tuple[list, list]:
-    """The MAX_SPEED signs on the given lanelets (the corridor's, same direction as the ego)
-    as commonroad-io's `TrafficSignInterpreter` reads them, each lanelet's lowest: a list of
-    [s_from, s_to, v_max] (m, m, m/s) over the arc length its centre line spans on `road`,
-    sorted; and the IDs of the signs read. Both empty when the scenario's country has no
-    sign catalogue in commonroad-io."""
+def outside_extent(region, corners) -> float:
+    """How far (m) the polygon with `corners` (n, 2) lies outside the shapely `region`: 0 when
+    inside, else the larger of the outside parts' farthest point from the region (vertices,
+    and every 1 cm along the edges) and their width (2 area / perimeter), so that a hole or
+    a notch under the polygon whose points all touch the region still counts."""
+    import shapely
+
+    outside = shapely.Polygon(np.asarray(corners, dtype=float)).difference(region)
+    parts = [p for p in getattr(outside, "geoms", [outside]) if not p.is_empty and p.area > 0.0]
+    if not parts:
+        return 0.0
+    points = shapely.points(np.vstack([shapely.get_coordinates(shapely.segmentize(p, 0.01)) for p in parts]))
+    far = float(shapely.distance(region, points).max())
+    return max(far, max(2.0 * p.area / p.length for p in parts))
+
+
+def speed_limits(cr, lanelet_ids, road) -> tuple[list, list, list]:
+    """The MAX_SPEED signs on the given lanelets (the road's, same direction as the ego) as
+    commonroad-io's `TrafficSignInterpreter` reads them (m/s, each lanelet's lowest; a sign
+    holds on the whole lanelet that references it, from its start, and on no successor): a
+    list of [s_from, s_to, v_max] over the arc length from its centre line's first to its
+    last point on `road`, sorted; the IDs of the signs read (their MAX_SPEED elements); and
+    the lanelets whose limit could not be placed on the frame (their ends' span unlike their
+    length: one that bends away from the road). All empty when the scenario's country has
+    no sign catalogue in commonroad-io."""
     from commonroad.scenario.traffic_sign import SupportedTrafficSignCountry
     from commonroad.scenario.traffic_sign_interpreter import TrafficSignInterpreter
 
@@ -1220,19 +1246,23 @@ def speed_limits(cr, lanelet_ids, road) -> tuple[list, list]:
         interpreter = TrafficSignInterpreter(SupportedTrafficSignCountry(cr.scenario_id.country_id), network)
     except ValueError:
         return [], []
-    limits, signs = [], []
+    limits, signs, unplaced = [], [], []
     for i in sorted(set(lanelet_ids)):
         lanelet = network.find_lanelet_by_id(i)
         v = interpreter.speed_limit(frozenset({i}))
         if v is None:
             continue
-        s, _ = road.project(np.asarray(lanelet.center_vertices, dtype=float))
-        limits.append([float(np.min(s)), float(np.max(s)), float(v)])
-        for sign_id in lanelet.traffic_signs:
-            elements = network.find_traffic_sign_by_id(sign_id).traffic_sign_elements
-            if all(e.traffic_sign_element_id == interpreter.traffic_sign_ids.MAX_SPEED for e in elements):
-                signs.append(sign_id)
-    return sorted(limits), sorted(set(signs))
+        centre = np.asarray(lanelet.center_vertices, dtype=float)
+        ends, _ = road.project(centre[[0, -1]])
+        length = float(np.sum(np.linalg.norm(np.diff(centre, axis=0), axis=1)))
+        if not 0.5 * length <= ends[1] - ends[0] <= 1.5 * length + 1.0:
+            unplaced.append(i)  # runs against the frame, or bends away from it (a ramp leaving the road)
+            continue
+        limits.append([float(ends[0]), float(ends[1]), float(v)])
+        signs += [t for t in lanelet.traffic_signs
+                  if any(e.traffic_sign_element_id == interpreter.traffic_sign_ids.MAX_SPEED
+                         for e in network.find_traffic_sign_by_id(t).traffic_sign_elements)]
+    return sorted(limits), sorted(set(signs)), unplaced
 
 
 def _vehicle_types() -> frozenset:
@@ -1500,8 +1530,11 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         margin_from_start = round(START_MARGIN * start_margin, 3)
         raw.setdefault("safety", {})["d_min"] = margin_from_start
         config = parse(raw, where)
-    limits, read = speed_limits(cr, [lt.lanelet_id for sec in sections for lt in sec], road)
+    limits, read, unplaced = speed_limits(cr, [lt.lanelet_id for sec in sections for lt in sec], road)
     notes = unhonoured(cr, problems, problem_id, sections, read)
+    if unplaced:
+        notes.append(f"the speed limits of lanelets {_listed(unplaced)} are ignored: their centre lines do not run "
+                     "along the road's frame (they bend away from it)")
     if frame == "corridor" and goal_lane is None and any(_goal_centres(st) for st in problem.goal.state_list):
         notes.append("the goal's position lies outside the route's corridor (no lane holds its centre): the ego "
                      "keeps the lane it starts in (or the sidecar's [lane_change]), and the goal may be out of its reach")

@@ -575,7 +575,7 @@ class Scenario:
         H = self.horizon if horizon is None else horizon
         s_ego, n_ego = self.road.project(np.asarray(x[:2], dtype=float))
         t = np.arange(H + 1)
-        speed = self.reference_speed_at(k, s_ego, float(x[3]))
+        speed = self.reference_speed_at(k, s_ego, float(x[3]), H)
         s_ref = s_ego + speed * self.dt * t
         v_ref = np.full(H + 1, speed)
         lc = self.lane_change
@@ -606,9 +606,9 @@ class Scenario:
         """The reference waypoints' lateral offsets: the centres of their lanes at s_ref."""
         return self.road.lane_offset(lane, s_ref)
 
-    def reference_speed_at(self, k: int, s_ego: float, v_ego: float) -> float:
-        """The reference speed at step k with the ego at arc length s_ego and speed v_ego:
-        ``ego.reference_speed``
+    def reference_speed_at(self, k: int, s_ego: float, v_ego: float, horizon: int | None = None) -> float:
+        """The reference speed at step k with the ego at arc length s_ego and speed v_ego, for
+        a reference over `horizon` steps (default the scenario's): ``ego.reference_speed``
         (an imported CommonRoad file aims at its goal instead, `CommonRoadScenario`)."""
         return self.reference_speed
 

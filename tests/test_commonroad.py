@@ -700,3 +700,27 @@ def test_a_speed_limit_on_the_corridor_caps_the_reference_speed_ahead_of_it(tmp_
     reach = sc.horizon * sc.dt * 10.0
     assert sc.speed_limit_ahead(100.0 - reach - 1.0, 10.0) == math.inf
     assert sc.speed_limit_ahead(100.0 - reach + 1.0, 10.0) == 5.0 and sc.speed_limit_ahead(201.0, 10.0) == math.inf
+    # the reach is the run's horizon, which need not be the file's
+    longer = 2 * sc.horizon
+    assert sc.speed_limit_ahead(100.0 - reach - 1.0, 10.0, horizon=longer) == 5.0
+    s_ego = 100.0 - reach - 1.0
+    p, th = sc.road.point(s_ego, sc.road.lane_offset(0, s_ego))
+    x = np.array([*p, th, 10.0])
+    assert sc.reference_at(0, x)[0, 3] > 5.0 and np.all(sc.reference_at(0, x, longer)[:, 3] == 5.0)
+
+
+def test_a_footprint_over_an_island_or_a_notch_is_off_the_road():
+    """`outside_extent`, enkmp's off-road figure against the lanelets' union: a car inside is
+    0; over an island of the union (every point of the outside part touches the union) or
+    across a V-shaped gore with its corners on the road it is positive; past the edge it is
+    the distance of the farthest corner."""
+    import shapely
+
+    car = np.array([[-2.5, -1.2], [2.5, -1.2], [2.5, 1.2], [-2.5, 1.2]])
+    road = shapely.Polygon([(-10, -10), (10, -10), (10, 10), (-10, 10)])
+    assert crio.outside_extent(road, car) == 0.0
+    island = shapely.Polygon(road.exterior.coords, [[(-1.5, -1.0), (1.5, -1.0), (1.5, 1.0), (-1.5, 1.0)]])
+    assert crio.outside_extent(island, car) == pytest.approx(2 * 6.0 / 10.0)
+    gore = road.difference(shapely.Polygon([(-1.0, 1.2), (1.0, 1.2), (0.0, -0.5)]))  # its tip between the corners
+    assert crio.outside_extent(gore, car) > 0.3
+    assert crio.outside_extent(road, car + [9.0, 0.0]) == pytest.approx(1.5)
