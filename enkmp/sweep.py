@@ -260,21 +260,24 @@ def pending(specs: list[RunSpec], store: ResultsStore, alone: bool = False) -> l
     return [s for s in specs if s.key not in done or s.key in shared]
 
 
-PARENT_POLL_S = 1.0  # how often a sweep's worker process checks that the sweep is still there
-
-
-def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> None:
+def exit_with_parent() -> None:
     """A local worker's initializer: a daemon thread that ends the worker when the sweep's
-    process `parent` is gone (killed: it cannot shut its pool down), so that no orphaned run
-    goes on burning a core and spoiling the next sweep's timings. A killed sweep still loses
-    only the runs in flight; run it again to resume."""
+    process, its parent, is gone (killed: it cannot shut its pool down), so that no orphaned
+    run goes on burning a core and spoiling the next sweep's timings. It blocks on the
+    parent's sentinel (`multiprocessing.parent_process`), which becomes ready when the parent
+    ends: no polling, no process IDs. A killed sweep still loses only the runs in flight; run
+    it again to resume."""
+    import multiprocessing
     import os
     import threading
-    import time
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None:  # not a multiprocessing child: nothing to watch
+        return
 
     def watch():
-        while os.getppid() == parent:
-            time.sleep(poll)
+        wait([parent.sentinel])
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
@@ -348,10 +351,8 @@ def run_sweep(specs: list[RunSpec], store: ResultsStore, workers: int = 2, sched
             from concurrent.futures import ProcessPoolExecutor, as_completed as done
             from concurrent.futures.process import BrokenProcessPool
 
-            import os
-
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+                                     initializer=exit_with_parent) as pool:
                 futures = {pool.submit(execute, spec): spec for spec in todo}
                 for future in done(futures):
                     try:

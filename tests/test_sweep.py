@@ -419,8 +419,7 @@ def sleeper(path):
     time.sleep(60)
 
 if __name__ == "__main__":
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent,
-                               initargs=(os.getpid(), 0.1))
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent)
     pool.submit(sleeper, sys.argv[1])
     while not (os.path.exists(sys.argv[1]) and open(sys.argv[1]).read()):
         time.sleep(0.05)
@@ -431,7 +430,7 @@ if __name__ == "__main__":
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads the worker's state from /proc")
 def test_a_sweeps_worker_ends_when_the_sweep_is_killed(tmp_path):
     """The pool's workers watch the sweep's process: when it is killed mid-run, its worker
-    stops within a poll or two instead of running its episode on as an orphan."""
+    stops at once instead of running its episode on as an orphan."""
     script, marker = tmp_path / "orphan.py", tmp_path / "pid.txt"
     script.write_text(ORPHAN_SCRIPT)
     assert subprocess.run([sys.executable, str(script), str(marker)], timeout=60).returncode == 9
