@@ -72,19 +72,16 @@ def _road_polygons(network):
     import commonroad_dc.pycrcc as pycrcc
     import shapely
 
-    from scenarios.commonroad import SLIVER
+    from scenarios.commonroad import lanelet_outlines, sliver_holes
 
     group = pycrcc.ShapeGroup()
-    outlines = [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]
+    outlines = lanelet_outlines(network)
     for outline in outlines:
         group.add_shape(pycrcc.Polygon(outline.tolist(), []))
     # the slivers, as polygons of their own, merged with the lanelets by the postprocessing
-    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])
-    for part in getattr(union, "geoms", [union]):
-        for hole in getattr(part, "interiors", []):
-            ring = shapely.Polygon(hole)
-            if 2 * ring.area / max(ring.length, 1e-12) < SLIVER:
-                group.add_shape(pycrcc.Polygon(np.asarray(ring.exterior.coords)[:-1].tolist(), []))
+    # (the holes `scenarios.commonroad.lanelet_union` fills for enkmp's own road figure)
+    for ring in sliver_holes(shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])):
+        group.add_shape(pycrcc.Polygon(np.asarray(ring.exterior.coords)[:-1].tolist(), []))
     return pycrcc.Util.lane_polygons_postprocess(group, BUFFER, False)
 
 

@@ -1206,11 +1206,22 @@ def lanelet_union(network):
     between carriageways). `enkmp.verify` builds the checker's road the same way."""
     import shapely
 
-    outlines = [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]
-    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])
-    slivers = [shapely.Polygon(hole) for part in getattr(union, "geoms", [union]) for hole in getattr(part, "interiors", [])]
-    slivers = [h for h in slivers if 2 * h.area / max(h.length, 1e-12) < SLIVER]
+    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in lanelet_outlines(network)])
+    slivers = sliver_holes(union)
     return shapely.union_all([union, *slivers]) if slivers else union
+
+
+def lanelet_outlines(network) -> list:
+    """Each lanelet's outline (n, 2): its right bound, then its left bound backwards."""
+    return [np.vstack([lt.right_vertices, lt.left_vertices[::-1]]) for lt in network.lanelets]
+
+
+def sliver_holes(union) -> list:
+    """The holes of a shapely (multi)polygon narrower than SLIVER (2 area / perimeter), as polygons."""
+    import shapely
+
+    holes = [shapely.Polygon(h) for part in getattr(union, "geoms", [union]) for h in getattr(part, "interiors", [])]
+    return [h for h in holes if 2 * h.area / max(h.length, 1e-12) < SLIVER]
 
 
 def outside_extent(region, corners) -> float:
