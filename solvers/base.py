@@ -368,25 +368,35 @@ def own_violation(problem: Problem, states: np.ndarray, controls: np.ndarray) ->
     return violation
 
 
+def project_rates(actions, u_min, u_max, du_max, u_prev, clip, stack):
+    """The rate projection of `limit_rates`, written once for numpy and torch: `actions`
+    (..., T, nu) clipped to [u_min, u_max] and, with `du_max`, each u_t then clipped to
+    [u_{t-1} - du_max, u_{t-1} + du_max] and again to the bounds, in order along t (u_{-1}
+    = `u_prev`; at t = 0 without it, no rate limit). `clip(x, lo, hi)` and `stack(parts,
+    axis)` are the array library's (np.clip and np.stack; torch.clamp and torch.stack)."""
+    out = clip(actions, u_min, u_max)
+    if du_max is None:
+        return out
+    steps, previous = [], u_prev
+    for t in range(out.shape[-2]):
+        u = out[..., t, :]
+        if previous is not None:
+            u = clip(clip(u, previous - du_max, previous + du_max), u_min, u_max)
+        steps.append(u)
+        previous = u
+    return stack(steps, -2)
+
+
 def limit_rates(problem: Problem, controls: np.ndarray) -> np.ndarray:
     """`controls` (..., H+1, nu) made to honour the bounds and the rate limits: each u_t is
     clipped to [u_{t-1} - du_max, u_{t-1} + du_max] (u_{-1} = u_prev; at t = 0 without it,
-    no rate limit) and then to [u_min, u_max], in order along t. The nearest such sequence
-    step by step, not in norm; the identity (bar the bounds) without `du_max`. A sampling
-    planner applies it to its samples, so that each one is a control sequence the car can
-    follow. Feasible whenever u_prev lies within the bounds.
+    no rate limit) and then to [u_min, u_max], in order along t (`project_rates`). The
+    nearest such sequence step by step, not in norm; the identity (bar the bounds) without
+    `du_max`. A sampling planner applies it to its samples, so that each one is a control
+    sequence the car can follow. Feasible whenever u_prev lies within the bounds.
     """
-    controls = np.clip(np.asarray(controls, dtype=np.float64), problem.u_min, problem.u_max)
-    if problem.du_max is None:
-        return controls
-    out = controls.copy()
-    du = problem.du_max
-    previous = problem.u_prev
-    for t in range(out.shape[-2]):
-        if previous is not None:
-            out[..., t, :] = np.clip(np.clip(out[..., t, :], previous - du, previous + du), problem.u_min, problem.u_max)
-        previous = out[..., t, :]
-    return out
+    return project_rates(np.asarray(controls, dtype=np.float64), problem.u_min, problem.u_max, problem.du_max,
+                         problem.u_prev, np.clip, lambda parts, axis: np.stack(parts, axis=axis))
 
 
 def shift(controls: np.ndarray) -> np.ndarray:

@@ -6,29 +6,16 @@ import functools
 import numpy as np
 
 from . import stable_name
-from .base import Plan, Problem, check_integer, check_number, limit_rates, own_violation
+from .base import Plan, Problem, check_integer, check_number, limit_rates, own_violation, project_rates
 
 
 def limit_rates_torch(actions, u_min, u_max, du_max=None, u_prev=None):
-    """`solvers.base.limit_rates` in torch: `actions` (..., T, nu) clamped to [u_min, u_max]
-    and, with `du_max` (nu,), each u_t then clamped to [u_{t-1} - du_max, u_{t-1} + du_max]
-    and again to the bounds, in order along t (u_{-1} = `u_prev`; at t = 0 without it, no
-    rate limit). Without `du_max`, only the clamp to the bounds. Every tensor in the
-    actions' dtype; returns a new tensor of their shape.
-    """
+    """`solvers.base.limit_rates` in torch (`project_rates` with torch.clamp): `actions`
+    (..., T, nu) and every tensor in their dtype; returns a new tensor of their shape."""
     import torch
 
-    out = torch.clamp(actions, u_min, u_max)
-    if du_max is None:
-        return out
-    steps, previous = [], u_prev
-    for t in range(out.shape[-2]):
-        u = out[..., t, :]
-        if previous is not None:
-            u = torch.clamp(torch.clamp(u, previous - du_max, previous + du_max), u_min, u_max)
-        steps.append(u)
-        previous = u
-    return torch.stack(steps, dim=-2)
+    return project_rates(actions, u_min, u_max, du_max, u_prev, torch.clamp,
+                         lambda parts, axis: torch.stack(parts, dim=axis))
 
 
 @functools.lru_cache(maxsize=None)
