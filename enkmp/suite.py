@@ -208,9 +208,9 @@ SEPARATED = 0.05  # the family-wise level of "separated" (Holm within each entry
 
 
 def sign_flip_p(d, seed: int = 0, draws: int = FLIP_DRAWS) -> float:
-    """Two-sided p-value of the paired sign-flip (permutation) test of mean(d) = 0, d the
-    per-variant differences: under the null that the two planners are exchangeable on each
-    variant, each d's sign is a fair coin, and p is the share of sign vectors whose |sum|
+    """Two-sided p-value of the paired sign-flip (permutation) test, d the per-variant
+    differences: under the null that each d is symmetric about 0 and independent (the two
+    planners exchangeable on each variant), each d's sign is a fair coin, and p is the share of sign vectors whose |sum|
     reaches the observed one. Exact over all 2^n vectors of the nonzero d for n <=
     EXACT_FLIPS, else over `draws` seeded random ones ((1 + hits) / (1 + draws)). With n
     nonzero differences p is at least 2 / 2^n: two variants can never separate two planners."""
@@ -237,14 +237,24 @@ def holm(p_values) -> list[float]:
     return out.tolist()
 
 
+def base_variant(variant: str) -> str:
+    """The family draw a suite variant is made from: its name without an entry's suffix
+    ("cut_in~eval.0.3/cv" -> "cut_in~eval.0.3")."""
+    return variant.split("/")[0]
+
+
 def paired_differences(records: list[dict], seed: int = 0, resamples: int = 2000) -> list[dict]:
     """Planner against planner on the same variants, for each entry and over all ("all"):
     for each pair of labels (a, b) at one horizon (a the one whose records come first) and each
     verdict v in `PAIRED`, over the variants both ran, d = (a's mean v over its runs there) -
-    (b's). The row has the mean of d, a 95 % bootstrap interval that resamples variants
-    (within each entry for "all", `stratified_bootstrap_mean`; descriptive, and no interval
-    below MIN_BOOTSTRAP_RUNS variants), the sign-flip test's p-value (`sign_flip_p`) and its
-    Holm adjustment over the pairs of the same entry and verdict (``v_p_holm``); a pair is
+    (b's). Over "all" the unit is the base variant (`base_variant`): the entries that re-run
+    a family's variants under other conditions (cut_in/cv, oncoming/cv, overtake/disturbed)
+    are averaged with it, d per base variant, since they are not independent draws. The row
+    has the mean of d over the units, a 95 % bootstrap interval that resamples them (within
+    each family for "all", `stratified_bootstrap_mean`; descriptive, and only with at least
+    MIN_BOOTSTRAP_RUNS units in every family), the sign-flip test's p-value (`sign_flip_p`)
+    and its Holm adjustment over the pairs of the same entry and verdict (``v_p_holm``: the
+    family of tests is one entry's and one verdict's pairs, not the whole table); a pair is
     separated on v when that is below SEPARATED. The variant is the unit: seeds on one variant
     are not independent draws of the family, so run-level intervals (Wilson over runs) are too
     narrow to rank two planners by. Runs on a variant without a certificate (``certified``
@@ -267,13 +277,22 @@ def paired_differences(records: list[dict], seed: int = 0, resamples: int = 2000
                                & {(e, v) for (lab, h, e, v) in per if lab == b and h == H and entry in ("all", e)})
                 if not cells:
                     continue
-                row = {"entry": entry, "a": a, "b": b, "horizon": H, "variants": len(cells)}
+                # one unit per base variant: an entry that re-runs another's variants (cut_in/cv
+                # of cut_in's, overtake/disturbed of overtake's) is the same draw of the family,
+                # so over "all" its difference is averaged with the base's, not counted apart
+                units: dict = {}
+                for e, v in cells:
+                    units.setdefault(base_variant(v), []).append((e, v))
+                strata = [e.split("/")[0] for e, _ in (members[0] for members in units.values())]
+                per_stratum = min(strata.count(x) for x in set(strata))
+                row = {"entry": entry, "a": a, "b": b, "horizon": H, "variants": len(units)}
                 for verdict in PAIRED:
-                    d = [np.mean([r[verdict] for r in per[(a, H, e, v)]]) - np.mean([r[verdict] for r in per[(b, H, e, v)]])
-                         for e, v in cells]
+                    d = [np.mean([np.mean([r[verdict] for r in per[(a, H, e, v)]])
+                                  - np.mean([r[verdict] for r in per[(b, H, e, v)]]) for e, v in members])
+                         for members in units.values()]
                     lo = hi = None
-                    if len(d) >= MIN_BOOTSTRAP_RUNS:
-                        lo, hi = stratified_bootstrap_mean(d, [e for e, _ in cells], seed, resamples)
+                    if per_stratum >= MIN_BOOTSTRAP_RUNS:
+                        lo, hi = stratified_bootstrap_mean(d, strata, seed, resamples)
                     row.update({verdict: float(np.mean(d)), f"{verdict}_lo": lo, f"{verdict}_hi": hi,
                                 f"{verdict}_p": sign_flip_p(d, seed)})
                 out.append(row)
@@ -289,8 +308,8 @@ def paired_markdown(rows: list[dict]) -> str:
     """`paired_differences` as a table; "separated" names the verdicts whose Holm-adjusted
     sign-flip p-value is below SEPARATED."""
     head = (["family", "a", "b", "H", "variants"]
-            + [f"{v}: a - b, mean [95 % bootstrap over variants] (Holm p)" for v in PAIRED]
-            + [f"separated (sign-flip test, Holm over the family's pairs, {SEPARATED:g})"])
+            + [f"{v}: a - b, mean [95 % bootstrap over variants, descriptive] (Holm p)" for v in PAIRED]
+            + [f"separated (sign-flip test, Holm over this family's pairs per verdict, {SEPARATED:g})"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [(f"{r[v]:+.2f}" + ("" if r[f"{v}_lo"] is None else f" [{r[f'{v}_lo']:+.2f}, {r[f'{v}_hi']:+.2f}]")

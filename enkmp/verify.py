@@ -50,7 +50,6 @@ import numpy as np
 
 TOUCH_TOL = 1e-9
 ROAD_TOL = 1e-3
-BUFFER = 5e-5
 STEP_TOL = 1e-6   # file time steps: how close t0 + k * dt / dt_file must be to a whole step to be read there
 
 
@@ -72,7 +71,7 @@ def _road_polygons(network):
     import commonroad_dc.pycrcc as pycrcc
     import shapely
 
-    from scenarios.commonroad import lanelet_outlines, sliver_holes
+    from scenarios.commonroad import ROAD_BUFFER, lanelet_outlines, sliver_holes
 
     group = pycrcc.ShapeGroup()
     outlines = lanelet_outlines(network)
@@ -82,7 +81,7 @@ def _road_polygons(network):
     # (the holes `scenarios.commonroad.lanelet_union` fills for enkmp's own road figure)
     for ring in sliver_holes(shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])):
         group.add_shape(pycrcc.Polygon(np.asarray(ring.exterior.coords)[:-1].tolist(), []))
-    return pycrcc.Util.lane_polygons_postprocess(group, BUFFER, False)
+    return pycrcc.Util.lane_polygons_postprocess(group, ROAD_BUFFER, False)
 
 
 def _commonroad_of(scenario, commonroad, steps: int, obstacles=None):

@@ -1195,6 +1195,7 @@ def unhonoured(cr, problems, problem_id: int, sections, honoured=()) -> list[str
 
 
 SLIVER = 0.05  # m: holes in the lanelets' union narrower than this are slivers between neighbours (`lanelet_union`)
+ROAD_BUFFER = 5e-5  # m: the lanelets' union grown by this, as the drivability checker's road is (enkmp.verify)
 
 
 def lanelet_union(network):
@@ -1203,12 +1204,16 @@ def lanelet_union(network):
     and leave slivers between them (USA_US101-11_4: 79 holes, at most 4 mm wide), where a car
     in the middle of the road would be "off road". Holes narrower than SLIVER (by 2 area /
     perimeter) are filled; what is left is the road's outline and its real holes (islands
-    between carriageways). `enkmp.verify` builds the checker's road the same way."""
+    between carriageways). Then grown by ROAD_BUFFER, as the checker's road is
+    (`commonroad_dc`'s lane_polygons_postprocess): that closes the hairline cracks between
+    neighbours that are open at one end (no hole, 1e-8 to 4e-5 m wide on Lanker-1_3 and
+    US101-22_1), where a car would stick out by nanometres. `enkmp.verify` builds the
+    checker's road the same way."""
     import shapely
 
     union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in lanelet_outlines(network)])
     slivers = sliver_holes(union)
-    return shapely.union_all([union, *slivers]) if slivers else union
+    return (shapely.union_all([union, *slivers]) if slivers else union).buffer(ROAD_BUFFER)
 
 
 def lanelet_outlines(network) -> list:

@@ -181,6 +181,25 @@ def test_a_lanelet_off_the_corridor_is_road_for_enkmp_as_for_the_checker(name, l
     assert sc.road_excess(far) <= Scenario.road_excess(sc, far)
 
 
+def test_a_car_over_a_hairline_crack_between_lanelets_is_on_the_road():
+    """Lanker-1_3's neighbouring lanelets leave a crack about 1e-8 m wide and metres long,
+    open at one end (no hole for the sliver rule): the union is grown by the checker's buffer,
+    so a car standing over it is on the road, for enkmp as for the checker."""
+    sc = _load("USA_Lanker-1_3_T-1")
+    p, th = np.array([25.5416, 40.3183]), 1.114  # on the crack, along it
+    c, s = np.cos(th), np.sin(th)
+    corners = p + np.array([[2.25, 0.9], [2.25, -0.9], [-2.25, -0.9], [-2.25, 0.9]]) @ np.array([[c, s], [-s, c]])
+    import shapely
+
+    network = sc.commonroad[0].lanelet_network
+    assert crio.outside_extent(crio.lanelet_union(network), corners) == 0.0
+    bare = shapely.union_all([shapely.Polygon(o).buffer(0) for o in crio.lanelet_outlines(network)])
+    assert crio.outside_extent(bare, corners) > 0.0  # the crack is there in the lanelets' plain union
+    x = np.array([*p, th, 10.0])
+    report = verify_episode(sc, np.array([x, x]))
+    assert (report["off_road"], report["cr_off_road"], report["agree"]) == (0, 0, True)
+
+
 def test_a_planner_drives_a_recorded_file_and_verify_agrees(us101):
     episode = closed_loop(us101, solvers.make("enks", ensemble=50), steps=20, seed=0)
     assert np.all(np.isfinite(episode.states))

@@ -488,3 +488,16 @@ def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, cap
     assert [line.split(" | ")[:5] for line in pairs[2:]] == [["| cut_in", "random_shooting[N=10]", "mppi[N=10]", "5", "2"],
                                                              ["| all", "random_shooting[N=10]", "mppi[N=10]", "5", "2"]]
     assert (out / "suite.md").read_text().count("\n") == 2 + 4
+
+
+def test_over_all_an_entry_that_reruns_a_familys_variants_is_not_counted_apart():
+    """cut_in/cv re-runs cut_in's variants under another prediction: over "all", each base
+    variant is one unit, its difference the mean of its entries' (here +1 and 0: +0.5), so
+    the variants column counts 3, not 6, and the test sees 3 differences."""
+    records = []
+    for i in range(3):
+        records += [_rec("cut_in", f"cut_in~eval.0.{i}", "p", 1), _rec("cut_in", f"cut_in~eval.0.{i}", "q", 0)]
+        records += [_rec("cut_in/cv", f"cut_in~eval.0.{i}/cv", "p", 1), _rec("cut_in/cv", f"cut_in~eval.0.{i}/cv", "q", 1)]
+    rows = {r["entry"]: r for r in suite.paired_differences(records)}
+    assert (rows["cut_in"]["variants"], rows["cut_in/cv"]["variants"], rows["all"]["variants"]) == (3, 3, 3)
+    assert rows["all"]["safe"] == 0.5 and rows["all"]["safe_p"] == suite.sign_flip_p([0.5, 0.5, 0.5]) == 0.25
