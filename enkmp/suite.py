@@ -462,7 +462,9 @@ def planner_label(planner: str, options: dict) -> str:
 def certificate_runs(runs: list[SuiteRun], horizon: int = CERTIFY_HORIZON) -> list[SuiteRun]:
     """The oracle's runs (`CERTIFIER`, see CERTIFY_HORIZON) that certify the variants of
     `runs`: one per variant, and per seed where the variant draws from its seed (process
-    noise), with the variant's steps."""
+    noise), with the variant's steps. Named by the base variant (`base_variant`), so that an
+    entry and its twin under another prediction (cut_in, cut_in/cv) share one oracle run;
+    a twin with other conditions (overtake/disturbed's noise) keeps its own."""
     import copy
 
     from .sweep import RunSpec
@@ -475,10 +477,14 @@ def certificate_runs(runs: list[SuiteRun], horizon: int = CERTIFY_HORIZON) -> li
             continue
         seen.add(key)
         config = copy.deepcopy(spec.scenario)
+        if "name" in config:
+            config["name"] = base_variant(config["name"])
         if "commonroad" not in config:
             reactive = any(o["behaviour"] == "idm" for o in config["obstacles"])
             config["prediction"] = "lane_constant_velocity" if reactive else "exact"
-        out.append(SuiteRun(run.entry, run.variant, RunSpec(spec.scenario_name, config, spec.source, CERTIFIER,
+        # named by the base variant: an entry's /cv twin has the same true futures, and so the
+        # same oracle run (its config differs only in the prediction, which the oracle sets)
+        out.append(SuiteRun(run.entry, run.variant, RunSpec(base_variant(spec.scenario_name), config, spec.source, CERTIFIER,
                                                             dict(CERTIFY_OPTIONS), int(horizon), None, key[1],
                                                             spec.steps)))
     return out

@@ -250,14 +250,19 @@ def load_sweep(path: str | Path, threads: int | None = None) -> list[RunSpec]:
 def pending(specs: list[RunSpec], store: ResultsStore, alone: bool = False) -> list[RunSpec]:
     """The specs `store` does not hold yet; with `alone`, also those whose stored timing
     was not taken alone (`enkmp.store.timed_alone`: other runs or other work shared the
-    machine), to be rerun alone and replaced."""
+    machine), to be rerun alone and replaced. A spec listed twice (two suite entries whose
+    runs coincide, as the oracle's runs of an entry and its /cv twin) is returned once, at its
+    first place."""
     from .store import timed_alone
 
     done = store.keys()
     shared = set()
     if alone:
         shared = {r["key"] for r in store.runs() if not timed_alone(r)}
-    return [s for s in specs if s.key not in done or s.key in shared]
+    first = {}
+    for s in specs:
+        first.setdefault(s.key, s)
+    return [s for key, s in first.items() if key not in done or key in shared]
 
 
 def exit_with_parent() -> None:

@@ -299,8 +299,10 @@ def test_the_oracle_knows_the_true_futures_where_they_exist():
     assert cv.scenario["prediction"] == "exact"  # the planners were told constant velocity; the oracle the truth
     assert merge.scenario["prediction"] == "lane_constant_velocity"  # an idm car's future is not known to anyone
     assert (cv.planner, cv.horizon, cv.steps, cv.options) == (suite.CERTIFIER, suite.CERTIFY_HORIZON, 150, suite.CERTIFY_OPTIONS)
-    assert {k: v for k, v in cv.scenario.items() if k != "prediction"} == {
-        k: v for k, v in runs[0].spec.scenario.items() if k != "prediction"}
+    # the same scenario but for the prediction and the name, the base variant's (shared with cut_in's)
+    assert {k: v for k, v in cv.scenario.items() if k not in ("prediction", "name")} == {
+        k: v for k, v in runs[0].spec.scenario.items() if k not in ("prediction", "name")}
+    assert cv.scenario["name"] == cv.scenario_name == "cut_in~eval.0.0"
     # safe and within the lateral-acceleration and jerk limits on the plant (to 10 %) certifies
     limit, jerk = cv.scenario["comfort"]["lat_accel_max"], cv.scenario["comfort"]["jerk_max"]
     assert suite.certified(dict(_counts(), max_abs_lat_accel=limit * 1.05, max_abs_lon_jerk=jerk), cv.scenario)
@@ -501,3 +503,18 @@ def test_over_all_an_entry_that_reruns_a_familys_variants_is_not_counted_apart()
     rows = {r["entry"]: r for r in suite.paired_differences(records)}
     assert (rows["cut_in"]["variants"], rows["cut_in/cv"]["variants"], rows["all"]["variants"]) == (3, 3, 3)
     assert rows["all"]["safe"] == 0.5 and rows["all"]["safe_p"] == suite.sign_flip_p([0.5, 0.5, 0.5]) == 0.25
+
+
+def test_an_entry_and_its_cv_twin_share_one_oracle_run_and_a_disturbed_one_does_not():
+    """cut_in/cv re-runs cut_in's variants with another prediction, which the oracle replaces
+    by the true futures: one oracle run (one key) certifies both. overtake/disturbed adds
+    process noise: its oracle is its own, per seed."""
+    named = {e.name: e for e in suite.SUITE}
+    runs = suite.suite_specs(["sqp_rti"], [named["cut_in"], named["cut_in/cv"]], variants=2, seeds=1, steps=3,
+                             slacked=False, plant="bicycle")
+    oracles = suite.certificate_runs(runs)
+    assert len(oracles) == 4 and len({o.spec.key for o in oracles}) == 2
+    assert {o.spec.scenario_name for o in oracles} == {"cut_in~eval.0.0", "cut_in~eval.0.1"}
+    runs = suite.suite_specs(["sqp_rti"], [named["overtake"], named["overtake/disturbed"]], variants=1, seeds=2,
+                             steps=3, slacked=False, plant="bicycle")
+    assert len({o.spec.key for o in suite.certificate_runs(runs)}) == 3  # overtake once, disturbed per seed

@@ -439,3 +439,13 @@ def test_a_sweeps_worker_ends_when_the_sweep_is_killed(tmp_path):
     while status.exists() and "(zombie)" not in status.read_text() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not status.exists() or "(zombie)" in status.read_text()  # ended (this container's init may not reap it)
+
+
+def test_a_spec_listed_twice_is_pending_once(tmp_path):
+    from enkmp.sweep import pending
+
+    a = _overtake_spec(planner="random_shooting", ensemble=10, steps=3)
+    b = _overtake_spec(planner="random_shooting", ensemble=10, steps=3, seed=1)
+    with ResultsStore(tmp_path / "r.db") as store:
+        assert [s.key for s in pending([a, b, a], store)] == [a.key, b.key]
+        assert run_sweep([a, b, a], store, workers=1, progress=False) == 2 and len(store.runs()) == 2
