@@ -1261,7 +1261,7 @@ def speed_limits(cr, lanelet_ids, road) -> tuple[list, list, list]:
     try:
         interpreter = TrafficSignInterpreter(SupportedTrafficSignCountry(cr.scenario_id.country_id), network)
     except ValueError:
-        return [], []
+        return [], [], []
     limits, signs, unplaced = [], [], []
     for i in sorted(set(lanelet_ids)):
         lanelet = network.find_lanelet_by_id(i)

@@ -724,3 +724,12 @@ def test_a_footprint_over_an_island_or_a_notch_is_off_the_road():
     gore = road.difference(shapely.Polygon([(-1.0, 1.2), (1.0, 1.2), (0.0, -0.5)]))  # its tip between the corners
     assert crio.outside_extent(gore, car) > 0.3
     assert crio.outside_extent(road, car + [9.0, 0.0]) == pytest.approx(1.5)
+
+
+def test_a_country_without_a_sign_catalogue_reads_no_speed_limits():
+    """commonroad-io knows no traffic signs for an unlisted country: no limits, and the import
+    goes on (speed_limits returns its three empty lists)."""
+    from types import SimpleNamespace
+
+    cr = SimpleNamespace(lanelet_network=None, scenario_id=SimpleNamespace(country_id="XYZ"))
+    assert crio.speed_limits(cr, [1, 2], road=None) == ([], [], [])
