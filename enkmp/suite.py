@@ -608,7 +608,7 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
                "seed": run.spec.seed, "total_cost": row["total_cost"], "timed_alone": timed_alone(row),
-               **verdicts(row)}
+               "code": row["version"], "machine": row["machine"], **verdicts(row)}
         rec.update(goal_verdicts(row))
         cert = certificate_key(run)
         rec["certificate_seed"], rec["certified"] = cert[1], certs.get(cert)
@@ -618,6 +618,55 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
     for rec, ratio in zip(records, paired_ratios(records)):
         rec["ratio"] = ratio
     return records, times
+
+
+# What a suite record must hold to make the tables again (`load_records`); ``code`` (the run's
+# code digest) and ``machine`` are provenance, absent from records written before they were kept.
+RECORD_FIELDS = ("entry", "variant", "planner", "label", "horizon", "seed", "safe", "clean", "rejected", "ratio",
+                 "certified", "certificate_seed", *DRIVING)
+
+
+class RecordsError(ValueError):
+    """A records file that cannot be read as suite records; the message names the file and the field."""
+
+
+def load_records(paths) -> list[dict]:
+    """The suite records (`suite_records`, as `enkmp compare --suite` writes them to
+    records.json) of one or more files, in order, for tables over runs made in several
+    batches: each file a JSON list of records with every `RECORD_FIELDS` field. A run (entry,
+    variant, label, H, seed) found twice is refused, naming both files: two batches that ran it
+    twice (at two code versions, say) would count it twice."""
+    import json
+
+    records, seen = [], {}
+    for path in paths:
+        try:
+            with open(path) as fh:
+                data = json.load(fh)
+        except (OSError, ValueError) as exc:
+            raise RecordsError(f"records {path}: cannot read it as JSON ({exc})") from None
+        if not isinstance(data, list):
+            raise RecordsError(f"records {path}: a JSON list of suite records expected, got {type(data).__name__}")
+        for i, rec in enumerate(data):
+            if not isinstance(rec, dict):
+                raise RecordsError(f"records {path}: item {i} is a {type(rec).__name__}, not a record")
+            missing = [f for f in RECORD_FIELDS if f not in rec]
+            if missing:
+                raise RecordsError(f"records {path}: record {i} has no {missing[0]!r}")
+            run = (rec["entry"], rec["variant"], rec["label"], rec["horizon"], rec["seed"])
+            if run in seen:
+                raise RecordsError(f"records {path}: record {i} ({' / '.join(map(str, run))}) is also in {seen[run]}")
+            seen[run] = path
+            records.append(rec)
+    return records
+
+
+def record_versions(records: list[dict]) -> dict:
+    """{code digest: runs} over `records` ("unknown" for records written without one)."""
+    out: dict = {}
+    for rec in records:
+        out[rec.get("code") or "unknown"] = out.get(rec.get("code") or "unknown", 0) + 1
+    return out
 
 
 UNCERTIFIED = " (not certified)"  # the suffix of an entry's rows over its variants without a certificate
@@ -644,7 +693,8 @@ def suite_rows(records: list[dict], times: dict, seed: int = 0) -> list[dict]:
                    and ((entry == "all" and r.get("certified") is not False) or groups[i] == entry)]
             if not idx:
                 continue
-            stats = group_statistics([records[i] for i in idx], [times[i] for i in idx], seed)
+            # records read back from a file (`load_records`) carry no per-step times
+            stats = group_statistics([records[i] for i in idx], [times[i] for i in idx if i in times], seed)
             rows.append({"entry": entry, "planner": label, "horizon": H, **stats,
                          "certified": cells[entry]})
     return rows
@@ -681,7 +731,10 @@ def _rejected_cell(r: dict) -> str:
 
 def _time_cell(r: dict) -> str:
     """Median / p95 time per step in ms, and, when some of the row's runs were timed beside
-    others (`run_suite` without `timed`), how many were timed alone."""
+    others (`run_suite` without `timed`), how many were timed alone; "---" for rows made from
+    records without times (`load_records`)."""
+    if r["time_median_s"] is None:
+        return "---"
     cell = (f"{_fmt(r['time_median_s'] and r['time_median_s'] * 1e3, '.1f')} / "
             f"{_fmt(r['time_p95_s'] and r['time_p95_s'] * 1e3, '.1f')}")
     alone = r.get("timed_alone", r["runs"])

@@ -282,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_threads(cmp)
     cmp.set_defaults(func=cmd_compare)
     suite.add_suite_options(cmp)  # --suite, --variants, --seeds, --families (enkmp_cli/suite.py)
+    suite.add_report_parser(sub)  # enkmp suite-report: the suite's tables again from records files
 
     fig = sub.add_parser("figures", help="redraw the paper's figures from the results store")
     fig.add_argument("names", nargs="*", help="which (default: all): table1, fig1_trajectories, fig2_controls, "

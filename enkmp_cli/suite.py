@@ -61,6 +61,52 @@ def add_suite_options(parser: argparse.ArgumentParser) -> None:
             action.default = _DefaultList(action.default)
 
 
+def write_tables(records: list[dict], times: dict, out: Path) -> tuple[list[dict], list[Path]]:
+    """The suite's outputs in `out`: records.json (the records themselves, for `enkmp
+    suite-report`), suite.md, suite.tex, suite_pairs.md and the figures. Returns the table's
+    rows and the files written."""
+    from enkmp import suite
+    from enkmp.atomic import write_json_atomic, write_text_atomic
+    from paper_figures.suite import make_figures
+
+    rows = suite.suite_rows(records, times)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [write_json_atomic(out / "records.json", records, indent=None),
+               write_text_atomic(out / "suite.md", suite.markdown(rows)),
+               write_text_atomic(out / "suite.tex", suite.latex(rows)),
+               # planner against planner on the same variants: the differences the table's intervals cannot show
+               write_text_atomic(out / "suite_pairs.md", suite.paired_markdown(suite.paired_differences(records)))]
+    return rows, written + make_figures(rows, out)
+
+
+def add_report_parser(sub) -> None:
+    """`enkmp suite-report`: the suite's tables and figures again from records files."""
+    rep = sub.add_parser("suite-report", help="the suite's tables, pairs and figures from records.json files "
+                                               "(one or more batches of `compare --suite`)")
+    rep.add_argument("records", nargs="+", help="records.json files written by `enkmp compare --suite` (--out)")
+    rep.add_argument("--out", default="out/suite", help="folder for the tables and figures (default: out/suite)")
+    rep.set_defaults(func=cmd_suite_report)
+
+
+def cmd_suite_report(args) -> int:
+    from enkmp import suite
+
+    try:
+        records = suite.load_records(args.records)
+    except suite.RecordsError as exc:
+        raise UsageError(str(exc)) from None
+    if not records:
+        raise UsageError(f"records: {', '.join(args.records)} hold no record")
+    rows, written = write_tables(records, {}, Path(args.out))
+    print(suite.markdown(rows))
+    versions = suite.record_versions(records)
+    print(f"{len(records)} runs from {len(args.records)} file(s); code "
+          + ", ".join(f"{code[:12]} ({n} runs)" for code, n in versions.items())
+          + "; records hold no per-step times, so the time cells read ---")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def cmd_compare_suite(args) -> int:
     import solvers
 
@@ -99,16 +145,7 @@ def cmd_compare_suite(args) -> int:
                                comfort=not args.no_comfort, plant=args.plant, certify=not args.no_certify,
                                timed=not args.untimed)
         records, times = suite.suite_records(runs, store, certify=not args.no_certify)
-    rows = suite.suite_rows(records, times)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "suite.md").write_text(suite.markdown(rows))
-    (out / "suite.tex").write_text(suite.latex(rows))
-    from paper_figures.suite import make_figures
-
-    # planner against planner on the same variants: the differences the table's intervals cannot show
-    (out / "suite_pairs.md").write_text(suite.paired_markdown(suite.paired_differences(records)))
-    written = [out / "suite.md", out / "suite.tex", out / "suite_pairs.md"] + make_figures(rows, out)
+    rows, written = write_tables(records, times, Path(args.out))
     print(suite.markdown(rows))
     print(f"{len(runs)} runs: {len(entries)} families x {args.variants} variants x {args.seeds} seeds x "
           f"{len(planners)} planners (H = {','.join(map(str, horizons))}, N = {','.join(map(str, ensembles))}), "

@@ -86,6 +86,8 @@ def make_figures(rows: list[dict], out) -> list[Path]:
         ax.set_title(title)
         written += save(fig, out, fname)
 
+    if not any(r["entry"] == "all" and r["time_median_s"] is not None for r in rows):
+        return written  # no times (tables made from records files): no cost-against-time figure
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     shared = 0  # runs of the plotted rows timed beside others (enkmp.suite.run_suite without timed)
     for j, (planner, H) in enumerate(configs):

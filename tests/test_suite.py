@@ -2,6 +2,7 @@
 import importlib.util
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -490,6 +491,52 @@ def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, cap
     assert [line.split(" | ")[:5] for line in pairs[2:]] == [["| cut_in", "random_shooting[N=10]", "mppi[N=10]", "5", "2"],
                                                              ["| all", "random_shooting[N=10]", "mppi[N=10]", "5", "2"]]
     assert (out / "suite.md").read_text().count("\n") == 2 + 4
+
+
+def _without_times(table: str) -> list[list[str]]:
+    rows = [[c.strip() for c in line.split("|")] for line in table.splitlines()]
+    at = rows[0].index("time/step median / p95 (ms)")
+    return [r[:at] + r[at + 1:] for r in rows]
+
+
+def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path, capsys):
+    """Two batches (cut_in, then parked, each its own store and --out) read back by `enkmp
+    suite-report` give the table and the pairs that one run of both families gives, but for
+    the time cells (records hold no per-step times): "---" there. A run in both files, a
+    record without a field and a file that is no list are refused with exit 2, naming them."""
+    import json
+
+    from enkmp_cli import main
+
+    common = ["--variants", "2", "--planners", "random_shooting,mppi", "--horizons", "5", "--ensembles", "10",
+              "--steps", "3", "--plant", "bicycle", "--no-certify", "--untimed", "--quiet"]
+    for name, families in (("both", "cut_in,parked"), ("a", "cut_in"), ("b", "parked")):
+        assert main(["compare", "--suite", "--families", families, *common, "--db", str(tmp_path / f"{name}.db"),
+                     "--out", str(tmp_path / name)]) == 0
+    capsys.readouterr()
+    files = [str(tmp_path / n / "records.json") for n in ("a", "b")]
+    assert main(["suite-report", *files, "--out", str(tmp_path / "report")]) == 0
+    printed = capsys.readouterr().out
+    codes = {r["code"] for r in json.loads((tmp_path / "both" / "records.json").read_text())}
+    assert len(codes) == 1 and f"{codes.pop()[:12]} (8 runs)" in printed
+    one, merged = (tmp_path / "both" / "suite.md").read_text(), (tmp_path / "report" / "suite.md").read_text()
+    assert _without_times(merged) == _without_times(one) and len(_without_times(one)) == 2 + 3 * 2
+    times = [line.split(" | ")[10] for line in merged.splitlines()[2:]]
+    assert set(times) == {"---"} and "---" not in {line.split(" | ")[10] for line in one.splitlines()[2:]}
+    assert (tmp_path / "report" / "suite_pairs.md").read_text() == (tmp_path / "both" / "suite_pairs.md").read_text()
+    assert not (tmp_path / "report" / "suite_pareto.png").exists()  # no times, no cost-against-time figure
+
+    assert main(["suite-report", files[0], files[0], "--out", str(tmp_path / "r2")]) == 2
+    err = capsys.readouterr().err
+    assert "is also in" in err and files[0] in err and not (tmp_path / "r2").exists()
+    broken = json.loads(Path(files[1]).read_text())
+    del broken[1]["safe"]
+    (tmp_path / "broken.json").write_text(json.dumps(broken))
+    assert main(["suite-report", str(tmp_path / "broken.json"), "--out", str(tmp_path / "r3")]) == 2
+    assert "record 1 has no 'safe'" in capsys.readouterr().err
+    (tmp_path / "dict.json").write_text("{}")
+    assert main(["suite-report", str(tmp_path / "dict.json")]) == 2
+    assert "a JSON list of suite records expected" in capsys.readouterr().err
 
 
 def test_over_all_an_entry_that_reruns_a_familys_variants_is_not_counted_apart():
