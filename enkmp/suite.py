@@ -390,10 +390,11 @@ class SuiteRun:
 
 
 def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS, comfort: bool = True,
-                   plant: str = "single_track") -> list[tuple[str, str, dict, str]]:
-    """[(entry, variant name, config, source)]: K eval variants of each entry, on `plant`
-    (`PLANTS`: the scripted families' `DYNAMIC` settings, or the files' own), with the
-    `COMFORT` limits (when `comfort`) and then the entry's overrides applied."""
+                   plant: str = "single_track", split: str = "eval") -> list[tuple[str, str, dict, str]]:
+    """[(entry, variant name, config, source)]: K variants of each entry (of the "eval" split;
+    `suite_training` draws the "tune" split), on `plant` (`PLANTS`: the scripted families'
+    `DYNAMIC` settings, or the files' own), with the `COMFORT` limits (when `comfort`) and then
+    the entry's overrides applied."""
     import scenarios
     from scenarios.scenario import set_path
 
@@ -406,7 +407,7 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS, comfort: boo
                 sc = scenarios.load(str(path))
                 out.append((entry.name, sc.name, sc.config, str(path)))
             continue
-        for name, config, source in scenarios.variants(entry.family, variants, seed=0, split="eval"):
+        for name, config, source in scenarios.variants(entry.family, variants, seed=0, split=split):
             if plant == "single_track":
                 for path, value in DYNAMIC.items():
                     set_path(config, path, value)
@@ -426,6 +427,41 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS, comfort: boo
     return out
 
 
+# Tuning under the suite's conditions (`enkmp tune --conditions suite`, `enkmp.tune`): the
+# training variants are the "tune" split of the scripted families, taken in this order one
+# family at a time (variant i from family i mod 7), on the dynamic plant with the COMFORT limits,
+# so a search over K variants and a re-score over the next ones see different families.
+TUNE_FAMILIES = ("overtake", "cut_in", "merge", "oncoming", "s_bend", "parked", "overtake_rear")
+
+
+def suite_training(count: int) -> list[tuple[str, dict, str]]:
+    """The first `count` training variants under the suite's conditions: variant i is the
+    (i // 7)-th "tune" draw of family ``TUNE_FAMILIES[i % 7]``, on the dynamic plant with the
+    `COMFORT` limits, as `suite_variants` makes the eval split. (name, config, source)
+    triples, as `enkmp.tune.training_scenarios` gives."""
+    out = []
+    for i in range(count):
+        family = TUNE_FAMILIES[i % len(TUNE_FAMILIES)]
+        _, name, config, source = suite_variants((SuiteEntry(family, family),), i // len(TUNE_FAMILIES) + 1,
+                                                 split="tune")[-1]
+        out.append((name, config, source))
+    return out
+
+
+def suite_tuned(planner: str) -> dict:
+    """The options `planner` was tuned to under the suite's conditions
+    (``solvers/tuned/suite/<planner>.json``, `enkmp tune --conditions suite`), or {} when it
+    has no such record. The suite runs them as a row of their own, "<planner>+suite-tuned"."""
+    import json
+
+    from .tune import tuned_path
+
+    path = tuned_path(planner, "suite")
+    if not path.exists():
+        return {}
+    return dict(json.loads(path.read_text())["options"])
+
+
 def recorded_files() -> list:
     """The shipped recorded CommonRoad files (scenarios/data/commonroad/*.xml), sorted by name."""
     from importlib import resources
@@ -439,14 +475,19 @@ def forms(planner: str, slacked: bool = True) -> list[dict]:
     planners in `SLACKED` (when `slacked`) the same with ``slack = SLACK_WEIGHT``, and its
     `VARIANTS`."""
     base = dict(SUITE_OPTIONS.get(planner, {}))
+    tuned = suite_tuned(planner)
     return ([base] + ([dict(base, slack=SLACK_WEIGHT)] if slacked and planner in SLACKED else [])
-            + [dict(base, **variant) for variant in VARIANTS.get(planner, ())])
+            + [dict(base, **variant) for variant in VARIANTS.get(planner, ())]
+            + ([dict(base, **tuned)] if tuned else []))
 
 
 def planner_label(planner: str, options: dict) -> str:
     """The planner's name in the suite's rows: ``ipopt``, ``ipopt+slack`` for its slacked form,
     ``enks+iterative`` for enks's iterative scheme (with its other non-default options after
     it, ``enks+iterative,relaxation=0.3``, so two variants never share a row)."""
+    tuned = suite_tuned(planner)
+    if tuned and options.get("scheme") != "iterative" and all(options.get(k) == v for k, v in tuned.items()):
+        return planner + "+suite-tuned"  # the record's settings (`suite_tuned`): a row of their own
     label = planner + ("+slack" if options.get("slack", 0) > 0 else "")
     if options.get("scheme") == "iterative":
         import solvers

@@ -103,11 +103,21 @@ class TuneError(ValueError):
     """A tuning request that cannot be carried out; the message names the field."""
 
 
-def training_scenarios(count: int) -> list:
-    """The first `count` training variants (`TRAINING_FAMILY`, split "tune", seed 0):
-    (name, validated config, source) triples, as sweeps use."""
+CONDITIONS = ("paper", "suite")  # what a search trains on: `training_scenarios`
+
+
+def training_scenarios(count: int, conditions: str = "paper") -> list:
+    """The first `count` training variants, (name, validated config, source) triples, as
+    sweeps use: under the paper's conditions `TRAINING_FAMILY`'s (split "tune", seed 0, the
+    kinematic plant, no comfort limits); under the suite's (`enkmp.suite.suite_training`) the
+    "tune" split of the scripted families in turn, on the dynamic plant with the suite's
+    comfort limits."""
     import scenarios
 
+    if conditions == "suite":
+        from .suite import suite_training
+
+        return suite_training(count)
     return scenarios.variants(TRAINING_FAMILY, count, seed=0, split="tune")
 
 
@@ -238,8 +248,10 @@ def _check_count(field: str, value, low: int = 1) -> None:
 
 
 def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, horizons=(40, 60), ensemble: int = 100,
-         seed: int = 0, seeds: int = 3, rescore: int = 5, rescore_variants: int = 2, progress: bool = True) -> dict:
-    """Search `planner`'s space; returns the record `write_record` stores (see the module doc)."""
+         seed: int = 0, seeds: int = 3, rescore: int = 5, rescore_variants: int = 2, progress: bool = True,
+         conditions: str = "paper") -> dict:
+    """Search `planner`'s space; returns the record `write_record` stores (see the module doc).
+    `conditions` (`CONDITIONS`) picks the training variants (`training_scenarios`)."""
     import solvers
 
     from .provenance import code_digest, library_versions, machine
@@ -254,6 +266,8 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     for field, value in (("trials", trials), ("variants", variants), ("steps", steps), ("ensemble", ensemble),
                          ("seeds", seeds), *((f"horizons[{i}]", H) for i, H in enumerate(horizons))):
         _check_count(field, value)
+    if conditions not in CONDITIONS:
+        raise TuneError(f"tune: conditions = {conditions!r}: must be one of {', '.join(CONDITIONS)}")
     _check_count("rescore", rescore, 0)
     _check_count("rescore_variants", rescore_variants, 0)
     if rescore and not rescore_variants:
@@ -265,7 +279,7 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     digest = code_digest()  # the source the trials run, read before they start
     space = SPACES[planner]
     N = ensemble if solvers.takes(planner, "ensemble") else None
-    every = training_scenarios(variants + rescore_variants)
+    every = training_scenarios(variants + rescore_variants, conditions)
     training, held_out = every[:variants], every[variants:]
     search_seeds, fresh_seeds = tuple(range(seeds)), tuple(range(seeds, 2 * seeds))
     exhaustive = all(p.choices for p in space.values())
@@ -356,7 +370,9 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
         "budget": {"trials": trials, "episodes_per_trial": len(history[0]["episodes"]), "steps": steps,
                    "horizons": list(horizons), "ensemble": N, "seeds": list(search_seeds), "variants": variants},
         "space": {name: p.describe() for name, p in space.items()},
-        "training": {"family": TRAINING_FAMILY, "split": "tune", "variants": [name for name, _, _ in training],
+        "training": {"conditions": conditions,
+                     "family": TRAINING_FAMILY if conditions == "paper" else list(_suite_families()),
+                     "split": "tune", "variants": [name for name, _, _ in training],
                      "seeds": list(seeds_to_run(planner, training[0][1], search_seeds)),
                      "safety": "constraint (unsafe steps <= 0), ranked lexicographically"},
         "rescore": {"variants": [name for name, _, _ in held_out],
@@ -367,11 +383,19 @@ def tune(planner: str, trials: int = 20, variants: int = 2, steps: int = 150, ho
     }
 
 
-def tuned_path(planner: str) -> Path:
-    """Where `solvers.make` reads `planner`'s tuned defaults."""
+def _suite_families() -> tuple:
+    from .suite import TUNE_FAMILIES
+
+    return TUNE_FAMILIES
+
+
+def tuned_path(planner: str, conditions: str = "paper") -> Path:
+    """Where `solvers.make` reads `planner`'s tuned defaults (the paper's conditions), or
+    where the suite reads the settings tuned under its own (``suite/<planner>.json``, which
+    `solvers.make` never reads: `enkmp.suite.suite_tuned`)."""
     import solvers
 
-    return solvers.TUNED_DIR / f"{planner}.json"
+    return solvers.TUNED_DIR / ("suite" if conditions == "suite" else "") / f"{planner}.json"
 
 
 def write_record(record: dict, path: str | os.PathLike) -> Path:

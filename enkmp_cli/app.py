@@ -140,12 +140,13 @@ def cmd_sweep(args) -> int:
 def cmd_tune(args) -> int:
     from enkmp.tune import TuneError, tune, tuned_path, write_record
 
-    out = args.out or tuned_path(args.planner)
+    out = args.out or tuned_path(args.planner, args.conditions)
     writable_target(str(out), "--out")
     try:
         record = tune(args.planner, trials=args.trials, variants=args.variants, steps=args.steps,
                       horizons=args.horizons, ensemble=args.ensemble, seed=args.seed, seeds=args.seeds,
-                      rescore=args.rescore, rescore_variants=args.rescore_variants, progress=not args.quiet)
+                      rescore=args.rescore, rescore_variants=args.rescore_variants, progress=not args.quiet,
+                      conditions=args.conditions)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     write_record(record, out)
@@ -309,8 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--horizons", type=comma_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
     tu.add_argument("--ensemble", type=positive_int, default=100, help="N for every sampling planner (default 100)")
     tu.add_argument("--seed", type=nonneg_int, default=0, help="the sampler's seed")
+    tu.add_argument("--conditions", choices=("paper", "suite"), default="paper",
+                    help="train on overtake's tune split on the kinematic plant (paper, the default), or on the "
+                         "scripted families' tune split on the suite's dynamic plant with its comfort limits (suite)")
     tu.add_argument("--out", default=None, help="record to write (default: solvers/tuned/<planner>.json, "
-                                                "which solvers.make reads)")
+                                                "which solvers.make reads; with --conditions suite "
+                                                "solvers/tuned/suite/<planner>.json, which the suite runs as "
+                                                "the row <planner>+suite-tuned)")
     tu.add_argument("--quiet", action="store_true")
     _add_threads(tu)
     tu.set_defaults(func=cmd_tune)
