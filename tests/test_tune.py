@@ -264,3 +264,53 @@ def test_a_record_tuned_per_horizon_gives_each_horizon_its_settings(tmp_path, mo
     finally:
         monkeypatch.undo()
         _clear_tuned_caches()
+
+
+def test_under_the_suites_conditions_the_search_and_the_re_score_see_other_families():
+    """`--conditions suite`: the tune split of the scripted families in turn, on the dynamic
+    plant with the suite's comfort limits; never an eval variant the suite runs; the search's
+    variants and the re-score's come from different families, and the record says so."""
+    pytest.importorskip("vehiclemodels", reason="the suite's dynamic plant needs the commonroad extra")
+    from enkmp import suite
+
+    training = tuning.training_scenarios(9, "suite")
+    names = [name for name, _, _ in training]
+    assert [n.split("~")[0] for n in names] == [*suite.TUNE_FAMILIES, "overtake", "cut_in"]
+    assert names[7] == "overtake~tune.0.1" and all("~tune." in n for n in names)
+    for _, config, _ in training:
+        assert (config["plant"], config["model"]) == ("single_track", "nn_single_track")
+        assert config["comfort"]["lat_accel_max"] == suite.COMFORT["comfort.lat_accel_max"]
+    evaluated = suite.suite_variants([e for e in suite.SUITE if e.family != suite.RECORDED], 3)
+    assert not any({**c, "name": ""} == {**e[2], "name": ""} for _, c, _ in training for e in evaluated)
+    record = tuning.tune("random_shooting", trials=2, conditions="suite",
+                         **dict(SMALL, variants=2, rescore=1, rescore_variants=1, steps=2, seeds=1))
+    assert record["training"]["conditions"] == "suite" and record["training"]["family"] == list(suite.TUNE_FAMILIES)
+    assert record["training"]["variants"] == ["overtake~tune.0.0", "cut_in~tune.0.0"]
+    assert record["rescore"]["variants"] == ["merge~tune.0.0"]
+    with pytest.raises(tuning.TuneError, match="conditions = 'kinematic'"):
+        tuning.tune("random_shooting", trials=1, conditions="kinematic", **SMALL)
+    assert tuning.tuned_path("enks", "suite") == solvers.TUNED_DIR / "suite" / "enks.json"
+    assert tuning.tuned_path("enks") == solvers.TUNED_DIR / "enks.json"
+
+
+def test_the_suite_runs_a_suite_tuned_record_as_a_row_of_its_own(tmp_path, monkeypatch):
+    """A record in solvers/tuned/suite/ adds the row "<planner>+suite-tuned" with its options
+    beside the planner's own forms; solvers.make's defaults do not read it."""
+    from enkmp import suite
+
+    before = suite.forms("enks")
+    monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
+    _clear_tuned_caches()
+    try:
+        assert suite.forms("enks") == before and suite.suite_tuned("enks") == {}
+        (tmp_path / "suite").mkdir()
+        (tmp_path / "suite" / "enks.json").write_text(json.dumps({"planner": "enks", "options": {"beta": 3.5, "r_eta": 0.02}}))
+        _clear_tuned_caches()
+        forms = suite.forms("enks")
+        assert forms == [*before, {"beta": 3.5, "r_eta": 0.02}]
+        assert [suite.planner_label("enks", f) for f in forms] == ["enks", "enks+iterative", "enks+suite-tuned"]
+        assert suite.planner_label("enks", {"beta": 3.5}) == "enks" and suite.forms("mppi") == [{}]
+        assert solvers.make("enks", ensemble=20).beta != 3.5  # not the planner's defaults
+    finally:
+        monkeypatch.undo()
+        _clear_tuned_caches()
