@@ -69,9 +69,8 @@ def _road_polygons(network):
     SLIVER (by 2 area / perimeter) are filled; what is left is the road's outline and its real
     holes (islands between carriageways)."""
     import commonroad_dc.pycrcc as pycrcc
-    import shapely
 
-    from scenarios.commonroad import ROAD_BUFFER, lanelet_outlines, sliver_holes
+    from scenarios.commonroad import ROAD_BUFFER, bare_lanelet_union, lanelet_outlines, sliver_holes
 
     group = pycrcc.ShapeGroup()
     outlines = lanelet_outlines(network)
@@ -79,7 +78,7 @@ def _road_polygons(network):
         group.add_shape(pycrcc.Polygon(outline.tolist(), []))
     # the slivers, as polygons of their own, merged with the lanelets by the postprocessing
     # (the holes `scenarios.commonroad.lanelet_union` fills for enkmp's own road figure)
-    for ring in sliver_holes(shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])):
+    for ring in sliver_holes(bare_lanelet_union(outlines)):
         group.add_shape(pycrcc.Polygon(np.asarray(ring.exterior.coords)[:-1].tolist(), []))
     return pycrcc.Util.lane_polygons_postprocess(group, ROAD_BUFFER, False)
 

@@ -1211,9 +1211,16 @@ def lanelet_union(network):
     checker's road the same way."""
     import shapely
 
-    union = shapely.union_all([shapely.Polygon(o).buffer(0) for o in lanelet_outlines(network)])
+    union = bare_lanelet_union(lanelet_outlines(network))
     slivers = sliver_holes(union)
     return (shapely.union_all([union, *slivers]) if slivers else union).buffer(ROAD_BUFFER)
+
+
+def bare_lanelet_union(outlines):
+    """The union of the lanelet outlines (`lanelet_outlines`) as they are, slivers and all."""
+    import shapely
+
+    return shapely.union_all([shapely.Polygon(o).buffer(0) for o in outlines])
 
 
 def lanelet_outlines(network) -> list:
