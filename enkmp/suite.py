@@ -580,8 +580,12 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
 
     runs = []
     for entry, name, config, source in suite_variants(entries, variants, comfort, plant):
-        for planner in planners:
+        for wanted in planners:
+            # a planner's name runs all its forms; a row's label ("enks+suite-tuned") that one form
+            planner = wanted.partition("+")[0]
             for options in forms(planner, slacked):
+                if wanted != planner and planner_label(planner, options) != wanted:
+                    continue
                 for H in horizons:
                     for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                         for seed in seeds_to_run(planner, config, range(seeds)):
@@ -663,8 +667,8 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
 
 # What a suite record must hold to make the tables again (`load_records`); ``code`` (the run's
 # code digest) and ``machine`` are provenance, absent from records written before they were kept.
-RECORD_FIELDS = ("entry", "variant", "planner", "label", "horizon", "seed", "safe", "clean", "rejected", "ratio",
-                 "certified", "certificate_seed", *DRIVING)
+RECORD_FIELDS = ("entry", "variant", "planner", "label", "horizon", "seed", "total_cost", "safe", "clean", "rejected",
+                 "ratio", "certified", "certificate_seed", *DRIVING)
 
 
 class RecordsError(ValueError):
@@ -698,8 +702,28 @@ def load_records(paths) -> list[dict]:
             if run in seen:
                 raise RecordsError(f"records {path}: record {i} ({' / '.join(map(str, run))}) is also in {seen[run]}")
             seen[run] = path
-            records.append(rec)
-    return records
+            records.append(dict(rec))
+    return merge_batches(records) if len(paths) > 1 else records
+
+
+def merge_batches(records: list[dict]) -> list[dict]:
+    """Records of several batches as one run's would be: each run's cost ratio paired again
+    with the reference's run on its variant from any batch (`paired_ratios`; a batch run
+    without Ipopt has none of its own), and each variant's certificate the union of the
+    batches' (``certified`` True where any batch's run or oracle certified it, else False
+    where one checked it, else None), since a safe run within the limits certifies its
+    variant whoever drove it. Within one batch both are what `suite_records` gave."""
+    flags: dict = {}
+    for r in records:
+        key, flag = (r["variant"], r["certificate_seed"]), r["certified"]
+        if flag is True or (flag is False and flags.get(key) is not True):
+            flags[key] = flag
+        else:
+            flags.setdefault(key, flag)
+    out = [dict(r, certified=flags[(r["variant"], r["certificate_seed"])]) for r in records]
+    for r, ratio in zip(out, paired_ratios(out)):
+        r["ratio"] = ratio
+    return out
 
 
 def record_versions(records: list[dict]) -> dict:

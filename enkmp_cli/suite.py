@@ -116,8 +116,12 @@ def cmd_compare_suite(args) -> int:
     planners = (solvers.available() if args.planners is None or isinstance(args.planners, _DefaultList)
                 else list(args.planners))
     for name in planners:
-        if name not in solvers.available():
+        base = name.partition("+")[0]
+        if base not in solvers.available():
             raise UsageError(f"--planners: {name!r} is not one of {', '.join(solvers.available())}")
+        labels = [suite.planner_label(base, options) for options in suite.forms(base, not args.hard_only)]
+        if name != base and name not in labels:
+            raise UsageError(f"--planners: {name!r} is no row of {base} in the suite; its rows: {', '.join(labels)}")
     horizons = [40] if isinstance(args.horizons, _DefaultList) else list(args.horizons)
     ensembles = [200] if isinstance(args.ensembles, _DefaultList) else list(args.ensembles)
     steps = DEFAULT_STEPS if isinstance(args.steps, _DefaultInt) else int(args.steps)

@@ -539,6 +539,49 @@ def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path,
     assert "a JSON list of suite records expected" in capsys.readouterr().err
 
 
+def _full(entry, variant, planner, cost, certified, seed=0, safe=1):
+    rec = dict(entry=entry, variant=variant, planner=planner, label=planner, horizon=40, seed=seed, total_cost=cost,
+               safe=safe, clean=1, rejected=0, ratio=None, certified=certified, certificate_seed=0)
+    return dict(rec, **{name: 0.0 for name in suite.DRIVING})
+
+
+def test_batches_merge_ratios_and_certificates_across_files(tmp_path):
+    """A batch without Ipopt (a row run on its own, --no-certify) gets its cost ratios from
+    the Ipopt runs of another batch on the same variants, and each variant's certificate is
+    the union of the batches' (True from either wins over False and None)."""
+    import json
+
+    a = [_full("e", "e~0", "ipopt", 10.0, True), _full("e", "e~0", "p", 20.0, True),
+         _full("e", "e~1", "ipopt", 8.0, False), _full("e", "e~1", "p", 4.0, False, safe=0)]
+    b = [_full("e", "e~0", "q", 30.0, None, seed=s) for s in (0, 1)] + [_full("e", "e~1", "q", 12.0, True)]
+    for name, recs in (("a", a), ("b", b)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(recs))
+    merged = suite.load_records([tmp_path / "a.json", tmp_path / "b.json"])
+    by = {(r["variant"], r["label"], r["seed"]): r for r in merged}
+    assert [by[("e~0", "q", s)]["ratio"] for s in (0, 1)] == [3.0, 3.0]  # Ipopt's one run serves every seed
+    assert by[("e~1", "q", 0)]["ratio"] == 1.5 and by[("e~0", "p", 0)]["ratio"] == 2.0
+    assert {by[k]["certified"] for k in by if k[0] == "e~0"} == {True}  # b's unchecked runs: a's certificate
+    assert {by[k]["certified"] for k in by if k[0] == "e~1"} == {True}  # q's safe run certifies what a's did not
+    alone = suite.load_records([tmp_path / "b.json"])  # one file: its records as they are
+    assert [r["ratio"] for r in alone] == [None] * 3 and alone[0]["certified"] is None
+
+
+def test_a_rows_label_runs_that_form_alone(tmp_path, capsys):
+    """--planners takes a row's label: enks+iterative runs the iterative scheme and not
+    Algorithm 1; a label that is no row of the planner exits 2 naming its rows."""
+    from enkmp_cli import main
+
+    entries = [e for e in suite.SUITE if e.name == "cut_in"]
+    runs = suite.suite_specs(["enks+iterative", "ipopt+slack"], entries, variants=1, plant="bicycle")
+    assert [(r.spec.planner, r.spec.options.get("scheme"), r.spec.options.get("slack")) for r in runs] == [
+        ("enks", "iterative", None), ("ipopt", None, suite.SLACK_WEIGHT)]
+    assert len(suite.suite_specs(["enks"], entries, variants=1, plant="bicycle")) == len(suite.forms("enks"))
+    assert main(["compare", "--suite", "--families", "cut_in", "--planners", "enks+bogus", "--quiet",
+                 "--db", str(tmp_path / "r.db"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "'enks+bogus' is no row of enks" in err and "enks+iterative" in err and not (tmp_path / "o").exists()
+
+
 def test_over_all_an_entry_that_reruns_a_familys_variants_is_not_counted_apart():
     """cut_in/cv re-runs cut_in's variants under another prediction: over "all", each base
     variant is one unit, its difference the mean of its entries' (here +1 and 0: +0.5), so
