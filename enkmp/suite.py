@@ -177,7 +177,9 @@ def paired_ratios(runs: list[dict], reference: str = REFERENCE) -> list[float | 
     ref = {(r["horizon"], r["variant"], r["seed"]): r["total_cost"] for r in runs if r["planner"] == reference}
     out = []
     for r in runs:
-        c = ref.get((r["horizon"], r["variant"], r["seed"]), ref.get((r["horizon"], r["variant"], 0)))
+        # a random variant (its certificate per seed, `certificate_key`) pairs equal seeds only
+        fallback = None if r.get("certificate_seed", 0) else ref.get((r["horizon"], r["variant"], 0))
+        c = ref.get((r["horizon"], r["variant"], r["seed"]), fallback)
         out.append(None if c is None or c <= 0 else r["total_cost"] / c)
     return out
 
@@ -430,7 +432,8 @@ def suite_variants(entries=SUITE, variants: int = DEFAULT_VARIANTS, comfort: boo
 # Tuning under the suite's conditions (`enkmp tune --conditions suite`, `enkmp.tune`): the
 # training variants are the "tune" split of the scripted families, taken in this order one
 # family at a time (variant i from family i mod 7), on the dynamic plant with the COMFORT limits,
-# so a search over K variants and a re-score over the next ones see different families.
+# so a search over K variants and a re-score over the next R see different families while
+# K + R <= 7 (beyond, the cycle wraps; and overtake_rear is overtake with a car closing behind).
 TUNE_FAMILIES = ("overtake", "cut_in", "merge", "oncoming", "s_bend", "parked", "overtake_rear")
 
 
@@ -451,7 +454,9 @@ def suite_training(count: int) -> list[tuple[str, dict, str]]:
 def suite_tuned(planner: str) -> dict:
     """The options `planner` was tuned to under the suite's conditions
     (``solvers/tuned/suite/<planner>.json``, `enkmp tune --conditions suite`), or {} when it
-    has no such record. The suite runs them as a row of their own, "<planner>+suite-tuned"."""
+    has no such record. The suite runs them as a row of their own, "<planner>+suite-tuned",
+    at every H and N it runs (the record's ``budget`` says where it was tuned; its overall
+    choice, not a ``by_horizon`` set)."""
     import json
 
     from .tune import tuned_path
@@ -486,8 +491,8 @@ def planner_label(planner: str, options: dict) -> str:
     ``enks+iterative`` for enks's iterative scheme (with its other non-default options after
     it, ``enks+iterative,relaxation=0.3``, so two variants never share a row)."""
     tuned = suite_tuned(planner)
-    if tuned and options.get("scheme") != "iterative" and all(options.get(k) == v for k, v in tuned.items()):
-        return planner + "+suite-tuned"  # the record's settings (`suite_tuned`): a row of their own
+    if tuned and options == dict(SUITE_OPTIONS.get(planner, {}), **tuned):
+        return planner + "+suite-tuned"  # exactly the record's settings (`suite_tuned`): a row of their own
     label = planner + ("+slack" if options.get("slack", 0) > 0 else "")
     if options.get("scheme") == "iterative":
         import solvers
@@ -542,6 +547,17 @@ def certified(row: dict, config: dict) -> bool:
     return bool(verdicts(row)["safe"]) and within
 
 
+def conditions_digest(spec) -> str:
+    """sha256 of what a variant is run under: its validated config (plant, model, comfort
+    limits, prediction, traffic, ...) and the episode's steps. Two batches' records of one
+    variant pair and certify each other only when theirs are equal (`load_records`)."""
+    import hashlib
+    import json
+
+    text = json.dumps({"scenario": spec.scenario, "steps": spec.steps}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def certificate_key(run: SuiteRun) -> tuple:
     """(variant, seed) of the certificate a run's variant needs: per seed where the variant
     draws from its seed (process noise), else seed 0's for all."""
@@ -580,12 +596,14 @@ def suite_specs(planners, entries=SUITE, variants: int = DEFAULT_VARIANTS, seeds
 
     runs = []
     for entry, name, config, source in suite_variants(entries, variants, comfort, plant):
+        taken = []  # (planner, options) already run on this variant: `--planners enks,enks+suite-tuned` runs it once
         for wanted in planners:
             # a planner's name runs all its forms; a row's label ("enks+suite-tuned") that one form
             planner = wanted.partition("+")[0]
             for options in forms(planner, slacked):
-                if wanted != planner and planner_label(planner, options) != wanted:
+                if (wanted != planner and planner_label(planner, options) != wanted) or (planner, options) in taken:
                     continue
+                taken.append((planner, options))
                 for H in horizons:
                     for N in (ensembles if solvers.takes(planner, "ensemble") else [None]):
                         for seed in seeds_to_run(planner, config, range(seeds)):
@@ -657,6 +675,9 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
         rec.update(goal_verdicts(row))
         cert = certificate_key(run)
         rec["certificate_seed"], rec["certified"] = cert[1], certs.get(cert)
+        # whether this run itself certifies its variant (read by `merge_batches`, with or without `certify`),
+        # and what the variant was run under (its config and steps: the plant, limits, prediction, ...)
+        rec["certifies"], rec["conditions"] = certified(row, run.spec.scenario), conditions_digest(run.spec)
         rec.update(driving_metrics(series["states"], scenes[run.variant], series.get("obstacles")))
         records.append(rec)
         times[i] = np.asarray(series["solve_time"], dtype=float)
@@ -683,7 +704,7 @@ def load_records(paths) -> list[dict]:
     twice (at two code versions, say) would count it twice."""
     import json
 
-    records, seen = [], {}
+    records, seen, conditions = [], {}, {}
     for path in paths:
         try:
             with open(path) as fh:
@@ -702,6 +723,12 @@ def load_records(paths) -> list[dict]:
             if run in seen:
                 raise RecordsError(f"records {path}: record {i} ({' / '.join(map(str, run))}) is also in {seen[run]}")
             seen[run] = path
+            if rec.get("conditions") is not None:  # records written before it was kept have none
+                first = conditions.setdefault(rec["variant"], (rec["conditions"], path))
+                if first[0] != rec["conditions"]:
+                    raise RecordsError(f"records {path}: record {i} ran variant {rec['variant']} under other conditions "
+                                       f"(plant, limits, prediction or steps) than in {first[1]}: their costs do not "
+                                       f"pair and their certificates do not carry over")
             records.append(dict(rec))
     return merge_batches(records) if len(paths) > 1 else records
 
@@ -710,12 +737,20 @@ def merge_batches(records: list[dict]) -> list[dict]:
     """Records of several batches as one run's would be: each run's cost ratio paired again
     with the reference's run on its variant from any batch (`paired_ratios`; a batch run
     without Ipopt has none of its own), and each variant's certificate the union of the
-    batches' (``certified`` True where any batch's run or oracle certified it, else False
-    where one checked it, else None), since a safe run within the limits certifies its
-    variant whoever drove it. Within one batch both are what `suite_records` gave."""
+    batches' (``certified`` True where any batch's run or oracle certified it, or where a
+    run's own record says it certifies it, ``certifies``, as a batch run without `certify`
+    still records, on a variant some batch checked; else False where one checked it; else
+    None), since a safe run within the
+    limits certifies its variant whoever drove it. Records of one variant from two batches
+    have the same ``conditions`` (`load_records` refuses them otherwise). Within one batch both
+    are what `suite_records` gave."""
     flags: dict = {}
+    checked = {(r["variant"], r["certificate_seed"]) for r in records if r["certified"] is not None}
     for r in records:
-        key, flag = (r["variant"], r["certificate_seed"]), r["certified"]
+        key = (r["variant"], r["certificate_seed"])
+        # a run that certifies its variant itself, where some batch checked the variant (where none
+        # did, --no-certify everywhere, the variant stays unchecked, as in one run without certificates)
+        flag = True if r.get("certifies") and key in checked else r["certified"]
         if flag is True or (flag is False and flags.get(key) is not True):
             flags[key] = flag
         else:

@@ -216,8 +216,10 @@ def test_suite_entries_override_their_variants():
 
 
 @DYNAMIC_PLANT
-def test_tiny_suite_runs_pairs_and_resumes(tmp_path):
+def test_tiny_suite_runs_pairs_and_resumes(tmp_path, monkeypatch):
     from enkmp.store import ResultsStore
+
+    monkeypatch.setattr(suite, "suite_tuned", lambda planner: {})  # the forms without a suite-tuned row (tested apart)
 
     entries = [e for e in suite.SUITE if e.name == "cut_in"]
     with ResultsStore(tmp_path / "r.db") as store:
@@ -356,9 +358,13 @@ def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
 def test_the_suite_gives_ipopt_a_real_time_budget_and_enks_its_iterative_row_and_no_one_else_options():
     specs = suite.suite_specs(["ipopt", "enks", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3)
     options = {suite.planner_label(r.spec.planner, r.spec.options): r.spec.options for r in specs}
+    # and enks's settings tuned under the suite's conditions, shipped in solvers/tuned/suite/enks.json
+    assert suite.suite_tuned("enks") and not suite.suite_tuned("ipopt")
     assert options == {"ipopt": {"max_cpu_time": 1.0}, "ipopt+slack": {"max_cpu_time": 1.0, "slack": suite.SLACK_WEIGHT},
-                       "enks": {}, "enks+iterative": {"scheme": "iterative"},
+                       "enks": {}, "enks+iterative": {"scheme": "iterative"}, "enks+suite-tuned": suite.suite_tuned("enks"),
                        "sqp_rti": {}, "sqp_rti+slack": {"slack": suite.SLACK_WEIGHT}}
+    twice = suite.suite_specs(["enks", "enks+suite-tuned"], entries=suite.SUITE[:1], variants=1, steps=3)
+    assert len(twice) == len(suite.forms("enks")) == 3  # a form asked for twice runs once
     hard_only = suite.suite_specs(["ipopt", "sqp_rti"], entries=suite.SUITE[:1], variants=1, steps=3, slacked=False)
     assert [r.spec.options for r in hard_only] == [{"max_cpu_time": 1.0}, {}]
     # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
@@ -539,31 +545,41 @@ def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path,
     assert "a JSON list of suite records expected" in capsys.readouterr().err
 
 
-def _full(entry, variant, planner, cost, certified, seed=0, safe=1):
+def _full(entry, variant, planner, cost, certified, seed=0, safe=1, certifies=False, random=False, conditions="c"):
     rec = dict(entry=entry, variant=variant, planner=planner, label=planner, horizon=40, seed=seed, total_cost=cost,
-               safe=safe, clean=1, rejected=0, ratio=None, certified=certified, certificate_seed=0)
+               safe=safe, clean=1, rejected=0, ratio=None, certified=certified, certifies=certifies,
+               certificate_seed=seed if random else 0, conditions=conditions)
     return dict(rec, **{name: 0.0 for name in suite.DRIVING})
 
 
 def test_batches_merge_ratios_and_certificates_across_files(tmp_path):
-    """A batch without Ipopt (a row run on its own, --no-certify) gets its cost ratios from
-    the Ipopt runs of another batch on the same variants, and each variant's certificate is
-    the union of the batches' (True from either wins over False and None)."""
+    """A batch without Ipopt and without certificates (a row run on its own, --no-certify)
+    gets its cost ratios from the Ipopt runs of another batch on the same variants (equal
+    seeds on a random variant), and each variant's certificate is the union of the batches'
+    (True from either, or from a run that certifies its variant itself, wins over False and
+    None). A variant run under other conditions in two files is refused."""
     import json
 
-    a = [_full("e", "e~0", "ipopt", 10.0, True), _full("e", "e~0", "p", 20.0, True),
-         _full("e", "e~1", "ipopt", 8.0, False), _full("e", "e~1", "p", 4.0, False, safe=0)]
-    b = [_full("e", "e~0", "q", 30.0, None, seed=s) for s in (0, 1)] + [_full("e", "e~1", "q", 12.0, True)]
+    a = [_full("e", "e~0", "ipopt", 10.0, True, certifies=True), _full("e", "e~0", "p", 20.0, True),
+         _full("e", "e~1", "ipopt", 8.0, False), _full("e", "e~1", "p", 4.0, False, safe=0),
+         _full("e", "e~r", "ipopt", 5.0, True, random=True)]
+    b = ([_full("e", "e~0", "q", 30.0, None, seed=s) for s in (0, 1)] + [_full("e", "e~1", "q", 12.0, None, certifies=True)]
+         + [_full("e", "e~r", "q", 10.0, None, seed=s, random=True) for s in (0, 1)])
     for name, recs in (("a", a), ("b", b)):
         (tmp_path / f"{name}.json").write_text(json.dumps(recs))
     merged = suite.load_records([tmp_path / "a.json", tmp_path / "b.json"])
     by = {(r["variant"], r["label"], r["seed"]): r for r in merged}
     assert [by[("e~0", "q", s)]["ratio"] for s in (0, 1)] == [3.0, 3.0]  # Ipopt's one run serves every seed
     assert by[("e~1", "q", 0)]["ratio"] == 1.5 and by[("e~0", "p", 0)]["ratio"] == 2.0
+    # a random variant: seed 1 has no Ipopt run of its own seed, and seed 0's is another noise draw
+    assert (by[("e~r", "q", 0)]["ratio"], by[("e~r", "q", 1)]["ratio"]) == (2.0, None)
     assert {by[k]["certified"] for k in by if k[0] == "e~0"} == {True}  # b's unchecked runs: a's certificate
     assert {by[k]["certified"] for k in by if k[0] == "e~1"} == {True}  # q's safe run certifies what a's did not
     alone = suite.load_records([tmp_path / "b.json"])  # one file: its records as they are
-    assert [r["ratio"] for r in alone] == [None] * 3 and alone[0]["certified"] is None
+    assert [r["ratio"] for r in alone] == [None] * 5 and alone[0]["certified"] is None
+    (tmp_path / "c.json").write_text(json.dumps([_full("e", "e~1", "s", 9.0, None, conditions="other")]))
+    with pytest.raises(suite.RecordsError, match="ran variant e~1 under other conditions"):
+        suite.load_records([tmp_path / "a.json", tmp_path / "c.json"])
 
 
 def test_a_rows_label_runs_that_form_alone(tmp_path, capsys):

@@ -298,11 +298,11 @@ def test_the_suite_runs_a_suite_tuned_record_as_a_row_of_its_own(tmp_path, monke
     beside the planner's own forms; solvers.make's defaults do not read it."""
     from enkmp import suite
 
-    before = suite.forms("enks")
     monkeypatch.setattr(solvers, "TUNED_DIR", tmp_path)
     _clear_tuned_caches()
     try:
-        assert suite.forms("enks") == before and suite.suite_tuned("enks") == {}
+        before = suite.forms("enks")
+        assert before == [{}, {"scheme": "iterative"}] and suite.suite_tuned("enks") == {}
         (tmp_path / "suite").mkdir()
         (tmp_path / "suite" / "enks.json").write_text(json.dumps({"planner": "enks", "options": {"beta": 3.5, "r_eta": 0.02}}))
         _clear_tuned_caches()
@@ -310,6 +310,8 @@ def test_the_suite_runs_a_suite_tuned_record_as_a_row_of_its_own(tmp_path, monke
         assert forms == [*before, {"beta": 3.5, "r_eta": 0.02}]
         assert [suite.planner_label("enks", f) for f in forms] == ["enks", "enks+iterative", "enks+suite-tuned"]
         assert suite.planner_label("enks", {"beta": 3.5}) == "enks" and suite.forms("mppi") == [{}]
+        # the row is exactly the record's settings: more options on top are another configuration
+        assert suite.planner_label("enks", {"beta": 3.5, "r_eta": 0.02, "passes": 2}) == "enks"
         assert solvers.make("enks", ensemble=20).beta != 3.5  # not the planner's defaults
     finally:
         monkeypatch.undo()
