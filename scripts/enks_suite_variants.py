@@ -5,7 +5,7 @@ the suite reports), H = 40, 150 steps, seeds 0..S-1. Costs and verdicts only (no
 run it beside other work if need be).
 
     python scripts/enks_suite_variants.py STORE.db [--variants 7] [--skip 7] [--seeds 3] [--workers 2]
-        [--with NAME=JSON_OPTIONS ...]
+        [--suite-tuned] [--with NAME=JSON_OPTIONS ...]
 
 Prints, per configuration: runs, safe runs, clean runs, rejected plans per run (mean, 95 %
 bootstrap over runs), the median total cost, and the rollouts per plan that make the compute
@@ -42,6 +42,8 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--with", dest="extra", action="append", default=[],
                     help="LABEL=JSON options (with \"ensemble\" and \"rollouts\" keys), e.g. the suite-tuned barrier")
+    ap.add_argument("--suite-tuned", action="store_true",
+                    help="add Algorithm 1 and ES-MDA with the shipped suite-tuned barrier (solvers/tuned/suite/enks.json)")
     args = ap.parse_args()
     pin(1)
     configs = list(CONFIGS)
@@ -50,6 +52,10 @@ def main():
         options = json.loads(text)
         N, rollouts = options.pop("ensemble"), options.pop("rollouts")
         configs.append((label, options, N, rollouts))
+    if args.suite_tuned:
+        tuned = suite.suite_tuned("enks")
+        configs += [("Algorithm 1 suite-tuned, N = 200", dict(tuned), 200, 200),
+                    ("ES-MDA passes = 2 suite-tuned, N = 100", dict(tuned, passes=2), 100, 200)]
     training = suite.suite_training(args.skip + args.variants)[args.skip:]
     specs = {label: [RunSpec(name, config, source, "enks", dict(options), 40, N, seed, 150)
                      for name, config, source in training for seed in range(args.seeds)]
