@@ -451,6 +451,13 @@ def suite_training(count: int) -> list[tuple[str, dict, str]]:
     return out
 
 
+def suite_tuned_path(planner: str):
+    """Where `enkmp tune --conditions suite` writes `planner`'s record and `suite_tuned` reads it."""
+    import solvers
+
+    return solvers.TUNED_DIR / "suite" / f"{planner}.json"
+
+
 def suite_tuned(planner: str) -> dict:
     """The options `planner` was tuned to under the suite's conditions
     (``solvers/tuned/suite/<planner>.json``, `enkmp tune --conditions suite`), or {} when it
@@ -459,9 +466,7 @@ def suite_tuned(planner: str) -> dict:
     choice, not a ``by_horizon`` set)."""
     import json
 
-    from .tune import tuned_path
-
-    path = tuned_path(planner, "suite")
+    path = suite_tuned_path(planner)
     if not path.exists():
         return {}
     return dict(json.loads(path.read_text())["options"])

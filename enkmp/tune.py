@@ -395,7 +395,11 @@ def tuned_path(planner: str, conditions: str = "paper") -> Path:
     `solvers.make` never reads: `enkmp.suite.suite_tuned`)."""
     import solvers
 
-    return solvers.TUNED_DIR / ("suite" if conditions == "suite" else "") / f"{planner}.json"
+    if conditions == "suite":
+        from .suite import suite_tuned_path
+
+        return suite_tuned_path(planner)
+    return solvers.TUNED_DIR / f"{planner}.json"
 
 
 def write_record(record: dict, path: str | os.PathLike) -> Path:
