@@ -676,7 +676,7 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
         rec = {"entry": run.entry, "variant": run.variant, "planner": planner,
                "label": _label(planner, run.spec.ensemble), "horizon": run.spec.horizon,
                "seed": run.spec.seed, "total_cost": row["total_cost"], "timed_alone": timed_alone(row),
-               "code": row["version"], "machine": row["machine"], **verdicts(row)}
+               "code": row["config"]["code"], "machine": row["machine"], **verdicts(row)}
         rec.update(goal_verdicts(row))
         cert = certificate_key(run)
         rec["certificate_seed"], rec["certified"] = cert[1], certs.get(cert)

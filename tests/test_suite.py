@@ -523,8 +523,10 @@ def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path,
     files = [str(tmp_path / n / "records.json") for n in ("a", "b")]
     assert main(["suite-report", *files, "--out", str(tmp_path / "report")]) == 0
     printed = capsys.readouterr().out
+    from enkmp.provenance import code_digest
+
     codes = {r["code"] for r in json.loads((tmp_path / "both" / "records.json").read_text())}
-    assert len(codes) == 1 and f"{codes.pop()[:12]} (8 runs)" in printed
+    assert codes == {code_digest()} and f"{code_digest()[:12]} (8 runs)" in printed  # the source's digest, each run's
     one, merged = (tmp_path / "both" / "suite.md").read_text(), (tmp_path / "report" / "suite.md").read_text()
     assert _without_times(merged) == _without_times(one) and len(_without_times(one)) == 2 + 3 * 2
     times = [line.split(" | ")[10] for line in merged.splitlines()[2:]]
