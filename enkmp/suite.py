@@ -660,10 +660,19 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
     from .metrics import driving_metrics
     from .store import timed_alone
 
+    import warnings
+
     certs = certificates(runs, store) if certify else {}
     by_key = {r["key"]: r for r in store.runs()}
+    raised = {r["key"]: r["error"] for r in store.runs(errors=True) if r["error"] is not None}
     scenes: dict[str, object] = {}
     records, times = [], {}
+    for run in runs:
+        if run.spec.key in raised:  # a run that raised has no verdict: named, not counted
+            warnings.warn(f"suite: run {run.variant} / {planner_label(run.spec.planner, run.spec.options)} "
+                          f"seed {run.spec.seed} raised, left out of the tables: "
+                          f"{raised[run.spec.key].strip().splitlines()[-1]}", stacklevel=2)
+    runs = [run for run in runs if run.spec.key not in raised]
     for i, run in enumerate(runs):
         row = by_key.get(run.spec.key)
         if row is None:

@@ -626,3 +626,18 @@ def test_an_entry_and_its_cv_twin_share_one_oracle_run_and_a_disturbed_one_does_
     runs = suite.suite_specs(["sqp_rti"], [named["overtake"], named["overtake/disturbed"]], variants=1, seeds=2,
                              steps=3, slacked=False, plant="bicycle")
     assert len({o.spec.key for o in suite.certificate_runs(runs)}) == 3  # overtake once, disturbed per seed
+
+
+def test_a_run_that_raised_is_named_and_left_out_of_the_tables(tmp_path):
+    """A run whose episode raised (an error row: no verdict) is named in a warning and left
+    out of the records, so the tables count only runs that were judged."""
+    from enkmp.store import ResultsStore
+
+    entries = [e for e in suite.SUITE if e.name == "cut_in"]
+    with ResultsStore(tmp_path / "r.db") as store:
+        runs = suite.run_suite(["random_shooting"], entries, variants=2, seeds=1, horizons=(5,), ensembles=(10,),
+                               store=store, steps=3, progress=False, plant="bicycle", certify=False)
+        store.put(runs[1].spec.config(), None, "Traceback ...\nValueError: the plant's state is not finite", replace=True)
+        with pytest.warns(UserWarning, match=r"cut_in~eval\.0\.1 / random_shooting seed 0 raised.*not finite"):
+            records, times = suite.suite_records(runs, store, certify=False)
+    assert [r["variant"] for r in records] == [runs[0].variant] and list(times) == [0]
