@@ -706,7 +706,8 @@ class Scenario:
         With ``disturbance.tyre_limit`` = a_max > 0 the tyres saturate: the steering angle is
         cut to the one whose steady yaw rate gives |v psi'| = a_max (kinematic bicycle:
         v psi' = v^2 sin(beta) / lr), so the car runs wide; ``process_noise_std`` adds
-        N(0, diag(std^2)) to the next state, drawn from the generator `reset` seeded. The
+        N(0, diag(std^2)) to the next state, drawn from the generator `reset` seeded, and the
+        speed is then held at zero or above (noise does not roll a stopped car backwards). The
         single-track plant carries its steering angle, yaw rate and slip from step to step
         (inside itself for a four-state model, in x for the seven-state one)."""
         x, u = np.asarray(x, dtype=float), np.array(u, dtype=float)
@@ -718,6 +719,9 @@ class Scenario:
         x_next = self.plant.step(x, u)
         if np.any(self.noise_std > 0):  # on [px, py, psi, v]; a longer state's extra entries take none
             x_next = x_next + np.concatenate([self._rng.normal(0.0, 1.0, 4) * self.noise_std, np.zeros(len(x_next) - 4)])
+            # noise does not roll a stopped car backwards: below zero speed the single-track
+            # model's slip breaks down (NaN states; five suite runs on overtake/disturbed raised)
+            x_next[3] = max(x_next[3], 0.0)
             if hasattr(self.plant, "perturb"):  # the single-track plant's own state takes the noise too
                 self.plant.perturb(x_next)
         return x_next

@@ -241,3 +241,19 @@ def test_one_period_is_the_librarys_single_track_model_integrated_to_tolerance(p
                           rtol=1e-10, atol=1e-12).y[:, -1]
         np.testing.assert_allclose(plant.advance(np.array(s0), u), exact, rtol=0, atol=1e-5)  # RK4: ~1e-6 rad/s
     assert plant.steering_rate(0.0, 0.2) == 0.4 and plant.steering_rate(0.0, -0.01) == pytest.approx(-0.1)
+
+
+def test_process_noise_does_not_roll_a_stopped_car_backwards(overtake):
+    """overtake/disturbed's noise on the speed, at a stop under the brake: the dynamic plant's
+    speed stays at zero or above and its state finite (below zero speed the single-track model
+    broke down: NaN states raised five suite runs)."""
+    config = st_config(overtake, model="nn_single_track")
+    config["disturbance"]["process_noise_std"] = [0.02, 0.02, 0.002, 0.2]
+    sc = type(overtake)(scenarios.parse(config))
+    sc.reset(3)
+    x = sc.at_rest(np.array([0.0, 0.0, 0.0, 0.5]))
+    speeds = []
+    for _ in range(40):
+        x = sc.plant_step(x, [-4.0, 0.0])
+        speeds.append(x[3])
+    assert np.all(np.isfinite(x)) and min(speeds) >= 0.0 and speeds[-1] < 0.5
