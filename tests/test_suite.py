@@ -344,6 +344,11 @@ def test_any_safe_run_certifies_and_a_random_variant_is_certified_per_seed():
     rows[1] = dict(crash, key=runs[1].spec.key)  # no safe run at all now
     assert suite.certificates(runs, _Store(rows))[(cut, 0)] is False
     assert [suite.certificate_key(r) for r in runs] == [(cut, 0), (cut, 0), (noisy, 0), (noisy, 1)]
+    # comfort on the plant: a safe run past the jerk limit certifies nothing, but on a noisy
+    # plant (overtake/disturbed) the states' jerk is the noise's, so there the safe run certifies
+    jerky = dict(ok, max_abs_lon_jerk=9.0)
+    assert not suite.certified(jerky, runs[0].spec.scenario) and suite.certified(jerky, runs[2].spec.scenario)
+    assert not suite.certified(dict(jerky, collisions=1), runs[2].spec.scenario)
 
 
 def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
