@@ -551,7 +551,7 @@ def certified(row: dict, config: dict) -> bool:
     comfort = config.get("comfort") or {}
     if any(v > 0 for v in (config.get("disturbance") or {}).get("process_noise_std", [])):
         # on a noisy plant its states' jerk and lateral acceleration are the noise's (overtake/
-        # disturbed: 7.9-9.4 m/s^3 in every Ipopt run), which no trajectory can keep within the
+        # disturbed: 8.0-10.4 m/s^3 in every Ipopt run), which no trajectory can keep within the
         # limits; what the car was commanded is held to them by the closed loop's judge (rate
         # rows, the lateral-acceleration row), so there a safe run certifies its variant
         comfort = {}
