@@ -546,24 +546,31 @@ def certified(row: dict, config: dict) -> bool:
     (`verdicts`) and within the comfort limits the variant has on the plant, to
     CERTIFY_TOLERANCE: the lateral acceleration and the longitudinal jerk (from the plant's
     states; the steering rate the actuator and the plan judge hold). On a plant with process
-    noise the states' comfort figures are the noise's, so there a safe run certifies (the
-    commanded controls are held to the limits by the judge)."""
-    comfort = config.get("comfort") or {}
-    if any(v > 0 for v in (config.get("disturbance") or {}).get("process_noise_std", [])):
-        # on a noisy plant its states' jerk and lateral acceleration are the noise's (overtake/
-        # disturbed: 8.0-10.4 m/s^3 in every Ipopt run), which no trajectory can keep within the
-        # limits; what the car was commanded is held to them by the closed loop's judge (rate
-        # rows, the lateral-acceleration row), so there a safe run certifies its variant
-        comfort = {}
+    noise on the speed the states' jerk is the noise's, so there the jerk is judged through the
+    commands instead: the judge's rate rows hold every applied plan to it, so a run certifies
+    when it used no brake fallback (the lateral acceleration is judged on the plant as ever)."""
+    comfort = dict(config.get("comfort") or {})
+    noise = (config.get("disturbance") or {}).get("process_noise_std", [])
+    if len(noise) > 3 and noise[3] > 0:
+        # noise on the speed makes the plant's jerk the noise's (overtake/disturbed: 8.0-10.4
+        # m/s^3 in every Ipopt run; the noise alone gives about 8), which no trajectory keeps
+        # within the limit. The jerk the car was commanded is held to it by the judge's rate
+        # rows on every applied plan, but not by the brake fallback (which may break it): so
+        # there the jerk counts through the commands, a run with no brake fallback. The lateral
+        # acceleration is still judged on the plant (the noise adds under 1.2 m/s^2 to it).
+        comfort.pop("jerk_max", None)
+        if row.get("fallback_brake"):
+            return False
     within = all(comfort.get(limit) is None or (row.get(metric) or 0.0) <= CERTIFY_TOLERANCE * comfort[limit]
                  for limit, metric in (("lat_accel_max", "max_abs_lat_accel"), ("jerk_max", "max_abs_lon_jerk")))
     return bool(verdicts(row)["safe"]) and within
 
 
 def conditions_digest(spec) -> str:
-    """sha256 of what a variant is run under: its validated config (plant, model, comfort
-    limits, prediction, traffic, ...) and the episode's steps. Two batches' records of one
-    variant pair and certify each other only when theirs are equal (`load_records`)."""
+    """sha256 of what a variant is run under: its validated config (plant, model name, comfort
+    limits, prediction, traffic, ...) and the episode's steps; not the weights file's contents
+    nor the code (each record's ``code`` names that). Two batches' records of one variant pair
+    and certify each other only when theirs are equal (`load_records`)."""
     import hashlib
     import json
 
@@ -672,14 +679,14 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
 
     certs = certificates(runs, store) if certify else {}
     by_key = {r["key"]: r for r in store.runs()}
-    raised = {r["key"]: r["error"] for r in store.runs(errors=True) if r["error"] is not None}
+    raised = {r["key"]: (r["error"].strip() or "no message") for r in store.runs(errors=True) if r["error"] is not None}
     scenes: dict[str, object] = {}
     records, times = [], {}
     for run in runs:
         if run.spec.key in raised:  # a run that raised has no verdict: named, not counted
             warnings.warn(f"suite: run {run.variant} / {planner_label(run.spec.planner, run.spec.options)} "
                           f"seed {run.spec.seed} raised, left out of the tables: "
-                          f"{raised[run.spec.key].strip().splitlines()[-1]}", stacklevel=2)
+                          f"{raised[run.spec.key].splitlines()[-1]}", stacklevel=2)
     runs = [run for run in runs if run.spec.key not in raised]
     for i, run in enumerate(runs):
         row = by_key.get(run.spec.key)

@@ -718,10 +718,12 @@ class Scenario:
             u[1] = np.clip(u[1], -delta_max, delta_max)
         x_next = self.plant.step(x, u)
         if np.any(self.noise_std > 0):  # on [px, py, psi, v]; a longer state's extra entries take none
+            clean_v = float(x_next[3])
             x_next = x_next + np.concatenate([self._rng.normal(0.0, 1.0, 4) * self.noise_std, np.zeros(len(x_next) - 4)])
-            # noise does not roll a stopped car backwards: below zero speed the single-track
-            # model's slip breaks down (NaN states; five suite runs on overtake/disturbed raised)
-            x_next[3] = max(x_next[3], 0.0)
+            # noise does not roll a stopped car backwards (below zero speed the single-track
+            # model's slip breaks down: NaN states raised five suite runs on overtake/disturbed);
+            # a plant that reverses by itself (the kinematic bicycle) still may
+            x_next[3] = max(x_next[3], min(clean_v, 0.0))
             if hasattr(self.plant, "perturb"):  # the single-track plant's own state takes the noise too
                 self.plant.perturb(x_next)
         return x_next

@@ -256,4 +256,10 @@ def test_process_noise_does_not_roll_a_stopped_car_backwards(overtake):
     for _ in range(40):
         x = sc.plant_step(x, [-4.0, 0.0])
         speeds.append(x[3])
-    assert np.all(np.isfinite(x)) and min(speeds) >= 0.0 and speeds[-1] < 0.5
+    assert np.all(np.isfinite(x)) and min(speeds) >= -1e-12 and speeds[-1] < 0.5  # (the plant rounds to -1e-15 at a stop)
+    # the kinematic bicycle reverses by itself under a negative command: the hold leaves that
+    config = copy.deepcopy(overtake.config)
+    config["disturbance"]["process_noise_std"] = [0.0, 0.0, 0.0, 0.01]
+    kinematic = type(overtake)(scenarios.parse(config))
+    kinematic.reset(3)
+    assert kinematic.plant_step(np.array([0.0, 0.0, 0.0, 0.1]), [-4.0, 0.0])[3] < -0.2

@@ -346,9 +346,14 @@ def test_any_safe_run_certifies_and_a_random_variant_is_certified_per_seed():
     assert [suite.certificate_key(r) for r in runs] == [(cut, 0), (cut, 0), (noisy, 0), (noisy, 1)]
     # comfort on the plant: a safe run past the jerk limit certifies nothing, but on a noisy
     # plant (overtake/disturbed) the states' jerk is the noise's, so there the safe run certifies
-    jerky = dict(ok, max_abs_lon_jerk=9.0)
+    # plant (overtake/disturbed, noise on the speed) the states' jerk is the noise's: there the jerk
+    # counts through the commands (no brake fallback, which alone may break it); the lateral
+    # acceleration still counts on the plant
+    jerky = dict(ok, max_abs_lon_jerk=9.0, fallback_brake=0)
     assert not suite.certified(jerky, runs[0].spec.scenario) and suite.certified(jerky, runs[2].spec.scenario)
     assert not suite.certified(dict(jerky, collisions=1), runs[2].spec.scenario)
+    assert not suite.certified(dict(jerky, fallback_brake=1), runs[2].spec.scenario)
+    assert not suite.certified(dict(jerky, max_abs_lat_accel=4.5), runs[2].spec.scenario)
 
 
 def test_cli_suite_bad_family_exits_2(tmp_path, capsys):
@@ -584,6 +589,10 @@ def test_batches_merge_ratios_and_certificates_across_files(tmp_path):
     assert {by[k]["certified"] for k in by if k[0] == "e~1"} == {True}  # q's safe run certifies what a's did not
     alone = suite.load_records([tmp_path / "b.json"])  # one file: its records as they are
     assert [r["ratio"] for r in alone] == [None] * 5 and alone[0]["certified"] is None
+    # a variant no file checked (--no-certify everywhere) stays unchecked, whatever its runs certify
+    (tmp_path / "d.json").write_text(json.dumps([_full("e", "e~9", "s", 9.0, None, certifies=True)]))
+    assert {r["certified"] for r in suite.load_records([tmp_path / "b.json", tmp_path / "d.json"])
+            if r["variant"] == "e~9"} == {None}
     (tmp_path / "c.json").write_text(json.dumps([_full("e", "e~1", "s", 9.0, None, conditions="other")]))
     with pytest.raises(suite.RecordsError, match="ran variant e~1 under other conditions"):
         suite.load_records([tmp_path / "a.json", tmp_path / "c.json"])
@@ -642,7 +651,9 @@ def test_a_run_that_raised_is_named_and_left_out_of_the_tables(tmp_path):
     with ResultsStore(tmp_path / "r.db") as store:
         runs = suite.run_suite(["random_shooting"], entries, variants=2, seeds=1, horizons=(5,), ensembles=(10,),
                                store=store, steps=3, progress=False, plant="bicycle", certify=False)
-        store.put(runs[1].spec.config(), None, "Traceback ...\nValueError: the plant's state is not finite", replace=True)
-        with pytest.warns(UserWarning, match=r"cut_in~eval\.0\.1 / random_shooting seed 0 raised.*not finite"):
+        store.put(runs[0].spec.config(), None, "Traceback ...\nValueError: the plant's state is not finite", replace=True)
+        with pytest.warns(UserWarning, match=r"cut_in~eval\.0\.0 / random_shooting seed 0 raised.*not finite"):
             records, times = suite.suite_records(runs, store, certify=False)
-    assert [r["variant"] for r in records] == [runs[0].variant] and list(times) == [0]
+        steps = len(store.series(runs[1].spec.key)["solve_time"])
+    # the raised run was the first: the records and their times are the second run's, aligned
+    assert [r["variant"] for r in records] == [runs[1].variant] and list(times) == [0] and len(times[0]) == steps
