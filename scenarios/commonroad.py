@@ -935,17 +935,17 @@ class CommonRoadScenario(Scenario):
     def road_excess(self, x) -> float:
         """How far (m) the ego's footprint sticks out beyond the road, CommonRoad's road: the
         union of every lanelet of the file (`lanelet_union`), as its drivability checker
-        reads it (`enkmp.verify`). Where the corridor (`Scenario.road_excess`, the road the
-        planners are held to) has the ego on it, 0 without more; off the corridor, the
-        part of the footprint outside the union, by the larger of its farthest point from the
-        union (its vertices, every 1 cm along its edges) and its width (2 area / perimeter of
-        each outside part): an island under the car or a gore's tip between its corners has
-        no point far from the union, and is off the road all the same. 0 on an off-route
-        lanelet, the gore beside an on-ramp, the other carriageway; positive past the last
-        lanelet. `Scenario.road_excess` is the corridor's figure."""
-        corridor = super().road_excess(x)
-        if corridor <= 0.0 or self.commonroad is None:
-            return corridor
+        reads it (`enkmp.verify`): the part of the footprint outside the union, by the larger
+        of its farthest point from the union (its vertices, every 1 cm along its edges) and its
+        width (2 area / perimeter of each outside part): an island under the car or a gore's
+        tip between its corners has no point far from the union, and is off the road all the
+        same. 0 on an off-route lanelet or the other carriageway; positive past the last
+        lanelet and over a gap between lanelets that the corridor spans (its edges are the
+        outermost lanelet bounds: the gore between an on-ramp and the main road on
+        US101-22_1, which the corridor's figure missed). `Scenario.road_excess` is the
+        corridor's figure, the road the planners are held to."""
+        if self.commonroad is None:
+            return super().road_excess(x)
         import shapely
 
         if self._union is None:

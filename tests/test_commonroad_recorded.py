@@ -156,6 +156,21 @@ def test_past_the_last_lanelet_is_off_road_for_enkmp_and_for_the_checker(us101):
     assert report["off_road"] > 0 and report["cr_off_road"] > 0 and report["agree"]
 
 
+def test_a_corner_over_a_gap_the_corridor_spans_is_off_road_for_enkmp_as_for_the_checker():
+    """US101-22_1's on-ramp: the route's corridor spans the gore between the ramp and the main
+    road (its edge is the outermost lanelet bound), so by the corridor a car with a corner over
+    it is on the road; CommonRoad's checker has it outside every lanelet. enkmp's figure is the
+    lanelet union's (a suite run of Ipopt reached this state at step 3: the one disagreement
+    in 160 verified runs before)."""
+    sc = _load("USA_US101-22_1_T-1")
+    start = sc.config["commonroad"]["x0"]
+    x = np.array([3.89773748156549, -0.3375048013721884, -0.0394375477710565, 13.377591827532004])
+    assert scenarios.Scenario.road_excess(sc, x) == 0.0  # the corridor's figure: on the road
+    assert sc.road_excess(x) > 0.0
+    report = verify_episode(sc, np.array([start, x]))
+    assert report["cr_off_road"] == report["off_road"] == 1 and report["agree"]
+
+
 @pytest.mark.parametrize("name, lanelet", [("USA_US101-22_1_T-1", 19), ("USA_Lanker-1_3_T-1", 3489)])
 def test_a_lanelet_off_the_corridor_is_road_for_enkmp_as_for_the_checker(name, lanelet):
     """The corridor is the road the planners are held to; a car on a lanelet off it (22_1's
