@@ -284,9 +284,11 @@ def test_a_start_closer_than_the_margin_gets_the_margin_it_allows(us101):
     assert other.d_min == 1.0 and other.config["commonroad"]["d_min_from_start"] is None
 
 
-def test_suite_entry_runs_the_recorded_files_each_to_its_own_end(tmp_path):
+def test_suite_entry_runs_the_recorded_files_each_to_its_own_end(tmp_path, monkeypatch):
     from enkmp import suite
     from enkmp.store import ResultsStore
+
+    monkeypatch.setattr(suite, "suite_tuned", lambda planner: {})  # one form of mppi, whatever records ship
 
     entry = next(e for e in suite.SUITE if e.family == suite.RECORDED)
     runs = suite.suite_specs(["mppi"], (entry,), variants=2, seeds=1, ensembles=(20,), steps=150, slacked=False)

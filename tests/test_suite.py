@@ -495,8 +495,10 @@ def test_sign_flip_p_and_holm_by_hand():
     assert suite.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
 
 
-def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, capsys):
+def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, capsys, monkeypatch):
     from enkmp_cli import main
+
+    monkeypatch.setattr(suite, "suite_tuned", lambda planner: {})  # the rows without a shipped suite-tuned one
 
     out = tmp_path / "out"
     assert main(["compare", "--suite", "--families", "cut_in", "--variants", "2", "--planners", "random_shooting,mppi",
@@ -515,7 +517,7 @@ def _without_times(table: str) -> list[list[str]]:
     return [r[:at] + r[at + 1:] for r in rows]
 
 
-def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path, capsys):
+def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path, capsys, monkeypatch):
     """Two batches (cut_in, then parked, each its own store and --out) read back by `enkmp
     suite-report` give the table and the pairs that one run of both families gives, but for
     the time cells (records hold no per-step times): "---" there. A run in both files, a
@@ -524,6 +526,7 @@ def test_suite_report_makes_the_tables_of_two_batches_as_one_run_would(tmp_path,
 
     from enkmp_cli import main
 
+    monkeypatch.setattr(suite, "suite_tuned", lambda planner: {})  # the rows without a shipped suite-tuned one
     common = ["--variants", "2", "--planners", "random_shooting,mppi", "--horizons", "5", "--ensembles", "10",
               "--steps", "3", "--plant", "bicycle", "--no-certify", "--untimed", "--quiet"]
     for name, families in (("both", "cut_in,parked"), ("a", "cut_in"), ("b", "parked")):
