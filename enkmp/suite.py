@@ -43,6 +43,8 @@ Tuning never sees these variants: they are the "eval" split of `scenarios.varian
 """
 from __future__ import annotations
 
+import collections
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -464,12 +466,19 @@ def suite_tuned(planner: str) -> dict:
     has no such record. The suite runs them as a row of their own, "<planner>+suite-tuned",
     at every H and N it runs (the record's ``budget`` says where it was tuned; its overall
     choice, not a ``by_horizon`` set)."""
-    import json
-
     path = suite_tuned_path(planner)
     if not path.exists():
         return {}
-    return dict(json.loads(path.read_text())["options"])
+    # `forms` and `planner_label` ask once per run and record: parse the file once per version of it
+    return dict(_record_options(str(path), path.stat().st_mtime_ns))
+
+
+@functools.lru_cache(maxsize=None)
+def _record_options(path: str, mtime_ns: int) -> tuple:
+    import json
+
+    with open(path) as fh:
+        return tuple(json.load(fh)["options"].items())
 
 
 def recorded_files() -> list:
@@ -672,14 +681,15 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
     always None without `certify`) and its per-step solve times {index: (T,)}."""
     import scenarios
 
+    import warnings
+
     from .metrics import driving_metrics
     from .store import timed_alone
 
-    import warnings
-
     certs = certificates(runs, store) if certify else {}
-    by_key = {r["key"]: r for r in store.runs()}
-    raised = {r["key"]: (r["error"].strip() or "no message") for r in store.runs(errors=True) if r["error"] is not None}
+    stored = store.runs(errors=True)  # read once: the judged runs and those that raised
+    by_key = {r["key"]: r for r in stored if r["error"] is None}
+    raised = {r["key"]: (r["error"].strip() or "no message") for r in stored if r["error"] is not None}
     scenes: dict[str, object] = {}
     records, times = [], {}
     for run in runs:
@@ -792,10 +802,7 @@ def merge_batches(records: list[dict]) -> list[dict]:
 
 def record_versions(records: list[dict]) -> dict:
     """{code digest: runs} over `records` ("unknown" for records written without one)."""
-    out: dict = {}
-    for rec in records:
-        out[rec.get("code") or "unknown"] = out.get(rec.get("code") or "unknown", 0) + 1
-    return out
+    return dict(collections.Counter(rec.get("code") or "unknown" for rec in records))
 
 
 UNCERTIFIED = " (not certified)"  # the suffix of an entry's rows over its variants without a certificate

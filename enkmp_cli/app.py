@@ -310,7 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--horizons", type=comma_ints, default=[40, 60], help="every training variant at each H (default 40,60)")
     tu.add_argument("--ensemble", type=positive_int, default=100, help="N for every sampling planner (default 100)")
     tu.add_argument("--seed", type=nonneg_int, default=0, help="the sampler's seed")
-    tu.add_argument("--conditions", choices=("paper", "suite"), default="paper",
+    from enkmp.tune import CONDITIONS
+
+    tu.add_argument("--conditions", choices=CONDITIONS, default=CONDITIONS[0],
                     help="train on overtake's tune split on the kinematic plant (paper, the default), or on the "
                          "scripted families' tune split on the suite's dynamic plant with its comfort limits (suite)")
     tu.add_argument("--out", default=None, help="record to write (default: solvers/tuned/<planner>.json, "
