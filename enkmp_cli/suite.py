@@ -156,7 +156,9 @@ def cmd_compare_suite(args) -> int:
           f"{steps} steps each, the scripted families on the "
           + ("dynamic single-track plant (nn_single_track)" if args.plant == "single_track" else "kinematic bicycle (nn)")
           + ("; the commonroad entry's files each to their own end"
-                                   if any(e.family == suite.RECORDED for e in entries) else ""))
+                                   if any(e.family == suite.RECORDED for e in entries) else "")
+          + (f"; {len(runs) - len(records)} of them raised (named in the warnings above) and are not in the table"
+             if len(records) < len(runs) else ""))
     every = next((r for r in rows if r["entry"] == "all"), None)
     if every is not None and every["certified"] != "---":
         print(f"feasibility certificates: {every['certified']} variants (some run, a planner's or the oracle's, "

@@ -510,6 +510,19 @@ def test_the_cli_suite_writes_its_table_and_the_paired_differences(tmp_path, cap
                                                              ["| all", "random_shooting[N=10]", "mppi[N=10]", "5", "2"]]
     assert (out / "suite.md").read_text().count("\n") == 2 + 4
 
+    # a run that raised is counted apart in the closing line, not among the judged ones
+    from enkmp.store import ResultsStore
+
+    with ResultsStore(tmp_path / "r.db") as store:
+        config = next(r["config"] for r in store.runs() if r["config"]["planner"] == "mppi")
+        store.put(config, None, "Traceback ...\nValueError: not finite", replace=True)
+    with pytest.warns(UserWarning, match="raised"):
+        assert main(["compare", "--suite", "--families", "cut_in", "--variants", "2", "--planners",
+                     "random_shooting,mppi", "--horizons", "5", "--ensembles", "10", "--steps", "3", "--plant",
+                     "bicycle", "--no-certify", "--untimed", "--quiet", "--db", str(tmp_path / "r.db"),
+                     "--out", str(out)]) == 0
+    assert "4 runs: " in (said := capsys.readouterr().out) and "; 1 of them raised" in said
+
 
 def _without_times(table: str) -> list[list[str]]:
     rows = [[c.strip() for c in line.split("|")] for line in table.splitlines()]
