@@ -136,7 +136,10 @@ def goal_reached(scenario, states, commonroad=None):
     file's time step of k), or None when no state does. A scenario that is no imported file is
     checked against its export's goal (`scenarios.commonroad.to_commonroad`: the road from 90 % of the
     reference's distance on, at any step). States
-    between two of the file's time steps are checked at the nearer one."""
+    between two of the file's time steps (a file at 0.2 s, enkmp at 0.1 s) are not tested:
+    CommonRoad's test is on whole time steps, and a solution to the file
+    (`scenarios.commonroad.solution_of`) holds the states on them only, so the step found is
+    one CommonRoad's evaluation of that solution finds too."""
     from commonroad.scenario.state import CustomState
 
     commonroad = _commonroad_of(scenario, commonroad, len(states) - 1)
@@ -145,6 +148,8 @@ def goal_reached(scenario, states, commonroad=None):
     problem = problems.get(info.get("planning_problem_id"), problems[min(problems)])
     steps = file_step(scenario, commonroad, np.arange(len(states)))
     for k, (x, j) in enumerate(zip(np.asarray(states, dtype=float), steps)):
+        if abs(j - round(j)) > STEP_TOL:
+            continue
         state = CustomState(time_step=int(round(float(j))), position=np.array(x[:2]), orientation=float(x[2]),
                             velocity=float(x[3]))
         if problem.goal.is_reached(state):

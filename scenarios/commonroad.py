@@ -93,6 +93,7 @@ import numpy as np
 
 from .constraints import superellipse_axes
 from .errors import ScenarioError
+from .geometry import rectangle_gap
 from .nn_model import DEFAULT_RANGES
 from .road import Corridor, Road, arc_spline
 from .scenario import SCHEMA, Scenario, parse
@@ -855,7 +856,10 @@ def corridor_road(network, chain: list[int], where: str, extra=()):
 class TrackedVehicle:
     """An obstacle vehicle that follows a recorded trajectory. s, lane and speed are its arc
     length, lane and speed at its first state (the lane-change rule reads the lane);
-    times (n,) in enkmp steps, states (n, 4) [px, py, psi, v] with psi unwrapped."""
+    times (n,) in enkmp steps, states (n, 4) [px, py, psi, v] with psi unwrapped. length and
+    width: the footprint the collision constraint keeps the ego off; `shapes` (n, 2) [length,
+    width] at each state where they vary (an uncertain pose: the file's occupancy rectangle of
+    each state, of which length and width are the largest), else None."""
 
     s: float
     lane: int
@@ -865,6 +869,16 @@ class TrackedVehicle:
     obstacle_id: int
     times: tuple
     states: tuple
+    shapes: tuple | None = None
+
+    def shape_at(self, k: int) -> tuple:
+        """(length, width) of the footprint at step k: that of the last state at or before k
+        (CommonRoad's checker holds an occupancy from one of the file's time steps to the
+        next, `enkmp.verify`), or the constant one."""
+        if self.shapes is None:
+            return self.length, self.width
+        i = int(np.searchsorted(np.asarray(self.times), float(k) + 1e-9, side="right")) - 1
+        return tuple(self.shapes[min(max(i, 0), len(self.shapes) - 1)])
 
     def at(self, k) -> np.ndarray:
         """(..., 4) the state at step k (scalar or array); far away outside the trajectory."""
@@ -931,6 +945,15 @@ class CommonRoadScenario(Scenario):
         self.x0.setflags(write=False)
         self.commonroad = commonroad
         self._union = None  # the lanelets' union (`road_excess`), built when first needed
+
+    def footprint_gaps(self, x, k) -> np.ndarray:
+        """(M,) the footprint distances (m) from the ego at state x to each obstacle at step k, each
+        obstacle with its footprint at k (`TrackedVehicle.shape_at`: an uncertain pose's own
+        occupancy rectangle at that step, as CommonRoad's checker tests it)."""
+        if not any(v.shapes for v in self.vehicles):
+            return super().footprint_gaps(x, k)
+        return np.array([rectangle_gap(x[:2], x[2], self.ego_length, self.ego_width, o[:2], o[2], *v.shape_at(k))
+                         for o, v in zip(self.obstacles_at(k), self.vehicles)])
 
     def road_excess(self, x) -> float:
         """How far (m) the ego's footprint sticks out beyond the road, CommonRoad's road: the
@@ -1091,7 +1114,10 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: 
     (a centred rectangle) stands still at its pose from step 0 on, speed 0, for ever: the
     collision constraint keeps the ego off it as off any vehicle. A state given with uncertainty
     (positions as regions, orientation or velocity as intervals: BMW's A9 recordings) counts at
-    its middle (`_exact`); such obstacles' IDs are appended to `uncertain`."""
+    its middle (`_exact`), and an obstacle with an uncertain position or orientation takes as its
+    footprint the largest of the file's occupancy rectangles for its states (commonroad-io's
+    bounding rectangle of the state set, what CommonRoad's checker tests); such obstacles' IDs
+    are appended to `uncertain`."""
     tracks = []
     for ob in sorted(cr.static_obstacles, key=lambda o: o.obstacle_id):
         shape = _rectangle_of(ob, "static obstacle", where)
@@ -1123,12 +1149,28 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: 
         pos = np.array([np.asarray(row[0][0], dtype=float) for row in exact])
         psi = np.unwrap([float(row[1][0]) for row in exact])
         vel = [row[2][0] for row in exact]
+        length, width, shapes = float(shape.length), float(shape.width), None
+        if any(flag for row in exact for _, flag in row[:2]):
+            # an uncertain pose occupies more than the car's own shape: commonroad-io's occupancy of
+            # the state set (the rectangle bounding the shape over every position and orientation
+            # in the intervals), which CommonRoad's checker tests. The collision constraint takes
+            # one rectangle per obstacle, the largest of those occupancies at each step's centre
+            # (never smaller than the checker's); a run's collisions are judged on each step's own
+            # (`shapes`, `CommonRoadScenario.footprint_gaps`), as the checker judges them
+            occupied = [ob.occupancy_at_time(int(st.time_step)) for st in states]
+            if all(hasattr(o, "rect_center") for o in occupied):
+                pos = np.array([_point(o.rect_center) for o in occupied])
+                psi = np.unwrap([float(o.orientation) for o in occupied])
+                shapes = tuple((float(o.length), float(o.width)) for o in occupied)
+                length = max(length, *(a for a, _ in shapes))
+                width = max(width, *(b for _, b in shapes))
         x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
         s0, e0 = road.project(x[0, :2])
         lane = int(road.lane_at(s0, e0))
-        tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=float(shape.length),
-                                     width=float(shape.width), obstacle_id=int(ob.obstacle_id),
-                                     times=tuple(((steps - t0) * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist()))))
+        tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=length,
+                                     width=width, obstacle_id=int(ob.obstacle_id),
+                                     times=tuple(((steps - t0) * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist())),
+                                     shapes=shapes))
     return tracks + statics
 
 
@@ -1564,7 +1606,8 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
     if uncertain:
         notes.append(f"obstacles {_listed(uncertain)} have uncertain states (positions as regions, orientations or "
                      "velocities as intervals): enkmp predicts and constrains each at the region's centre and the "
-                     "interval's middle, with the obstacle's own shape")
+                     "interval's middle, with the largest of its occupancy rectangles over its states as its "
+                     "shape (the set's bounding rectangle, which CommonRoad's checker tests)")
     if unlaned:
         notes.append(f"lanelets {_listed(unlaned)} split off a lane beside the route (a lane that opens between two, a "
                      "turn pocket): they are road to enkmp, but no lane of its corridor, and no reference follows them")

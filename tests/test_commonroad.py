@@ -458,6 +458,29 @@ def test_a_file_whose_planning_problem_starts_at_time_step_30(tmp_path):
     np.testing.assert_allclose(both.obstacles_at(40)[0, :2], _file_states([50], *OBSTACLES[0])[0], atol=1e-6)
 
 
+def test_the_goals_time_window_is_read_from_the_planning_problems_initial_time_step(tmp_path):
+    """A goal window of file steps 50..90 on a problem that starts at 30: the episode runs 60
+    of enkmp's 0.1 s steps (120 when the file's dt is 0.2 s), and a state is in the window from
+    enkmp's step 20 (40) on, by CommonRoad's own test: the initial time step and both dts count,
+    in the import's episode length and in `goal_reached`."""
+    from commonroad.common.util import Interval
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.scenario.state import CustomState
+
+    from enkmp.verify import goal_reached
+
+    def window(sc, problems):
+        for problem in problems.planning_problem_dict.values():
+            problem.goal = GoalRegion([CustomState(time_step=Interval(50, 90))])
+
+    late = scenarios.load(str(_write_cr(tmp_path / "late.xml", initial_time_step=30, extras=window)))
+    both = scenarios.load(str(_rewrite_dt(_write_cr(tmp_path / "both.xml", initial_time_step=30, extras=window), 0.2)))
+    for sc, steps, first in ((late, 60, 20), (both, 120, 40)):
+        assert sc.config["steps"] == steps
+        assert goal_reached(sc, np.tile(sc.x0, (steps + 1, 1))) == first  # the time-only goal: in its window
+        assert goal_reached(sc, np.tile(sc.x0, (first, 1))) is None  # before it
+
+
 # --- solutions -----------------------------------------------------------------------------------
 def test_a_solution_to_an_imported_file_names_its_benchmark_id_and_planning_problem(tmp_path, capsys):
     from commonroad.common.solution import CommonRoadSolutionReader

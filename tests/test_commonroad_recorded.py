@@ -440,3 +440,30 @@ def test_uncertain_obstacle_states_count_at_their_middle():
     np.testing.assert_allclose(x[:2], [centre.x, centre.y], atol=1e-9)
     assert x[3] == pytest.approx((st.velocity.start + st.velocity.end) / 2)
     assert sc.config["model"] == "bicycle"  # its sidecar: the ego's 28 m/s is beyond the network's range
+
+
+def test_uncertain_obstacles_occupy_their_state_sets_as_commonroads_checker_sees_them():
+    """An uncertain pose occupies more than the car's shape: commonroad-io's occupancy rectangle
+    of the state set. The collision constraint's footprint covers every such rectangle of the
+    obstacle, and a run's collisions are judged on each step's own, so `enkmp verify` agrees
+    with enkmp on an ego that trails obstacle 3583 of DEU_A9-3_1 by 0.3 m behind its own shape
+    (inside the occupancy's: a collision to both) and by 0.6 m (outside: to neither)."""
+    from enkmp.verify import checker_obstacles, verify_episode
+
+    with pytest.warns(crio.CommonRoadWarning, match=r"uncertain states .* largest of its occupancy rectangles"):
+        sc = scenarios.load(str(DATA / "DEU_A9-3_1_T-1.xml"))
+    i = [v.obstacle_id for v in sc.vehicles].index(3583)
+    own = sc.commonroad[0].obstacle_by_id(3583).obstacle_shape
+    for k in range(0, 37):
+        seen = checker_obstacles(sc, k)[i]
+        assert sc.vehicles[i].shape_at(k) == pytest.approx(tuple(seen[3:]))  # the checker's own rectangle at k
+        assert seen[3] <= sc.vehicles[i].length and seen[4] <= sc.vehicles[i].width  # the constraint's covers it
+        assert seen[3] > own.length + 0.5 and seen[4] > own.width + 0.5
+    for gap, collides in ((0.3, True), (0.6, False)):
+        states = []
+        for k in range(0, 37):
+            o = sc.obstacles_at(k)[i]
+            back = own.length / 2 + gap + sc.ego_length / 2
+            states.append([o[0] - back * np.cos(o[2]), o[1] - back * np.sin(o[2]), o[2], o[3]])
+        report = verify_episode(sc, np.array(states))
+        assert report["agree"] and (report["collisions"] > 0) == collides, (gap, report["collisions"], report["cr_collisions"])
