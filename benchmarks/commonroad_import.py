@@ -54,7 +54,7 @@ def main(argv=None) -> int:
               f"{sc.road.lanes:>5} {sc.road.length:>9.1f} {len(sc.vehicles):>9}")
     print(f"# slowest import {worst:.3f} s (target < {TARGET_S} s): {'met' if worst < TARGET_S else 'MISSED'}; "
           f"load average {os.getloadavg()[0]:.2f} after")
-    return 0
+    return 0 if worst < TARGET_S else 1  # a missed target fails the command (CI, scripts)
 
 
 if __name__ == "__main__":

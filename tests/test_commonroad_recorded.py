@@ -314,13 +314,22 @@ def test_suite_entry_runs_the_recorded_files_each_to_its_own_end(tmp_path, monke
     assert driven == sc.steps == 60
 
 
-def test_import_benchmark_times_the_files_it_is_given(capsys):
+def test_import_benchmark_times_the_files_it_is_given(capsys, monkeypatch):
     from benchmarks import commonroad_import
 
+    monkeypatch.setattr(commonroad_import, "TARGET_S", 1e6)  # the exit code, not the machine's speed
     assert commonroad_import.main(["--repeat", "1", str(DATA / "USA_US101-1_1_T-1.xml")]) == 0
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if line.startswith("USA_US101-1_1_T-1"))
     assert row.split()[3:5] == ["corridor", "6"] and "slowest import" in out and "cores" in out
+
+
+def test_import_benchmark_fails_when_an_import_misses_its_target(capsys, monkeypatch):
+    from benchmarks import commonroad_import
+
+    monkeypatch.setattr(commonroad_import, "TARGET_S", 1e-6)  # no import is that fast
+    assert commonroad_import.main(["--repeat", "1", str(DATA / "USA_US101-1_1_T-1.xml")]) == 1
+    assert "MISSED" in capsys.readouterr().out
 
 
 def test_goal_reached_is_commonroads_own_test_on_the_files_time_steps(us101):
