@@ -139,7 +139,8 @@ def goal_reached(scenario, states, commonroad=None):
     between two of the file's time steps (a file at 0.2 s, enkmp at 0.1 s) are not tested:
     CommonRoad's test is on whole time steps, and a solution to the file
     (`scenarios.commonroad.solution_of`) holds the states on them only, so the step found is
-    one CommonRoad's evaluation of that solution finds too."""
+    one CommonRoad's evaluation of that solution finds too (where such a solution exists: a
+    file whose step is no whole multiple of enkmp's gets none)."""
     from commonroad.scenario.state import CustomState
 
     commonroad = _commonroad_of(scenario, commonroad, len(states) - 1)

@@ -873,8 +873,8 @@ class TrackedVehicle:
 
     def shape_at(self, k: int) -> tuple:
         """(length, width) of the footprint at step k: that of the last state at or before k
-        (CommonRoad's checker holds an occupancy from one of the file's time steps to the
-        next, `enkmp.verify`), or the constant one."""
+        (between two of the file's time steps, as `enkmp.verify._rectangle` holds the checker's
+        rectangle there; CommonRoad itself tests whole steps only), or the constant one."""
         if self.shapes is None:
             return self.length, self.width
         i = int(np.searchsorted(np.asarray(self.times), float(k) + 1e-9, side="right")) - 1
@@ -1158,12 +1158,14 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: 
             # (never smaller than the checker's); a run's collisions are judged on each step's own
             # (`shapes`, `CommonRoadScenario.footprint_gaps`), as the checker judges them
             occupied = [ob.occupancy_at_time(int(st.time_step)) for st in states]
-            if all(hasattr(o, "rect_center") for o in occupied):
-                pos = np.array([_point(o.rect_center) for o in occupied])
-                psi = np.unwrap([float(o.orientation) for o in occupied])
-                shapes = tuple((float(o.length), float(o.width)) for o in occupied)
-                length = max(length, *(a for a, _ in shapes))
-                width = max(width, *(b for _, b in shapes))
+            if not all(hasattr(o, "rect_center") for o in occupied):
+                raise ScenarioError(f"scenario {where}: obstacle {ob.obstacle_id} has uncertain states whose occupancy is "
+                                    "no rectangle; only rectangular occupancies are supported")
+            pos = np.array([_point(o.rect_center) for o in occupied])
+            psi = np.unwrap([float(o.orientation) for o in occupied])
+            shapes = tuple((float(o.length), float(o.width)) for o in occupied)
+            length = max(length, *(a for a, _ in shapes))
+            width = max(width, *(b for _, b in shapes))
         x = np.column_stack([pos, psi, np.asarray(vel, dtype=float)])
         s0, e0 = road.project(x[0, :2])
         lane = int(road.lane_at(s0, e0))

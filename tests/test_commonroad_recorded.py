@@ -456,7 +456,8 @@ def test_uncertain_obstacles_occupy_their_state_sets_as_commonroads_checker_sees
     of the state set. The collision constraint's footprint covers every such rectangle of the
     obstacle, and a run's collisions are judged on each step's own, so `enkmp verify` agrees
     with enkmp on an ego that trails obstacle 3583 of DEU_A9-3_1 by 0.3 m behind its own shape
-    (inside the occupancy's: a collision to both) and by 0.6 m (outside: to neither)."""
+    (inside the occupancy at most steps: a collision to both), by 0.4 m (inside at a few steps,
+    which the largest rectangle would not tell apart) and by 0.55 m (outside: to neither)."""
     from enkmp.verify import checker_obstacles, verify_episode
 
     with pytest.warns(crio.CommonRoadWarning, match=r"uncertain states .* largest of its occupancy rectangles"):
@@ -468,7 +469,8 @@ def test_uncertain_obstacles_occupy_their_state_sets_as_commonroads_checker_sees
         assert sc.vehicles[i].shape_at(k) == pytest.approx(tuple(seen[3:]))  # the checker's own rectangle at k
         assert seen[3] <= sc.vehicles[i].length and seen[4] <= sc.vehicles[i].width  # the constraint's covers it
         assert seen[3] > own.length + 0.5 and seen[4] > own.width + 0.5
-    for gap, collides in ((0.3, True), (0.6, False)):
+    counts = []
+    for gap, collides in ((0.3, True), (0.4, True), (0.55, False)):
         states = []
         for k in range(0, 37):
             o = sc.obstacles_at(k)[i]
@@ -476,3 +478,5 @@ def test_uncertain_obstacles_occupy_their_state_sets_as_commonroads_checker_sees
             states.append([o[0] - back * np.cos(o[2]), o[1] - back * np.sin(o[2]), o[2], o[3]])
         report = verify_episode(sc, np.array(states))
         assert report["agree"] and (report["collisions"] > 0) == collides, (gap, report["collisions"], report["cr_collisions"])
+        counts.append(report["collisions"])
+    assert counts[0] > counts[1]  # 0.4 m behind: inside only the steps whose occupancy reaches that far back
