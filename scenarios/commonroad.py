@@ -870,6 +870,7 @@ class TrackedVehicle:
     times: tuple
     states: tuple
     shapes: tuple | None = None
+    obstacle_type: str = "car"  # the file's ObstacleType value ("car", "truck", "bus", "parkedVehicle", ...)
 
     def shape_at(self, k: int) -> tuple:
         """(length, width) of the footprint at step k: that of the last state at or before k
@@ -1126,7 +1127,7 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: 
         s0, e0 = road.project(x[:2])
         tracks.append(TrackedVehicle(s=float(s0), lane=int(road.lane_at(s0, e0)), speed=0.0, length=float(shape.length),
                                      width=float(shape.width), obstacle_id=int(ob.obstacle_id), times=(0.0, STANDING),
-                                     states=(tuple(x.tolist()), tuple(x.tolist()))))
+                                     states=(tuple(x.tolist()), tuple(x.tolist())), obstacle_type=ob.obstacle_type.value))
     statics = tracks
     tracks = []
     for ob in sorted(cr.dynamic_obstacles, key=lambda o: o.obstacle_id):
@@ -1172,7 +1173,7 @@ def _obstacle_tracks(cr, road: Road, dt: float, t0: int, where: str, uncertain: 
         tracks.append(TrackedVehicle(s=float(s0), lane=lane, speed=float(x[0, 3]), length=length,
                                      width=width, obstacle_id=int(ob.obstacle_id),
                                      times=tuple(((steps - t0) * cr.dt / dt).tolist()), states=tuple(map(tuple, x.tolist())),
-                                     shapes=shapes))
+                                     shapes=shapes, obstacle_type=ob.obstacle_type.value))
     return tracks + statics
 
 
@@ -1626,6 +1627,6 @@ def load_commonroad(path, tol: float = FIT_TOL) -> CommonRoadScenario:
         "road": frame, "road_sha256": _road_digest(road), "goal_lane": goal_lane, "start_margin_m": start_margin, "d_min_from_start": margin_from_start, "goal_speed": goal_speed, "goal_arrival": arrival,
         "goal_end_step": _goal_end(problem), "speed_limits": limits,
         "initial_time_step": t0, "warnings": notes,
-        "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "length": v.length, "width": v.width,
+        "x0": x0.tolist(), "obstacles": [{"id": v.obstacle_id, "type": v.obstacle_type, "length": v.length, "width": v.width,
                                           "first_step": v.times[0], "last_step": v.times[-1]} for v in tracks]}
     return CommonRoadScenario(config, where, tracks, x0, (cr, problems), road=road)

@@ -433,8 +433,10 @@ def test_a_file_whose_planning_problem_starts_at_time_step_30(tmp_path):
     from enkmp.verify import checker_obstacles
 
     path = _write_cr(tmp_path / "late.xml", initial_time_step=30)
+    path.write_text(path.read_text().replace("<type>car</type>", "<type>truck</type>", 1))
     sc = scenarios.load(str(path))
     assert sc.config["commonroad"]["initial_time_step"] == 30
+    assert [v.obstacle_type for v in sc.vehicles] == ["truck", "car"]  # the file's types, kept
     # enkmp's step k is the file's time step 30 + k: the import reads the trajectories from there on.
     for m, obstacle in enumerate(OBSTACLES):
         k = np.array([0, 7, 50, 169])

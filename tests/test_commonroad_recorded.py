@@ -120,6 +120,7 @@ def test_static_obstacle_is_a_standing_vehicle_and_its_type_is_named():
     cr, _ = CommonRoadFileReader(str(path)).open()
     static = cr.static_obstacles[0]
     assert len(sc.vehicles) == 1 and sc.vehicles[0].speed == 0.0
+    assert sc.vehicles[0].obstacle_type == "unknown" == sc.config["commonroad"]["obstacles"][0]["type"]  # kept
     a, b = sc.obstacles_at(0), sc.obstacles_at(300)
     np.testing.assert_array_equal(a, b)  # it stands still all episode, at the file's pose
     np.testing.assert_allclose(a[0, :3], [*static.initial_state.position, static.initial_state.orientation])
