@@ -195,12 +195,30 @@ def test_the_network_must_be_the_vehicle_it_was_trained_on(overtake):
         type(overtake)(scenarios.parse(st7_config(overtake, vehicle="commonroad:1")))
 
 
+@pytest.fixture(scope="module")
+def dynamic_file():
+    """The shipped scenario file with plant = "single_track" (scenarios/data/overtake_dynamic.toml)."""
+    from importlib import resources
+
+    return scenarios.load(str(resources.files("scenarios") / "data" / "overtake_dynamic.toml"))
+
+
+def test_the_shipped_dynamic_file_is_the_paper_overtake_on_the_single_track_plant(dynamic_file, overtake):
+    sc = dynamic_file
+    assert isinstance(sc.plant, SingleTrackPlant) and sc.nx == 7 and sc.config["vehicle"] == "commonroad:2"
+    assert sc.lat_accel_max == 4.0 and sc.du_max[1] == pytest.approx(0.5 * sc.dt)
+    same = st7_config(overtake, comfort={"lat_accel_max": 4.0, "steer_rate_max": 0.5})
+    for key in ("road", "obstacles", "weights", "bounds", "safety", "lane_change", "ego"):
+        assert sc.config[key] == scenarios.parse(same)[key], key  # the paper's overtake but for plant and limits
+
+
 @pytest.mark.parametrize("planner", sorted(solvers.available()))
-def test_every_planner_drives_the_dynamic_plant_on_its_network(planner, overtake):
+def test_every_planner_drives_the_dynamic_plant_on_its_network(planner, dynamic_file):
     """The contract is generic in nx: each registered planner plans over the seven-state
-    network and the closed loop drives the single-track plant with its plans (a lane's
-    straight start, so every plan of a working planner is accepted), with comfort limits."""
-    sc = type(overtake)(scenarios.parse(st7_config(overtake, comfort={"lat_accel_max": 4.0, "steer_rate_max": 0.4})))
+    network and the closed loop drives the single-track plant of the shipped file with its
+    plans (a lane's straight start, so every plan of a working planner is accepted), within
+    the file's comfort limits."""
+    sc = dynamic_file
     episode = enkmp.closed_loop(sc, solvers.make(planner, horizon=8), steps=4, horizon=8, seed=0)
     assert episode.states.shape == (5, 7) and np.all(np.isfinite(episode.states))
     assert not episode.failed.any(), episode.status
@@ -208,14 +226,14 @@ def test_every_planner_drives_the_dynamic_plant_on_its_network(planner, overtake
 
 
 @pytest.mark.parametrize("planner", ["sqp_rti", "ipopt"])
-def test_the_gradient_planners_drive_the_dynamic_plant_within_the_comfort_limits(planner, overtake):
+def test_the_gradient_planners_drive_the_dynamic_plant_within_the_comfort_limits(planner, dynamic_file):
     """Issue 21's check on the dynamic plant: the paper's overtake with [comfort] lat_accel_max
     = 4 m/s^2 and steer_rate_max = 0.5 rad/s, planned on the seven-state network, keeps both
     limits on the plant (to 10 %: the lateral acceleration is measured on the plant's states,
     v times its yaw rate) through the first lane change, with no collision and no off-road
     step. (On the same plant the four-state kinematic model had 132 of 150 plans rejected by
-    sqp_rti, docs/scenarios.md.)"""
-    sc = type(overtake)(scenarios.parse(st7_config(overtake, comfort={"lat_accel_max": 4.0, "steer_rate_max": 0.5})))
+    sqp_rti, docs/scenarios.md.) The scenario is the shipped file overtake_dynamic.toml."""
+    sc = dynamic_file
     episode = enkmp.closed_loop(sc, solvers.make(planner, horizon=20), steps=60, horizon=20, seed=0)
     lat = np.abs(episode.states[:, 3] * episode.states[:, 5])
     rate = np.abs(np.diff(np.vstack([sc.u_initial, episode.controls])[:, 1])) / sc.dt
