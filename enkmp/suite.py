@@ -46,6 +46,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -680,8 +681,6 @@ def suite_records(runs: list[SuiteRun], store, certify: bool = True) -> tuple[li
     variant's certificate, `certificates`: True / False, or None where it was not checked,
     always None without `certify`) and its per-step solve times {index: (T,)}."""
     import scenarios
-
-    import warnings
 
     from .metrics import driving_metrics
     from .store import timed_alone

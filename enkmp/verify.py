@@ -130,6 +130,14 @@ def _rectangle(obstacle, step: float):
     return np.array([*(a[:2] + f * (b[:2] - a[:2])), a[2] + f * turn, a[3], a[4]])
 
 
+def whole_file_steps(scenario, commonroad, count: int) -> list[tuple[int, int]]:
+    """[(k, j)]: enkmp's steps k < count that fall on one of the file's time steps j (all of
+    them at equal dts; every other one for a file at 0.2 s), the states CommonRoad's goal test
+    and a solution to the file see."""
+    steps = file_step(scenario, commonroad, np.arange(count))
+    return [(k, int(round(float(j)))) for k, j in enumerate(steps) if abs(j - round(j)) <= STEP_TOL]
+
+
 def goal_reached(scenario, states, commonroad=None):
     """The first enkmp step k whose state satisfies the planning problem's goal by CommonRoad's
     own test (`GoalRegion.is_reached`: position, orientation, velocity and time window, at the
@@ -147,12 +155,10 @@ def goal_reached(scenario, states, commonroad=None):
     problems = commonroad[1].planning_problem_dict
     info = getattr(scenario, "config", {}).get("commonroad") or {}
     problem = problems.get(info.get("planning_problem_id"), problems[min(problems)])
-    steps = file_step(scenario, commonroad, np.arange(len(states)))
-    for k, (x, j) in enumerate(zip(np.asarray(states, dtype=float), steps)):
-        if abs(j - round(j)) > STEP_TOL:
-            continue
-        state = CustomState(time_step=int(round(float(j))), position=np.array(x[:2]), orientation=float(x[2]),
-                            velocity=float(x[3]))
+    states = np.asarray(states, dtype=float)
+    for k, j in whole_file_steps(scenario, commonroad, len(states)):
+        x = states[k]
+        state = CustomState(time_step=j, position=np.array(x[:2]), orientation=float(x[2]), velocity=float(x[3]))
         if problem.goal.is_reached(state):
             return k
     return None

@@ -950,9 +950,7 @@ class CommonRoadScenario(Scenario):
     def footprint_gaps(self, x, k) -> np.ndarray:
         """(M,) the footprint distances (m) from the ego at state x to each obstacle at step k, each
         obstacle with its footprint at k (`TrackedVehicle.shape_at`: an uncertain pose's own
-        occupancy rectangle at that step, as CommonRoad's checker tests it)."""
-        if not any(v.shapes for v in self.vehicles):
-            return super().footprint_gaps(x, k)
+        occupancy rectangle at that step, as CommonRoad's checker tests it; else its one shape)."""
         return np.array([rectangle_gap(x[:2], x[2], self.ego_length, self.ego_width, o[:2], o[2], *v.shape_at(k))
                          for o, v in zip(self.obstacles_at(k), self.vehicles)])
 

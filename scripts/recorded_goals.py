@@ -25,7 +25,7 @@ import numpy as np
 def _files():
     from enkmp import suite
 
-    return {p.name: p for p in suite.recorded_files()}
+    return suite.recorded_files()
 
 
 def _scenario_for(config, cache):
@@ -33,7 +33,7 @@ def _scenario_for(config, cache):
 
     sha = config["commonroad"]["sha256"]
     if sha not in cache:
-        for path in _files().values():
+        for path in _files():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 sc = scenarios.load(str(path))
@@ -58,7 +58,7 @@ def goal_reason(sc, states, report) -> str:
     from commonroad.planning.goal import GoalRegion
     from commonroad.scenario.state import CustomState
 
-    from enkmp.verify import STEP_TOL, file_step
+    from enkmp.verify import whole_file_steps
 
     unsafe = []
     if report["cr_collisions"]:
@@ -70,8 +70,7 @@ def goal_reason(sc, states, report) -> str:
         return f"success (goal at step {k})" if not unsafe else f"goal at step {k}, but {', '.join(unsafe)}"
     cr, problems = sc.commonroad
     problem = problems.planning_problem_dict[sc.config["commonroad"]["planning_problem_id"]]
-    steps = file_step(sc, sc.commonroad, np.arange(len(states)))
-    on_file = [(k, int(round(float(j)))) for k, j in enumerate(steps) if abs(j - round(j)) <= STEP_TOL]
+    on_file = whole_file_steps(sc, sc.commonroad, len(states))
 
     def state(k, j):
         x = states[k]
@@ -79,7 +78,7 @@ def goal_reason(sc, states, report) -> str:
 
     best = None
     for goal_state in problem.goal.state_list:
-        held = [(k, j) for k, j in on_file]
+        held = list(on_file)
         for name, part in _goal_parts(goal_state):
             region = GoalRegion([part])
             now = [(k, j) for k, j in held if region.is_reached(state(k, j))]

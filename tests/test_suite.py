@@ -345,7 +345,6 @@ def test_any_safe_run_certifies_and_a_random_variant_is_certified_per_seed():
     assert suite.certificates(runs, _Store(rows))[(cut, 0)] is False
     assert [suite.certificate_key(r) for r in runs] == [(cut, 0), (cut, 0), (noisy, 0), (noisy, 1)]
     # comfort on the plant: a safe run past the jerk limit certifies nothing, but on a noisy
-    # plant (overtake/disturbed) the states' jerk is the noise's, so there the safe run certifies
     # plant (overtake/disturbed, noise on the speed) the states' jerk is the noise's: there the jerk
     # counts through the commands (no brake fallback, which alone may break it); the lateral
     # acceleration still counts on the plant
