@@ -503,12 +503,15 @@ def forms(planner: str, slacked: bool = True) -> list[dict]:
 
 def planner_label(planner: str, options: dict) -> str:
     """The planner's name in the suite's rows: ``ipopt``, ``ipopt+slack`` for its slacked form,
+    ``+own-start`` after it for ``after_rejection="own"`` (`scripts/slack_forms.py --own-start`),
     ``enks+iterative`` for enks's iterative scheme (with its other non-default options after
     it, ``enks+iterative,relaxation=0.3``, so two variants never share a row)."""
     tuned = suite_tuned(planner)
     if tuned and options == dict(SUITE_OPTIONS.get(planner, {}), **tuned):
         return planner + "+suite-tuned"  # exactly the record's settings (`suite_tuned`): a row of their own
     label = planner + ("+slack" if options.get("slack", 0) > 0 else "")
+    if options.get("after_rejection") == "own":  # ipopt/sqp_rti continuing their own rejected solution
+        label += "+own-start"
     if options.get("scheme") == "iterative":
         import solvers
 

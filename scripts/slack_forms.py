@@ -4,16 +4,24 @@ budget per step) and sqp_rti, on every suite entry's eval variants, seed 0 (and 
 the suite runs on the disturbed entry), at the suite's H = 40 and 150 steps.
 
     python scripts/slack_forms.py STORE [--workers 2] [--variants 2] [--horizons 40] [--steps 150] [--families a,b]
+                                  [--plant bicycle|single_track] [--own-start]
+
+With ``--own-start`` every form also runs with ``after_rejection="own"`` (rows
+``<form>+own-start``): after a rejected plan the solver continues its own last solution
+instead of starting from the plan that was applied, and the last column pairs each such row
+with the same form's default start.
 
 Costs and safety only: runs share the cores, so no time is reported. Prints, per entry and
 planner form: the runs, the safe runs (no collision, margin violation or off-road step) and
 the clean ones (no rejected plan), each with its 95 % Wilson interval (`enkmp.suite.verdicts`),
 the rejected plans (summed, and the largest in one run), the off-road and collision steps, and
-the median paired cost ratio to the hard form of the same planner.
+the median paired cost ratio to the hard form of the same planner (to the same form's default
+start, for a ``+own-start`` row).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -35,12 +43,17 @@ def main(argv=None) -> None:
     p.add_argument("--families", default=None, help="comma-separated suite entries (default: all)")
     p.add_argument("--plant", choices=suite.PLANTS, default="bicycle",
                    help="the scripted families' plant (default bicycle: the documented runs predate the dynamic default)")
+    p.add_argument("--own-start", action="store_true",
+                   help='every form also with after_rejection="own" (its own solution continued after a rejected plan)')
     args = p.parse_args(argv)
     pin(1)
     horizons = tuple(int(h) for h in args.horizons.split(","))
     entries = suite.SUITE if args.families is None else tuple(e for e in suite.SUITE if e.name in args.families.split(","))
     runs = suite.suite_specs(["ipopt", "sqp_rti"], entries, variants=args.variants, seeds=suite.DEFAULT_SEEDS,
                              horizons=horizons, steps=args.steps, plant=args.plant)
+    if args.own_start:
+        runs += [dataclasses.replace(r, spec=dataclasses.replace(r.spec, options=dict(r.spec.options, after_rejection="own")))
+                 for r in runs]
     start, load = time.time(), os.getloadavg()[0]
     with ResultsStore(args.store) as store:
         run_sweep([r.spec for r in runs], store, workers=args.workers, progress=True)
@@ -54,18 +67,19 @@ def main(argv=None) -> None:
             groups.setdefault((entry, r.spec.horizon, r.spec.planner), {}).setdefault(label, []).append(
                 (r.variant, r.spec.seed, rows[r.spec.key]))
     print("| entry | H | form | runs | safe [95 % Wilson] | clean [95 % Wilson] | rejected plans (sum / max) | "
-          "off-road steps | collision steps | cost ratio to the hard form, median |")
+          "off-road steps | collision steps | cost ratio to the hard form (own-start: to its default start), median |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for (entry, H, planner), forms in sorted(groups.items(), key=lambda kv: kv[0][0] == "all"):  # stable: "all" last
-        hard = {(v, s): row["total_cost"] for v, s, row in forms[planner]}
+        costs = {label: {(v, s): row["total_cost"] for v, s, row in items} for label, items in forms.items()}
         for label, items in forms.items():
+            paired = costs[label.removesuffix("+own-start") if label.endswith("+own-start") else planner]
             rs = [row for _, _, row in items]
             cells = []
             for verdict in ("safe", "clean"):
                 ok = sum(suite.verdicts(r)[verdict] for r in rs)
                 lo, hi = suite.wilson_interval(ok, len(rs))
                 cells.append(f"{ok / len(rs):.2f} [{lo:.2f}, {hi:.2f}]")
-            ratios = [row["total_cost"] / hard[(v, s)] for v, s, row in items if hard.get((v, s), 0) > 0]
+            ratios = [row["total_cost"] / paired[(v, s)] for v, s, row in items if paired.get((v, s), 0) > 0]
             print(f"| {entry} | {H} | {label} | {len(rs)} | {cells[0]} | {cells[1]} | "
                   f"{sum(r['failures'] for r in rs)} / {max(r['failures'] for r in rs)} | "
                   f"{sum(r['off_road'] for r in rs)} | {sum(r['collisions'] for r in rs)} | "

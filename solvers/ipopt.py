@@ -21,6 +21,10 @@ from .base import Plan, Problem, check_flag, check_integer, check_number, shift
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 WARM_MATCH = 1e-9  # a warm start within this of the last plan shifted continues it (`Shooting.continues`)
+# Where a gradient planner starts after the closed loop rejected its plan: from the plan that
+# was applied instead ("applied", the closed loop's warm start), or from its own last solution
+# ("own"), as a solver whose iterate is never reset continues (acados' RTI without a reset)
+AFTER_REJECTION = ("applied", "own")
 CACHE_SIZE = 8  # NLPs kept per planner; only constraints without casadi_param make more than one per problem
 BUILDS = ("sx", "mx", "codegen")  # how the model's stage enters the NLP (`Ipopt`'s ``build``)
 CODEGEN_FLAGS = ("-O2", "-shared", "-fPIC")  # -O1 ran 2.2x slower than -O2 (no vectorisation); -O3 gained nothing
@@ -84,6 +88,14 @@ class BuildCache:
                 self._items.popitem(last=False)
         self._items.move_to_end(key)
         return key, self._items[key][2]
+
+
+def check_after_rejection(planner: str, value) -> str:
+    """`value` if it is one of `AFTER_REJECTION`, else a ValueError naming the field."""
+    if not isinstance(value, str) or value not in AFTER_REJECTION:
+        raise ValueError(f"{planner}: after_rejection must be one of {', '.join(map(repr, AFTER_REJECTION))}, "
+                         f"got {value!r}")
+    return value
 
 
 class Shooting:
@@ -555,6 +567,12 @@ class Ipopt:
     linear_solver: Ipopt's linear solver ("mumps"; "ma27" etc. only where HSL is installed).
     mu_strategy:   Ipopt's barrier-parameter update, "adaptive" or "monotone".
     dual_warm_start: warm-start the multipliers too (see above); False: the primal point only.
+    after_rejection: where a solve starts after the closed loop rejected the last plan:
+                   "applied" (the default) from the plan applied instead, primal only (the
+                   problem's warm start: the previous applied plan shifted, or zero controls
+                   after the brake); "own" from its own last solution shifted, multipliers
+                   too, as if its plan had been applied (a solver that is never reset). The
+                   two differ only after a rejected plan (docs/planners.md).
     free_start:    on a cold start (no solution of its own to continue), first solve the NLP
                    without its inequality constraints (the dynamics and bounds kept) and start
                    the constrained solve from there, as `sqp_rti`'s constraint-free steps do:
@@ -589,7 +607,8 @@ class Ipopt:
 
     def __init__(self, max_iter: int = 500, max_cpu_time: float = 60.0, tol: float = 1e-6, hessian: str = "exact",
                  linear_solver: str = "mumps", mu_strategy: str = "adaptive", dual_warm_start: bool = True,
-                 verbose: bool = False, build: str = "codegen", free_start: bool = True, slack: float = 0.0):
+                 verbose: bool = False, build: str = "codegen", free_start: bool = True, slack: float = 0.0,
+                 after_rejection: str = "applied"):
         check_integer("ipopt", "max_iter", max_iter, 1)
         for key, value in (("max_cpu_time", max_cpu_time), ("tol", tol)):
             check_number("ipopt", key, value)
@@ -607,10 +626,11 @@ class Ipopt:
         self.dual_warm_start = check_flag("ipopt", "dual_warm_start", dual_warm_start)
         self.free_start = check_flag("ipopt", "free_start", free_start)
         self.slack = check_number("ipopt", "slack", slack, strict=False)
+        self.after_rejection = check_after_rejection("ipopt", after_rejection)
         self.name = stable_name("ipopt", Ipopt, max_iter=self.max_iter, max_cpu_time=self.max_cpu_time, tol=self.tol,
                                 hessian=self.hessian, linear_solver=self.linear_solver, mu_strategy=self.mu_strategy,
                                 dual_warm_start=self.dual_warm_start, build=self.build, free_start=self.free_start,
-                                slack=self.slack)
+                                slack=self.slack, after_rejection=self.after_rejection)
         self._nlps = BuildCache(lambda problem: _NLP(problem, self._options(False),
                                                      self._options(True) if self.dual_warm_start else None,
                                                      self._build_for(problem), self.slack),
@@ -661,8 +681,10 @@ class Ipopt:
         self._nlp(problem)
 
     def _continuing(self, problem: Problem, key, sh) -> bool:
-        """Whether this solve continues the last one (its plan was applied: `Shooting.continues`)."""
-        return self._last is not None and self._last[0] == key and sh.continues(problem, self._last[2])
+        """Whether this solve continues the last one: its plan was applied
+        (`Shooting.continues`), or ``after_rejection="own"`` continues it whatever was applied."""
+        return (self._last is not None and self._last[0] == key
+                and (self.after_rejection == "own" or sh.continues(problem, self._last[2])))
 
     def start(self, problem: Problem, key, nlp: _NLP) -> dict:
         """The initial point of the solve of `problem`: x0, and with ``dual_warm_start``

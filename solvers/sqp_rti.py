@@ -7,7 +7,7 @@ import numpy as np
 
 from . import stable_name
 from .base import Plan, Problem, check_flag, check_integer, check_number
-from .ipopt import BuildCache, Shooting, _float_slack
+from .ipopt import BuildCache, Shooting, _float_slack, check_after_rejection
 
 OK = ("solved", "solved inaccurate")
 EIGEN_FLOOR = 1e-8  # the smallest eigenvalue a stage block of the cold start's Hessian keeps
@@ -342,6 +342,11 @@ class SQPRTI:
                  hard constraints, the QP without slacks. Suggested: 1e4
                  (docs/planners.md). ``Plan.info["max_slack"]`` then holds the largest slack
                  of the QP that gave the plan (on a constraint-free step, 0).
+    after_rejection: where the iteration goes on after the closed loop rejected the last
+                 plan: "applied" (the default) a cold start from the plan applied instead
+                 (the problem's warm start); "own" the real-time iteration from its own last
+                 point and multipliers, as acados' RTI does when its iterate is not reset.
+                 The two differ only after a rejected plan (docs/planners.md).
     """
 
     stochastic = False  # no random numbers: one run stands for every seed
@@ -349,7 +354,7 @@ class SQPRTI:
     def __init__(self, max_iter: int = 1, tol: float = 1e-8, eps_abs: float = 1e-5, eps_rel: float = 1e-5,
                  qp_max_iter: int = 4000, warm_start: bool = True, cold_iter: int = 3, cold_max_iter: int = 30,
                  cold_tol: float = 1e-6, cold_qp_max_iter: int = 20000, cold_polish: bool = True,
-                 slack: float = 0.0):
+                 slack: float = 0.0, after_rejection: str = "applied"):
         self.max_iter = check_integer("sqp_rti", "max_iter", max_iter, 1)
         self.qp_max_iter = check_integer("sqp_rti", "qp_max_iter", qp_max_iter, 1)
         self.cold_iter = check_integer("sqp_rti", "cold_iter", cold_iter, 0)
@@ -362,10 +367,12 @@ class SQPRTI:
         self.warm_start = check_flag("sqp_rti", "warm_start", warm_start)
         self.cold_polish = check_flag("sqp_rti", "cold_polish", cold_polish)
         self.slack = check_number("sqp_rti", "slack", slack, strict=False)
+        self.after_rejection = check_after_rejection("sqp_rti", after_rejection)
         self.name = stable_name("sqp_rti", SQPRTI, max_iter=self.max_iter, tol=self.tol, eps_abs=self.eps_abs,
                                 eps_rel=self.eps_rel, qp_max_iter=self.qp_max_iter, warm_start=self.warm_start,
                                 cold_iter=self.cold_iter, cold_max_iter=self.cold_max_iter, cold_tol=self.cold_tol,
-                                cold_qp_max_iter=self.cold_qp_max_iter, cold_polish=self.cold_polish, slack=self.slack)
+                                cold_qp_max_iter=self.cold_qp_max_iter, cold_polish=self.cold_polish, slack=self.slack,
+                                after_rejection=self.after_rejection)
         self._qps = BuildCache(lambda problem: _QP(problem, self._settings(), self._settings(cold=True), self.slack),
                                tag=("slack", self.slack) if self.slack > 0 else None)
         self.reset(0)
@@ -396,8 +403,10 @@ class SQPRTI:
 
     def _continues(self, problem: Problem, key) -> bool:
         """Whether `problem` continues this planner's last plan: the same structure, and a
-        warm start that is that plan shifted (`Shooting.continues`)."""
-        return self._last is not None and self._last[0] == key and Shooting.continues(problem, self._last[2])
+        warm start that is that plan shifted (`Shooting.continues`), or any warm start with
+        ``after_rejection="own"``."""
+        return (self._last is not None and self._last[0] == key
+                and (self.after_rejection == "own" or Shooting.continues(problem, self._last[2])))
 
     def plan(self, problem: Problem) -> Plan:
         key, qp = self._qp(problem)

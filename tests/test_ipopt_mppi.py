@@ -134,6 +134,26 @@ def test_ipopt_starts_from_the_applied_plan_after_its_own_was_rejected():
     assert "lam_g0" in own and np.allclose(nlp.shooting.unpack(own["x0"])[1], solvers.shift(plan.controls))
 
 
+def test_ipopt_after_rejection_own_continues_its_own_solution():
+    """``after_rejection="own"``: after the closed loop applied something else, the next solve
+    still starts from this planner's own solution shifted, multipliers too (a solver that is
+    never reset); its plan differs from the "applied" start's only in where it began."""
+    p0 = tracking_problem(H=10, box=1e3, input_weight=0.01)
+    own, applied = solvers.make("ipopt", tol=1e-10, after_rejection="own"), solvers.make("ipopt", tol=1e-10)
+    plan = own.plan(p0)
+    applied.plan(p0)
+    p1 = dataclasses.replace(_next_problem(p0, plan), warm_start=solvers.shift(np.full_like(plan.controls, 0.3)))
+    key, nlp = own._nlp(p1)
+    start = own.start(p1, key, nlp)
+    assert "lam_g0" in start
+    np.testing.assert_allclose(nlp.shooting.unpack(start["x0"])[1], solvers.shift(plan.controls), atol=1e-12)
+    a, b = own.plan(p1), applied.plan(p1)
+    assert not a.info["cold_start"] and b.info["cold_start"]
+    np.testing.assert_allclose(a.controls, b.controls, atol=1e-5)  # one convex problem: one optimum
+    with pytest.raises(ValueError, match="after_rejection"):
+        solvers.make("ipopt", after_rejection="mine")
+
+
 def test_ipopt_non_finite_solution_falls_back_to_the_warm_start_as_given(monkeypatch):
     p0 = tracking_problem(H=10, box=0.5, input_weight=0.01)
     warm = np.linspace(-0.4, 0.4, 11)[:, None]

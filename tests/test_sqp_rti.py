@@ -191,3 +191,20 @@ def test_sqp_rti_options():
     assert (solvers.make("sqp_rti", cold_max_iter=5, cold_tol=1e-8, cold_qp_max_iter=9, cold_polish=False).name
             == "sqp_rti[cold_max_iter=5,cold_polish=False,cold_qp_max_iter=9,cold_tol=1e-08]")
     assert not solvers.takes("sqp_rti", "ensemble")
+
+
+def test_after_rejection_own_goes_on_with_the_real_time_iteration():
+    """After the closed loop applied something else: "applied" (the default) starts cold from
+    the applied plan; "own" takes the real-time iteration from its own last point (a warm
+    step, one QP), so it is a different step where the plans differ."""
+    p0 = _lq()
+    plans = {}
+    for form in ("applied", "own"):
+        planner = solvers.make("sqp_rti", after_rejection=form, **TIGHT)
+        plan = planner.plan(p0)
+        p1 = dataclasses.replace(_next_problem(p0, plan), warm_start=solvers.shift(np.full_like(plan.controls, 0.3)))
+        plans[form] = planner.plan(p1)
+    assert plans["applied"].info["cold_start"] and not plans["own"].info["cold_start"]
+    assert plans["own"].info["sqp_iterations"] == 1
+    with pytest.raises(ValueError, match="after_rejection"):
+        solvers.make("sqp_rti", after_rejection=1)

@@ -378,6 +378,9 @@ def test_the_suite_gives_ipopt_a_real_time_budget_and_enks_its_iterative_row_and
     assert [r.spec.options for r in hard_only] == [{"max_cpu_time": 1.0}, {}]
     # the cap reaches the planner the run builds, so a slow step ends after 1 s of CPU
     assert solvers.make("ipopt", **options["ipopt"]).max_cpu_time == 1.0
+    # the own-start form (scripts/slack_forms.py --own-start) is a row of its own
+    assert suite.planner_label("ipopt", dict(options["ipopt+slack"], after_rejection="own")) == "ipopt+slack+own-start"
+    assert suite.planner_label("sqp_rti", {"after_rejection": "applied"}) == "sqp_rti"
 
 
 @DYNAMIC_PLANT
