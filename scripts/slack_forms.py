@@ -15,8 +15,10 @@ Costs and safety only: runs share the cores, so no time is reported. Prints, per
 planner form: the runs, the safe runs (no collision, margin violation or off-road step) and
 the clean ones (no rejected plan), each with its 95 % Wilson interval (`enkmp.suite.verdicts`),
 the rejected plans (summed, and the largest in one run), the off-road and collision steps, and
-the median paired cost ratio to the hard form of the same planner (to the same form's default
-start, for a ``+own-start`` row).
+the median paired cost ratio to the pair (the hard form of the same planner; the same form's
+default start for a ``+own-start`` row), how many runs differ from the pair in cost or rejected
+plans, and the median ratio over the runs where either rejected a plan (elsewhere an own-start
+form takes the same steps as its pair, but for Ipopt's CPU cap beside other runs).
 """
 from __future__ import annotations
 
@@ -67,24 +69,31 @@ def main(argv=None) -> None:
             groups.setdefault((entry, r.spec.horizon, r.spec.planner), {}).setdefault(label, []).append(
                 (r.variant, r.spec.seed, rows[r.spec.key]))
     print("| entry | H | form | runs | safe [95 % Wilson] | clean [95 % Wilson] | rejected plans (sum / max) | "
-          "off-road steps | collision steps | cost ratio to the hard form (own-start: to its default start), median |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "off-road steps | collision steps | cost ratio to the pair, median | runs unlike the pair | "
+          "cost ratio to the pair where either rejected a plan, median |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for (entry, H, planner), forms in sorted(groups.items(), key=lambda kv: kv[0][0] == "all"):  # stable: "all" last
-        costs = {label: {(v, s): row["total_cost"] for v, s, row in items} for label, items in forms.items()}
+        by_run = {label: {(v, s): row for v, s, row in items} for label, items in forms.items()}
         for label, items in forms.items():
-            paired = costs[label.removesuffix("+own-start") if label.endswith("+own-start") else planner]
+            # the pair: a slacked form's is the hard form; an own-start form's, the same form's default start
+            pair = by_run[label.removesuffix("+own-start") if label.endswith("+own-start") else planner]
             rs = [row for _, _, row in items]
             cells = []
             for verdict in ("safe", "clean"):
                 ok = sum(suite.verdicts(r)[verdict] for r in rs)
                 lo, hi = suite.wilson_interval(ok, len(rs))
                 cells.append(f"{ok / len(rs):.2f} [{lo:.2f}, {hi:.2f}]")
-            ratios = [row["total_cost"] / paired[(v, s)] for v, s, row in items if paired.get((v, s), 0) > 0]
+            pairs = [(row, pair[(v, s)]) for v, s, row in items if pair[(v, s)]["total_cost"] > 0]
+            ratios = [row["total_cost"] / other["total_cost"] for row, other in pairs]
+            unlike = sum(row["total_cost"] != other["total_cost"] or row["failures"] != other["failures"]
+                         for row, other in pairs)
+            rejecting = [row["total_cost"] / other["total_cost"] for row, other in pairs
+                         if row["failures"] or other["failures"]]
             print(f"| {entry} | {H} | {label} | {len(rs)} | {cells[0]} | {cells[1]} | "
                   f"{sum(r['failures'] for r in rs)} / {max(r['failures'] for r in rs)} | "
                   f"{sum(r['off_road'] for r in rs)} | {sum(r['collisions'] for r in rs)} | "
-                  f"{np.median(ratios):.3f} |")
-
+                  f"{np.median(ratios):.3f} | {unlike} of {len(pairs)} | "
+                  f"{f'{np.median(rejecting):.3f} ({len(rejecting)} runs)' if rejecting else '---'} |")
 
 if __name__ == "__main__":
     main()

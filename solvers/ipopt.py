@@ -295,8 +295,9 @@ class Shooting:
         """Whether `problem` continues the plan `controls` (H+1, nu) of the last solve: its
         warm start is that plan (clipped to the bounds) shifted, as the closed loop passes
         it when the plan was applied. After a fallback it passes the previous applied plan
-        shifted (or none, after the brake): a planner then starts from what was applied,
-        not from its own rejected solution and its multipliers."""
+        shifted (or none, after the brake): a planner with ``after_rejection="applied"`` (the
+        default) then starts from what was applied, not from its own rejected solution and
+        its multipliers."""
         if controls is None or problem.warm_start is None:
             return False
         expected = shift(np.clip(controls, problem.u_min, problem.u_max))
@@ -538,7 +539,8 @@ class Ipopt:
 
     Each solve starts from the previous solution shifted by one step (x_0 the measured
     state; `Shooting.initial_guess`) when the problem's warm start is that solution's plan
-    shifted (`Shooting.continues`: the plan was applied), otherwise from the problem's warm
+    shifted (`Shooting.continues`: the plan was applied), otherwise, with
+    ``after_rejection="applied"`` (the default), a cold start from the problem's warm
     start (the plan that was applied instead, or zero controls after the brake) rolled out
     through the model. With
     ``dual_warm_start`` (the default) the multipliers are shifted too
@@ -568,11 +570,14 @@ class Ipopt:
     mu_strategy:   Ipopt's barrier-parameter update, "adaptive" or "monotone".
     dual_warm_start: warm-start the multipliers too (see above); False: the primal point only.
     after_rejection: where a solve starts after the closed loop rejected the last plan:
-                   "applied" (the default) from the plan applied instead, primal only (the
+                   "applied" (the default) a cold start from the plan applied instead (the
                    problem's warm start: the previous applied plan shifted, or zero controls
-                   after the brake); "own" from its own last solution shifted, multipliers
-                   too, as if its plan had been applied (a solver that is never reset). The
-                   two differ only after a rejected plan (docs/planners.md).
+                   after the brake; with ``free_start`` the constraint-free solve first);
+                   "own" from the last iterate it kept, shifted (with ``dual_warm_start``
+                   its multipliers too), as if its plan had been applied: a solver that is
+                   never reset. It keeps the last finite iterate, that of a failed solve too
+                   (at its CPU cap, say); after a non-finite one it starts cold either way.
+                   The two differ only after a rejected plan (docs/planners.md).
     free_start:    on a cold start (no solution of its own to continue), first solve the NLP
                    without its inequality constraints (the dynamics and bounds kept) and start
                    the constrained solve from there, as `sqp_rti`'s constraint-free steps do:
@@ -710,6 +715,7 @@ class Ipopt:
         solver = nlp.warm_solver if "lam_g0" in start else nlp.solver
         bounds, free_iterations = nlp.bounds(problem), 0
         cold = "lam_g0" not in start and not self._continuing(problem, key, sh)
+        self._last = None  # until this solve gives a finite iterate: a raised solve leaves nothing to continue
         if cold and self.free_start and sh.n_ineq:  # the rate rows stay: feasible with u_prev in the bounds
             free = dict(bounds, ubg=np.concatenate([bounds["ubg"][:sh.n_eq], np.full(sh.n_ineq, np.inf),
                                                     bounds["ubg"][sh.n_eq + sh.n_ineq:]]))
@@ -727,11 +733,12 @@ class Ipopt:
         w = np.array(sol["x"]).ravel()
         states, controls = sh.unpack(w[:nlp.n_w])
         slacks = {"max_slack": float(w[nlp.n_w:].max(initial=0.0)) / self.slack} if self.slack > 0 else {}
+        lam_x, lam_g = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()
         if np.all(np.isfinite(controls)) and np.all(np.isfinite(states)):
-            self._last = (key, states, controls, np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
+            if np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g)):  # else nothing to continue from
+                self._last = (key, states, controls, lam_x, lam_g)
         else:
             controls = problem.warm_start if problem.warm_start is not None else np.zeros_like(controls)
-            self._last = None
         controls = np.clip(controls, problem.u_min, problem.u_max)
         return Plan.from_controls(problem, controls, status=status, iterations=int(stats.get("iter_count", -1)),
                                   ipopt_status=return_status, objective=float(sol["f"]),

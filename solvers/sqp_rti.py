@@ -284,10 +284,11 @@ class SQPRTI:
     constraints once per structure, others per constraint object as in `solvers.ipopt`);
     `plan` only evaluates, updates values and solves.
 
-    A cold start (the first step; a problem without a warm start, as the closed loop gives
-    after braking; a plan of this planner's that was not "ok"; or a warm start that is not
-    this planner's last plan shifted, as after the closed loop rejected an "ok" plan whose
-    prediction violated the constraints and applied its previous plan instead) starts the
+    A cold start (the first step; a plan of this planner's that was not "ok"; and, with
+    ``after_rejection="applied"`` (the default), a problem without a warm start, as the
+    closed loop gives after braking, or a warm start that is not this planner's last plan
+    shifted, as after the closed loop rejected an "ok" plan whose prediction violated the
+    constraints and applied its previous plan instead) starts the
     real-time iteration from a converged solve, as acados users do: it linearises around
     ``problem.warm_start`` (or zero controls) rolled out, first takes ``cold_iter`` steps
     with the constraints left out, towards the reference (on `overtake` at H = 60 the
@@ -344,9 +345,11 @@ class SQPRTI:
                  of the QP that gave the plan (on a constraint-free step, 0).
     after_rejection: where the iteration goes on after the closed loop rejected the last
                  plan: "applied" (the default) a cold start from the plan applied instead
-                 (the problem's warm start); "own" the real-time iteration from its own last
-                 point and multipliers, as acados' RTI does when its iterate is not reset.
-                 The two differ only after a rejected plan (docs/planners.md).
+                 (the problem's warm start); "own" the warm step (``max_iter`` iterations)
+                 from its own last point shifted, with its multipliers when ``warm_start``,
+                 as acados' RTI goes on when its iterate is not reset. It keeps only the
+                 point of an "ok" plan: after a failed QP it starts cold either way. The
+                 two differ only after a rejected plan (docs/planners.md).
     """
 
     stochastic = False  # no random numbers: one run stands for every seed
@@ -413,6 +416,7 @@ class SQPRTI:
         warm = self._continues(problem, key)
         point = qp.shooting.initial_guess(problem, self._last[1:3] if warm else None)
         y = qp.shift_duals(self._last[3], problem) if warm and self.warm_start else np.zeros(qp.m)
+        self._last = None  # until this step's plan is "ok": a raised step leaves nothing to continue
         counts = {"qp_iterations": 0, "sqp_iterations": 0}
         if self.slack > 0:  # NaN until a QP with slacks is solved
             counts["max_slack"] = float("nan") if qp.n_s else 0.0

@@ -137,7 +137,8 @@ def test_ipopt_starts_from_the_applied_plan_after_its_own_was_rejected():
 def test_ipopt_after_rejection_own_continues_its_own_solution():
     """``after_rejection="own"``: after the closed loop applied something else, the next solve
     still starts from this planner's own solution shifted, multipliers too (a solver that is
-    never reset); its plan differs from the "applied" start's only in where it began."""
+    never reset); "applied" starts cold from the applied plan (the constraint-free solve
+    first). On this convex problem both reach its one optimum."""
     p0 = tracking_problem(H=10, box=1e3, input_weight=0.01)
     own, applied = solvers.make("ipopt", tol=1e-10, after_rejection="own"), solvers.make("ipopt", tol=1e-10)
     plan = own.plan(p0)

@@ -193,18 +193,33 @@ def test_sqp_rti_options():
     assert not solvers.takes("sqp_rti", "ensemble")
 
 
-def test_after_rejection_own_goes_on_with_the_real_time_iteration():
-    """After the closed loop applied something else: "applied" (the default) starts cold from
-    the applied plan; "own" takes the real-time iteration from its own last point (a warm
-    step, one QP), so it is a different step where the plans differ."""
+def test_after_rejection_own_goes_on_with_the_real_time_iteration(monkeypatch):
+    """After the closed loop applied something else (the previous plan shifted, or the brake:
+    no warm start), "applied" (the default) starts cold from what was applied; "own" takes
+    its warm step from its own last point shifted, with its shifted multipliers."""
     p0 = _lq()
-    plans = {}
-    for form in ("applied", "own"):
-        planner = solvers.make("sqp_rti", after_rejection=form, **TIGHT)
-        plan = planner.plan(p0)
-        p1 = dataclasses.replace(_next_problem(p0, plan), warm_start=solvers.shift(np.full_like(plan.controls, 0.3)))
-        plans[form] = planner.plan(p1)
-    assert plans["applied"].info["cold_start"] and not plans["own"].info["cold_start"]
-    assert plans["own"].info["sqp_iterations"] == 1
+    for applied in (np.full((21, 1), 0.3), None):  # a fallback plan, then the brake
+        for form in ("applied", "own"):
+            planner = solvers.make("sqp_rti", after_rejection=form, **TIGHT)
+            plan = planner.plan(p0)
+            last_y = planner._last[3]
+            p1 = dataclasses.replace(_next_problem(p0, plan),
+                                     warm_start=None if applied is None else solvers.shift(applied))
+            starts = []
+            iterate = planner._iterate
+            monkeypatch.setattr(planner, "_iterate", lambda problem, qp, point, y, *a, **k:
+                                starts.append((point, y)) or iterate(problem, qp, point, y, *a, **k))
+            nxt = planner.plan(p1)
+            (states, controls), y = starts[0]
+            if form == "own":
+                assert not nxt.info["cold_start"] and nxt.info["sqp_iterations"] == 1
+                np.testing.assert_allclose(controls, solvers.shift(plan.controls), atol=1e-12)
+                key, qp = planner._qp(p1)
+                np.testing.assert_allclose(y, qp.shift_duals(last_y, p1), atol=1e-12)
+                assert np.abs(y).max() > 0
+            else:
+                assert nxt.info["cold_start"] and not np.any(y)
+                np.testing.assert_allclose(controls, np.zeros((21, 1)) if applied is None else p1.warm_start,
+                                           atol=1e-12)
     with pytest.raises(ValueError, match="after_rejection"):
         solvers.make("sqp_rti", after_rejection=1)
