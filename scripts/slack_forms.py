@@ -8,8 +8,10 @@ the suite runs on the disturbed entry), at the suite's H = 40 and 150 steps.
 
 With ``--own-start`` every form also runs with ``after_rejection="own"`` (rows
 ``<form>+own-start``): after a rejected plan the solver continues its own last solution
-instead of starting from the plan that was applied, and the last column pairs each such row
-with the same form's default start.
+instead of starting from the plan that was applied, and the last columns pair each such row
+with the same form's default start. Only the runs whose default start rejected a plan are run
+that way: on the others the two take the same steps (the planner is passed its own plan
+shifted at every step), and the default start's run stands for both.
 
 Costs and safety only: runs share the cores, so no time is reported. Prints, per entry and
 planner form: the runs, the safe runs (no collision, margin violation or off-road step) and
@@ -53,14 +55,28 @@ def main(argv=None) -> None:
     entries = suite.SUITE if args.families is None else tuple(e for e in suite.SUITE if e.name in args.families.split(","))
     runs = suite.suite_specs(["ipopt", "sqp_rti"], entries, variants=args.variants, seeds=suite.DEFAULT_SEEDS,
                              horizons=horizons, steps=args.steps, plant=args.plant)
-    if args.own_start:
-        runs += [dataclasses.replace(r, spec=dataclasses.replace(r.spec, options=dict(r.spec.options, after_rejection="own")))
-                 for r in runs]
     start, load = time.time(), os.getloadavg()[0]
     with ResultsStore(args.store) as store:
         run_sweep([r.spec for r in runs], store, workers=args.workers, progress=True)
         rows = {r["key"]: r for r in store.runs()}
-    print(f"{len(runs)} runs; wall {time.time() - start:.0f} s; load {load:.2f} before, {os.getloadavg()[0]:.2f} after; "
+        copied = set()
+        if args.own_start:
+            # a run without a rejected plan passes the planner its own plan shifted at every
+            # step, so "own" takes the same steps there (tests/test_sqp_rti.py): only the runs
+            # whose default start rejected a plan are run again, the others stand for both
+            own = [dataclasses.replace(r, spec=dataclasses.replace(r.spec, options=dict(r.spec.options,
+                                                                                         after_rejection="own")))
+                   for r in runs]
+            rerun = [o for o, r in zip(own, runs) if rows[r.spec.key]["failures"] > 0]
+            run_sweep([r.spec for r in rerun], store, workers=args.workers, progress=True)
+            rows = {r["key"]: r for r in store.runs()}
+            for o, r in zip(own, runs):
+                if rows[r.spec.key]["failures"] == 0:
+                    rows[o.spec.key], copied = rows[r.spec.key], copied | {o.spec.key}
+            runs += own
+    if copied:
+        print(f"{len(copied)} own-start runs not run: their default start rejected no plan, so they stand for both")
+    print(f"{len(runs) - len(copied)} runs; wall {time.time() - start:.0f} s; load {load:.2f} before, {os.getloadavg()[0]:.2f} after; "
           f"code {rows[runs[0].spec.key]['config']['code'][:12]}; machine {rows[runs[0].spec.key]['machine']}")
     groups: dict = {}
     for r in runs:

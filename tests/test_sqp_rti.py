@@ -160,6 +160,16 @@ def test_sqp_rti_closed_loop_overtake(H, overtake):
     assert cold["cold_start"] and cold["cold_step"] < 1e-6 and 4 < cold["sqp_iterations"] <= 3 + 10
 
 
+def test_after_rejection_changes_nothing_on_a_run_without_a_rejected_plan(overtake):
+    """Without a rejected plan the closed loop passes the planner its own plan shifted at every
+    step, so "own" takes the same steps: scripts/slack_forms.py --own-start runs the own-start
+    form only where the default start rejected a plan."""
+    eps = [enkmp.closed_loop(overtake, solvers.make("sqp_rti", after_rejection=form), steps=30, horizon=40)
+           for form in ("applied", "own")]
+    assert all(enkmp.metrics.summarize(ep)["failures"] == 0 for ep in eps)
+    np.testing.assert_array_equal(eps[0].controls, eps[1].controls)
+
+
 def test_sqp_rti_closed_loop_cut_in_does_not_brake_off_the_road():
     # before the converged cold start: at H = 40 a rejected plan at step 34 led to a brake at
     # step 38, and from there on every cold QP failed (primal infeasible or at its iteration
