@@ -108,12 +108,14 @@ def test_plans_on_overtake(name, overtake):
     assert np.all(plan.controls >= problem.u_min - 1e-9) and np.all(plan.controls <= problem.u_max + 1e-9)
 
 
-# Algorithm 1 and the particle smoother at their tuned settings (N = 100, seed 1) have 9 of
-# 40 plans rejected here, for predicted violations of the soft lateral-acceleration and road
-# barriers (their rates are projected like the sampling planners'); the particle planner also
-# stops and backs the car. Issue 23. strict: the test fails the day they pass, so this must go.
+# Algorithm 1 at its tuned settings (N = 100, seed 1) has 9 of 40 plans rejected here, for
+# predicted violations of the soft lateral-acceleration and road barriers (its rates are
+# projected like the sampling planners'). The particle smoother at its code defaults (its
+# tuned settings since a7af032) has 4 rejected (9 with the previous record), stops and backs
+# the car (-4.8 m/s) and applies an acceleration step of 5 m/s^2, past the jerk limit.
+# Issue 23. strict: the test fails the day they pass, so this must go.
 COMFORT_FAILS = {"enks": "9 of 40 plans rejected: the soft barriers leave predicted violations (issue 23)",
-                 "particle": "9 of 40 plans rejected, and it stops and backs the car"}
+                 "particle": "it stops and backs the car, with an applied acceleration step of 5 m/s^2"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=COMFORT_FAILS[n], strict=True))

@@ -316,3 +316,25 @@ def test_the_suite_runs_a_suite_tuned_record_as_a_row_of_its_own(tmp_path, monke
     finally:
         monkeypatch.undo()
         _clear_tuned_caches()
+
+
+def test_rescore_point_scores_a_point_on_the_records_own_episodes(tmp_path, capsys):
+    """scripts/rescore_point.py gives a record's trial its recorded scores on the search's
+    episodes and on the re-score's (the same variants, seeds, steps, H and N)."""
+    import importlib.util
+    from pathlib import Path
+
+    record = tuning.tune("random_shooting", trials=2, seed=5, **SMALL)
+    path = tmp_path / "record.json"
+    path.write_text(json.dumps(record))
+    trial = record["rescore"]["candidates"][0]
+    spec = importlib.util.spec_from_file_location("rescore_point", Path(__file__).parents[1] / "scripts" / "rescore_point.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    script.main([str(path)] + [a for k, v in trial["options"].items() for a in ("-o", f"{k}={v!r}")])
+    out = capsys.readouterr().out.splitlines()
+    search = next(h for h in record["history"] if h["trial"] == trial["trial"])
+    searched = next(line for line in out if line.startswith("search:"))
+    assert f"cost {search['cost']:,.1f}, {search['unsafe']} unsafe" in searched
+    rescored = next(line for line in out if line.startswith("re-score:"))
+    assert f"cost {trial['cost']:,.1f}, {trial['unsafe']} unsafe" in rescored
