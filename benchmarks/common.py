@@ -40,3 +40,18 @@ def warm_step_problem(planner, horizon: int, scenario_name: str = "overtake"):
         planner.prepare(problem)
     previous = planner.plan(problem)
     return sc, next_step_problem(sc, problem, previous), previous
+
+
+def provenance_line(load_before: float) -> str:
+    """The line a timing benchmark ends with, so that its numbers name their run: the machine,
+    the code digest, the numerical libraries, the threads it was pinned to and the machine's
+    1-minute load before and after (a figure is "alone" only where both stay near one job)."""
+    import os
+
+    from enkmp.provenance import code_digest, library_versions, machine
+    from enkmp.threads import current
+
+    libraries = ", ".join(f"{k} {v}" for k, v in library_versions().items() if k in ("numpy", "torch", "pytorch_mppi"))
+    threads = ", ".join(f"{k} {v}" for k, v in sorted(current().items()))
+    return (f"# {machine()}; code {code_digest()[:12]}; {libraries}; threads: {threads}; "
+            f"1-minute load {load_before:.2f} before, {os.getloadavg()[0]:.2f} after")

@@ -13,12 +13,13 @@ Target (issue 11): ratio <= 1.25 at N = 200, H = 60 in float64. Times are median
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 
 import solvers
-from benchmarks.common import warm_step_problem
+from benchmarks.common import provenance_line, warm_step_problem
 from enkmp.threads import pin
 
 PAPER_S = {(50, 40): 0.158, (100, 40): 0.242, (200, 40): 0.366, (50, 60): 0.250, (100, 60): 0.385, (200, 60): 0.561}
@@ -75,6 +76,7 @@ def main(argv=None):
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     parser.add_argument("--options", default="", help="further enks options, e.g. passes=2")
     args = parser.parse_args(argv)
+    load_before = os.getloadavg()[0]
     pin(1)  # one BLAS/torch thread, as every enkmp run
     options = parse_options(args.options)
     rng = np.random.default_rng(0)
@@ -89,6 +91,7 @@ def main(argv=None):
             model = planner._model(problem.model)
             step, base = paired_medians(lambda: planner.plan(problem), floor(model, problem.x0, N, H, rng), args.repeat)
             print(f"{N:>4} {H:>3} {step * 1e3:>15.2f} {base * 1e3:>11.2f} {step / base:>6.2f} {PAPER_S[(N, H)] * 1e3:>11.0f}")
+    print(provenance_line(load_before))
 
 
 if __name__ == "__main__":

@@ -16,9 +16,10 @@ N = 200, H = 40, float64). Run:
 from __future__ import annotations
 
 import argparse
+import os
 
 import solvers
-from benchmarks.common import warm_step_problem
+from benchmarks.common import provenance_line, warm_step_problem
 from benchmarks.enks_overhead import paired_medians, parse_options
 from enkmp.threads import pin
 
@@ -36,6 +37,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--options", type=parse_options, default={}, help="EnKS options, e.g. scheme=iterative")
     args = parser.parse_args(argv)
+    load_before = os.getloadavg()[0]
     pin(args.threads)
     print(f"{'N':>4} {'H':>3} {'EnKS (ms)':>10} {'MPPI (ms)':>10} {'EnKS/MPPI':>10}  "
           f"[{args.dtype}, {args.threads} thread(s), EnKS options {args.options or 'tuned'}]")
@@ -52,6 +54,7 @@ def main(argv=None):
             enks, mppi = paired_medians(lambda: planners[0].plan(problems[0]), lambda: planners[1].plan(problems[1]),
                                         args.repeat)
             print(f"{N:>4} {H:>3} {enks * 1e3:>10.2f} {mppi * 1e3:>10.2f} {enks / mppi:>10.2f}")
+    print(provenance_line(load_before))
 
 
 if __name__ == "__main__":

@@ -54,12 +54,22 @@ def test_closed_loop_benchmarks_track_numbers(bench):
         b.setup("ipopt", "40", "100")
 
 
+def _assert_names_its_run(line):
+    """A timing benchmark's last line names the machine, the code, the libraries, the threads
+    and the load (benchmarks.common.provenance_line)."""
+    from enkmp.provenance import code_digest, machine
+
+    assert line.startswith("# " + machine()) and code_digest()[:12] in line
+    assert "torch" in line and "threads: " in line and "load" in line and "before" in line and "after" in line
+
+
 def test_overhead_script_runs(capsys):
     from benchmarks import enks_overhead
 
     enks_overhead.main(["--repeat", "1"])
     out = capsys.readouterr().out
-    assert "ratio" in out and len(out.strip().splitlines()) == 7
+    assert "ratio" in out and len(out.strip().splitlines()) == 8
+    _assert_names_its_run(out.strip().splitlines()[-1])
 
 
 def test_enks_vs_mppi_script_runs(capsys):
@@ -67,7 +77,8 @@ def test_enks_vs_mppi_script_runs(capsys):
 
     enks_vs_mppi.main(["--repeat", "1", "--ensembles", "20", "--horizons", "10"])
     lines = capsys.readouterr().out.strip().splitlines()
-    assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 2
+    assert "EnKS/MPPI" in lines[0] and "float64" in lines[0] and len(lines) == 3
+    _assert_names_its_run(lines.pop())
     n, h, enks, mppi, ratio = lines[1].split()
     assert (n, h) == ("20", "10") and float(ratio) == pytest.approx(float(enks) / float(mppi), rel=0.02, abs=0.01)  # both printed to 2 decimals
     assert "tuned" in lines[0]
