@@ -214,9 +214,12 @@ def test_the_backward_rate_term_matters_when_the_kernel_is_wide(limited, monkeyp
     only the rate term in the pairwise factor keeps the smoothed controls within the
     limits: measured -0.13, -0.13, -0.27, -0.04 with it (seeds 0-3, N = 200), 0.52, -0.11,
     -0.19, 0.19 with the kernel alone. (With the tuned narrow kernel the pass traces each
-    particle's ancestry and the forward weights carry the rate term.)"""
+    particle's ancestry and the forward weights carry the rate term.) The barrier is pinned to
+    the one this was measured with, the particle planner's record before a7af032 (beta 2.05,
+    r_eta 0.0091): at its code defaults, tuned since, the kernel alone left 0.04 at seed 0."""
     def plan():
-        planner = solvers.make("particle", horizon=H, ensemble=200, kernel_width=1.0)
+        planner = solvers.make("particle", horizon=H, ensemble=200, kernel_width=1.0, beta=2.049556711852902,
+                               r_eta=0.009056622835549632)
         planner.reset(0)
         return planner.plan(limited)
 
