@@ -1,0 +1,22 @@
+"""Ipopt's runs of the own-start comparison that rejected a plan with the default start, run
+again with the default start into a fresh store: the noise floor under the 1 s CPU cap."""
+import sys
+from enkmp import suite
+from enkmp.store import ResultsStore
+from enkmp.sweep import run_sweep
+from enkmp.threads import pin
+pin(1)
+runs = suite.suite_specs(["ipopt"], suite.SUITE, variants=2, seeds=suite.DEFAULT_SEEDS, horizons=(40,), steps=150,
+                         plant="single_track")
+with ResultsStore("/work/runs/ownstart.db") as st:
+    old = {r["key"]: r for r in st.runs()}
+todo = [r for r in runs if old[r.spec.key]["failures"] > 0]
+print(len(todo), "runs")
+with ResultsStore("/work/runs/ownstart_repeat.db") as st:
+    run_sweep([r.spec for r in todo], st, workers=1, progress=True)
+    new = {r["key"]: r for r in st.runs()}
+for r in todo:
+    a, b = old[r.spec.key], new[r.spec.key]
+    print(r.entry, r.variant, suite.planner_label(r.spec.planner, r.spec.options),
+          "rejected", a["failures"], "->", b["failures"], "cost ratio %.3f" % (b["total_cost"] / a["total_cost"]),
+          "concurrent", a["concurrent"], b["concurrent"])
