@@ -44,7 +44,8 @@ def warm_step_problem(planner, horizon: int, scenario_name: str = "overtake"):
 
 def provenance_line(load_before: float) -> str:
     """The line a timing benchmark ends with, so that its numbers name their run: the machine,
-    the code digest, the numerical libraries, the threads it was pinned to and the machine's
+    the code digest (`enkmp.provenance.code_digest`: solvers, scenarios and enkmp, not
+    benchmarks/ itself), the numerical libraries, the threads in force and the machine's
     1-minute load before and after (a figure is "alone" only where both stay near one job)."""
     import os
 

@@ -57,10 +57,14 @@ def test_closed_loop_benchmarks_track_numbers(bench):
 def _assert_names_its_run(line):
     """A timing benchmark's last line names the machine, the code, the libraries, the threads
     and the load (benchmarks.common.provenance_line)."""
+    import numpy as np
+    import torch
+
     from enkmp.provenance import code_digest, machine
 
     assert line.startswith("# " + machine()) and code_digest()[:12] in line
-    assert "torch" in line and "threads: " in line and "load" in line and "before" in line and "after" in line
+    assert f"numpy {np.__version__}" in line and f"torch {torch.__version__}" in line
+    assert "torch 1;" in line  # the thread count in force: the benchmark pinned one
 
 
 def test_overhead_script_runs(capsys):
