@@ -291,14 +291,18 @@ class Shooting:
         return problem.rollout(controls), controls
 
     @staticmethod
-    def continues(problem: Problem, controls: np.ndarray | None) -> bool:
+    def continues(problem: Problem, controls: np.ndarray | None, after_rejection: str = "applied") -> bool:
         """Whether `problem` continues the plan `controls` (H+1, nu) of the last solve: its
         warm start is that plan (clipped to the bounds) shifted, as the closed loop passes
         it when the plan was applied. After a fallback it passes the previous applied plan
-        shifted (or none, after the brake): a planner with ``after_rejection="applied"`` (the
-        default) then starts from what was applied, not from its own rejected solution and
-        its multipliers."""
-        if controls is None or problem.warm_start is None:
+        shifted (or none, after the brake): with `after_rejection` "applied" (the default) a
+        planner then starts from what was applied, not from its own rejected solution and its
+        multipliers; with "own" it continues its own plan whatever the warm start."""
+        if controls is None:
+            return False
+        if after_rejection == "own":
+            return True
+        if problem.warm_start is None:
             return False
         expected = shift(np.clip(controls, problem.u_min, problem.u_max))
         return expected.shape == problem.warm_start.shape and np.allclose(problem.warm_start, expected, rtol=0,
@@ -688,8 +692,8 @@ class Ipopt:
     def _continuing(self, problem: Problem, key, sh) -> bool:
         """Whether this solve continues the last one: its plan was applied
         (`Shooting.continues`), or ``after_rejection="own"`` continues it whatever was applied."""
-        return (self._last is not None and self._last[0] == key
-                and (self.after_rejection == "own" or sh.continues(problem, self._last[2])))
+        return self._last is not None and self._last[0] == key and sh.continues(problem, self._last[2],
+                                                                               self.after_rejection)
 
     def start(self, problem: Problem, key, nlp: _NLP) -> dict:
         """The initial point of the solve of `problem`: x0, and with ``dual_warm_start``

@@ -408,8 +408,8 @@ class SQPRTI:
         """Whether `problem` continues this planner's last plan: the same structure, and a
         warm start that is that plan shifted (`Shooting.continues`), or any warm start with
         ``after_rejection="own"``."""
-        return (self._last is not None and self._last[0] == key
-                and (self.after_rejection == "own" or Shooting.continues(problem, self._last[2])))
+        return self._last is not None and self._last[0] == key and Shooting.continues(problem, self._last[2],
+                                                                                     self.after_rejection)
 
     def plan(self, problem: Problem) -> Plan:
         key, qp = self._qp(problem)
