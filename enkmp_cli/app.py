@@ -221,7 +221,7 @@ def cmd_compare(args) -> int:
     if "ipopt" in args.planners and "enks" in args.planners:
         written += _figures(args, ["fig1_trajectories", "fig2_controls", "fig3_cost", "uncertainty"],
                             ensemble=max(args.ensembles), **figure_grid)
-    written += _figures(args, ["pareto"], **grid)
+    written += _figures(args, ["pareto"], seeds=tuple(range(args.seeds)), **grid)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

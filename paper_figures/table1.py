@@ -77,7 +77,7 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
             if all(c > 0 for _, c in pairs):
                 change = _interval([100 * (c / c_ref - 1) for c, c_ref in pairs])
         table.append({
-            "horizon": H, "method": label(rs[0]), "seeds": len(rs), "stochastic": solvers.stochastic(rs[0]["config"]["planner"]),
+            "horizon": H, "method": label(rs[0]), "ensemble": rs[0]["ensemble"], "seeds": len(rs), "stochastic": solvers.stochastic(rs[0]["config"]["planner"]),
             "total_cost": _interval([r["total_cost"] for r in rs]), "cost_change": change,
             "failures": _interval([r["failures"] for r in rs]),
             "collisions": sum(r["collisions"] for r in rs), "margin_violations": sum(r["margin_violations"] for r in rs),

@@ -59,9 +59,16 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     for i in range(obstacles.shape[1]):
         ax.plot(obstacles[:, i, 0], obstacles[:, i, 1], ":", color=OV_COLOURS[i % 4], label=f"obstacle vehicle {i + 1}")
     pts = np.concatenate([mean[:, :2], obstacles[..., :2].reshape(-1, 2)])
-    ax.set_xlim(pts[:, 0].min() - 10, pts[:, 0].max() + 10)
-    ax.set_ylim(pts[:, 1].min() - 10, pts[:, 1].max() + 10)
+    # a window of the panel's shape (about 2 : 1) around the plan and the obstacles, so that
+    # equal axes fill the panel instead of shrinking it to the points' own shape
+    (x0, y0), (x1, y1) = pts.min(axis=0) - 10, pts.max(axis=0) + 10
+    half_h = max(y1 - y0, (x1 - x0) / 2.0) / 2.0
+    cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    ax.set_xlim(cx - 2.0 * half_h, cx + 2.0 * half_h)
+    ax.set_ylim(cy - half_h, cy + half_h)
     ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
     ax.set_title(f"EnKS plan at step {k} (N = {ensemble}, H = {horizon})")
     ax.legend(fontsize=7)
     t = np.arange(horizon + 1) * sc.dt

@@ -61,6 +61,27 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
     assert "seeds 0, 1" in text and "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
+def test_pareto_points_are_table1s_rows(store):
+    """Over two seeds the cost point is the mean of the seeds' runs with its bootstrap
+    interval, the time is seed 0's; a deterministic planner is one run with no bar."""
+    import numpy as np
+
+    from enkmp.suite import bootstrap_interval
+    from paper_figures import pareto
+
+    data = pareto.points(store, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1), **GRID)
+    runs = store.runs(steps=5, horizon=10)
+    enks = sorted((r for r in runs if r["planner"] == "enks[ensemble=20]"), key=lambda r: r["seed"])
+    costs = [r["total_cost"] for r in enks]
+    assert len(costs) == 2 and costs[0] != costs[1]
+    (N, t, mean, lo, hi), = data[10]["EnKS"]
+    assert N == 20 and mean == np.mean(costs) and (lo, hi) == bootstrap_interval(costs, np.mean)
+    assert t == 1e3 * enks[0]["mean_solve_time_s"]
+    ipopt = next(r for r in runs if r["planner"] == "ipopt")
+    assert data[10]["Optimization (Ipopt)"] == [(None, 1e3 * ipopt["mean_solve_time_s"], ipopt["total_cost"],
+                                                ipopt["total_cost"], ipopt["total_cost"])]
+
+
 def test_cli_compare_and_figures(tmp_path):
     db, out = tmp_path / "c.db", tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "enkmp", "compare", "--steps", "4", "--horizons", "10", "--ensembles",
