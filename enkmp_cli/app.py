@@ -229,7 +229,9 @@ def cmd_compare(args) -> int:
 def cmd_figures(args) -> int:
     import paper_figures
 
-    written = _figures(args, args.names or list(paper_figures.FIGURES))
+    # table1 and pareto over seeds 0..S-1 (every stochastic planner's; the deterministic ones
+    # once), as `compare --seeds S` drew them; the other figures draw one run (seed 0)
+    written = _figures(args, args.names or list(paper_figures.FIGURES), seeds=tuple(range(args.seeds)))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
@@ -292,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--db", default="results.db")
     fig.add_argument("--out", default="out/figures")
     fig.add_argument("--workers", type=positive_int, default=1)
+    fig.add_argument("--seeds", type=positive_int, default=1,
+                     help="table1 and pareto: seeds 0..S-1 per stochastic cell, as `compare --seeds S` (default 1)")
     fig.add_argument("--quiet", action="store_true")
     _add_threads(fig)
     fig.set_defaults(func=cmd_figures)

@@ -99,11 +99,23 @@ def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
         timing = f"times from runs timed alone (one worker, load average <= {LOAD_ALONE:g})"
     if timed is not records:
         timing += f", seed {one((r['seed'] for r in timed), 'seeds')}"
+    walls = [r.get("wall_time_s") for r in records]
+    # what the table cost to make: every run's own wall time, summed (not the sweep's elapsed
+    # time, which depends on the workers and on what was reused from the store)
+    spent = "" if any(w is None for w in walls) else f"{_duration(sum(walls))} of runs summed over {len(walls)}; "
     return (f"{one((r['steps'] for r in records), 'steps')} steps of {one((r['scenario'] for r in records), 'scenarios')}, "
-            f"seeds {_seeds(records)}; {settings}; "
+            f"seeds {_seeds(records)}; {spent}{settings}; "
             f"{one((r['threads'] for r in records), 'threads')} thread(s) per run; {one(dtypes, 'dtypes')}; "
             f"{timing}; machine: {one((r['machine'] for r in records), 'machines')}; "
             f"code sha256 {one((r['config']['code'][:12] for r in records), 'code')}")
+
+
+def _duration(seconds: float) -> str:
+    """'2 h 05 min', '13 min', '42 s'."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes = int(round(seconds / 60))
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
 
 
 def _seeds(records: list[dict]) -> str:

@@ -8,6 +8,7 @@ order of N.
 """
 from __future__ import annotations
 
+from enkmp.store import timed_alone
 from paper_figures.common import PAPER_HORIZONS, ensure, pyplot, save, run_main
 from paper_figures.table1 import rows, specs
 
@@ -15,18 +16,20 @@ from paper_figures.table1 import rows, specs
 def points(store, steps: int = 500, workers: int = 1, progress: bool = True, horizons=PAPER_HORIZONS,
            seeds=(0,), **grid) -> dict:
     """{H: {method: [(N, mean step in ms, mean cost, lo, hi), ...] in order of N}}: Table I's
-    rows over `seeds` (running what is missing; the first seed's runs re-timed alone)."""
+    rows over `seeds` (running what is missing; the first seed's runs re-timed alone where
+    they were not), and under "not_alone" how many of the times shown are still not alone."""
     every = specs(steps, horizons=horizons, seeds=tuple(seeds), **grid)
     timed = [s for s in every if s.seed == seeds[0]]
     records = ensure(store, every, workers, progress, timed=timed)
     by_key = {r["key"]: r for r in records}
     out: dict = {H: {} for H in horizons}
+    out["not_alone"] = sum(not timed_alone(by_key[s.key]) for s in timed)  # times taken beside other work
     for row in rows(records, [by_key[s.key] for s in timed]):
         method = row["method"].split(" (N =")[0]  # one line per method, its N as labels
         mean, lo, hi = row["total_cost"]
         out[row["horizon"]].setdefault(method, []).append((row["ensemble"], 1e3 * row["time_s"], mean, lo, hi))
-    for by_method in out.values():
-        for pts in by_method.values():
+    for H in horizons:
+        for pts in out[H].values():
             pts.sort(key=lambda p: p[0] or 0)
     return out
 
@@ -56,7 +59,8 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
     seeds = tuple(seeds)
     named = f"{seeds[0]}-{seeds[-1]}" if seeds == tuple(range(seeds[0], seeds[0] + len(seeds))) else ", ".join(map(str, seeds))
     over = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean [95 % interval] over seeds {named}"
-    fig.suptitle(f"Cost against compute: lower left is better\n(cost: {over}; time: seed {seeds[0]}, timed alone)",
+    alone = "timed alone" if not data["not_alone"] else f"{data['not_alone']} TIMES NOT TIMED ALONE"
+    fig.suptitle(f"Cost against compute: lower left is better\n(cost: {over}; time: seed {seeds[0]}, {alone})",
                  fontsize=10)
     return save(fig, out, "pareto")
 

@@ -62,24 +62,75 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
 
 
 def test_pareto_points_are_table1s_rows(store):
-    """Over two seeds the cost point is the mean of the seeds' runs with its bootstrap
-    interval, the time is seed 0's; a deterministic planner is one run with no bar."""
+    """Over four seeds (with two or three a 95 % percentile interval of the mean is the min and
+    max, so a min-max range would pass) the cost point is the
+    mean of the seeds' runs with its bootstrap interval, the time is seed 0's; a deterministic
+    planner is one run with no bar; the count of times not taken alone comes from the store."""
     import numpy as np
 
+    from enkmp.store import timed_alone
     from enkmp.suite import bootstrap_interval
     from paper_figures import pareto
 
-    data = pareto.points(store, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1), **GRID)
+    data = pareto.points(store, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1, 2, 3), **GRID)
     runs = store.runs(steps=5, horizon=10)
     enks = sorted((r for r in runs if r["planner"] == "enks[ensemble=20]"), key=lambda r: r["seed"])
     costs = [r["total_cost"] for r in enks]
-    assert len(costs) == 2 and costs[0] != costs[1]
+    assert len(costs) == 4 and len(set(costs)) == 4
     (N, t, mean, lo, hi), = data[10]["EnKS"]
     assert N == 20 and mean == np.mean(costs) and (lo, hi) == bootstrap_interval(costs, np.mean)
+    assert min(costs) <= lo < hi <= max(costs) and (lo, hi) != (min(costs), max(costs))
     assert t == 1e3 * enks[0]["mean_solve_time_s"]
     ipopt = next(r for r in runs if r["planner"] == "ipopt")
     assert data[10]["Optimization (Ipopt)"] == [(None, 1e3 * ipopt["mean_solve_time_s"], ipopt["total_cost"],
                                                 ipopt["total_cost"], ipopt["total_cost"])]
+    assert data["not_alone"] == sum(not timed_alone(r) for r in (ipopt, enks[0]))
+
+
+@pytest.mark.parametrize("load, not_alone", [(0.5, 0), (3.0, 1)])
+def test_pareto_counts_the_times_not_taken_alone(load, not_alone, tmp_path, monkeypatch):
+    import os
+
+    from paper_figures import pareto
+
+    monkeypatch.setattr(os, "getloadavg", lambda: (load, load, load))
+    with ResultsStore(tmp_path / "r.db") as s:
+        data = pareto.points(s, steps=3, progress=False, planners=("ieks",), **GRID)
+    assert data["not_alone"] == not_alone and list(data[10]) == ["IEKS (Gauss-Newton smoother)"]
+
+
+def test_the_footer_sums_the_runs_wall_time(tmp_path):
+    from paper_figures.common import conditions, ensure, spec
+
+    with ResultsStore(tmp_path / "r.db") as s:
+        runs = ensure(s, [spec("ieks", 10, None, 3, seed=0), spec("mppi", 10, 20, 3, seed=1)], progress=False)
+    assert len(runs) == 2 and "of runs summed over 2;" in conditions(runs)
+    assert "1 h 10 min of runs summed over 2;" in conditions([dict(r, wall_time_s=w) for r, w in zip(runs, (1800.0, 2400.0))])
+    assert "40 s of runs summed" in conditions([dict(r, wall_time_s=20.0) for r in runs])
+    assert "of runs summed" not in conditions([runs[0], dict(runs[1], wall_time_s=None)])  # an older store's row
+
+
+@pytest.mark.parametrize("command", ["compare", "figures"])
+def test_seeds_reach_the_pareto_figure(command, tmp_path, monkeypatch):
+    """`compare --seeds S` and `figures --seeds S` draw the cost-against-time figure over
+    seeds 0..S-1, as the table."""
+    from enkmp_cli import main
+    from paper_figures import pareto
+
+    seen = []
+
+    def make(store, out, steps=500, workers=1, progress=True, seeds=(0,), **grid):
+        seen.append(tuple(seeds))
+        return []
+
+    monkeypatch.setattr(pareto, "make", make)
+    args = ["--steps", "3", "--seeds", "2", "--db", str(tmp_path / "r.db"), "--out", str(tmp_path), "--quiet"]
+    if command == "compare":
+        args += ["--horizons", "10", "--ensembles", "20", "--planners", "ieks,mppi"]
+    else:
+        args = ["pareto"] + args
+    assert main([command, *args]) == 0
+    assert seen == [(0, 1)]
 
 
 def test_cli_compare_and_figures(tmp_path):
