@@ -67,6 +67,8 @@ def label(record: dict) -> str:
             extras.append(f"relaxation {options['relaxation']:g}")
         if options.get("localisation", "none") != "none":
             extras.append(f"{options['localisation']} localisation")
+        if options.get("draw_correlation"):
+            extras.append(f"draws correlated {options['draw_correlation']:g}")
         name = "IES-LM, " + ", ".join(extras)
     return name if N is None else f"{name} (N = {N})"
 

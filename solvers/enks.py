@@ -37,6 +37,28 @@ def ensemble_update(Z: np.ndarray, predicted: np.ndarray, observation: np.ndarra
     Z += (observation - predicted) @ _solve(A.T @ A, A.T @ Z, A.shape[0])
 
 
+def _correlated(white: np.ndarray, rho: float) -> np.ndarray:
+    """Standard normal draws (N, T, nu) made a stationary AR(1) along axis 1, z_0 = w_0 and
+    z_t = rho z_{t-1} + sqrt(1 - rho^2) w_t: unit variance at every t, correlation rho^|t-s|
+    between steps t and s. rho = 0 returns the draws themselves."""
+    if rho == 0.0:
+        return white
+    out = np.empty_like(white)
+    out[:, 0] = white[:, 0]
+    gain = np.sqrt(1.0 - rho * rho)
+    for t in range(1, white.shape[1]):
+        out[:, t] = rho * out[:, t - 1] + gain * white[:, t]
+    return out
+
+
+def _inverse_root(M: np.ndarray, floor: float) -> np.ndarray:
+    """M^{-1/2} of a symmetric M = P + G'G whose eigenvalues are at least `floor`, P's
+    smallest (Weyl: adding G'G >= 0 lowers none). Round-off with a large G'G (a stiff barrier)
+    puts some below it, even below zero, where the root would be NaN: they are raised to it."""
+    lam, vec = np.linalg.eigh(M)
+    return (vec / np.sqrt(np.maximum(lam, floor))) @ vec.T
+
+
 SCHEMES = ("sequential", "iterative")
 LOCALISATIONS = ("none", "causal")
 ITERATIONS = 3  # the iterative scheme's default K
@@ -105,6 +127,11 @@ class EnKS:
                        Algorithm 1: its rows say ``scheme=iterative``.
     iterations:        K >= 1, the iterative scheme's iterations (default 3); refused with
                        the sequential scheme, where it would change nothing.
+    cold_iterations:   the iterative scheme's iterations for a plan with no warm start (the
+                       first plan, and each after the closed loop fell back to the brake),
+                       where the iterate starts from zero controls far from the optimum;
+                       None: `iterations`. The other plans start from the previous plan
+                       shifted and keep K.
     relaxation:        g in [0, 1], the iterative scheme's relaxation of each transform to the
                        prior's anomalies (RTPP, Zhang, Snyder and Sun, MWR 2004): T = (1 - g)
                        T_post + g I, so the spread stays at least g times the prior's; 0: the
@@ -114,6 +141,13 @@ class EnKS:
                        the residuals of step t regressed on u_0..u_t alone, `_causal_regression`,
                        and the step taken in every control's coordinates, so that it may leave
                        the draws' span when N - 1 < n).
+    draw_correlation:  rho in [0, 1), the iterative scheme's: the draws' correlation from one
+                       step of the horizon to the next (each control a stationary AR(1) along
+                       the horizon, so every control's marginal is still the prior's). The draws
+                       only span the subspace the steps search, the prior in J is the exact one,
+                       so this changes where an ensemble with N - 1 < n looks (smooth control
+                       corrections, as the coloured noise of iCEM, Pinneri et al., CoRL 2020),
+                       not the objective. 0: independent draws, the prior's own.
     dtype:             "float64" or "float32" (the model is cast when it offers ``astype``).
     return_covariance: put the smoothed trajectory covariance (eq. 24b) and each step's
                        prediction covariance (eq. 18b) into ``Plan.info``.
@@ -124,8 +158,9 @@ class EnKS:
 
     def __init__(self, ensemble: int = 200, alpha: float = 1.0, beta: float = 20.0, r_eta: float = 0.01,
                  init_spread: float = 1.0, bound_barrier: bool = True, passes: int = 1, fixed_draws: bool = False,
-                 scheme: str = "sequential", iterations: int | None = None, relaxation: float = 0.0,
-                 localisation: str = "none",
+                 scheme: str = "sequential", iterations: int | None = None, cold_iterations: int | None = None,
+                 relaxation: float = 0.0,
+                 localisation: str = "none", draw_correlation: float = 0.0,
                  dtype: str = "float64",
                  return_covariance: bool = False):
         check_integer("enks", "ensemble", ensemble, 2)
@@ -133,17 +168,24 @@ class EnKS:
         if scheme not in SCHEMES:
             raise ValueError(f"enks: scheme must be one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
         if scheme == "sequential":
-            for key, value, default in (("iterations", iterations, None), ("relaxation", relaxation, 0.0),
-                                        ("localisation", localisation, "none")):
+            for key, value, default in (("iterations", iterations, None), ("cold_iterations", cold_iterations, None),
+                                        ("relaxation", relaxation, 0.0),
+                                        ("localisation", localisation, "none"), ("draw_correlation", draw_correlation, 0.0)):
                 if value != default:
                     raise ValueError(f"enks: {key}={value!r} is the iterative scheme's; the sequential "
                                      "scheme (Algorithm 1) takes passes")
         else:
             iterations = ITERATIONS if iterations is None else iterations
             check_integer("enks", "iterations", iterations, 1)
+            if cold_iterations is not None:
+                check_integer("enks", "cold_iterations", cold_iterations, 1)
+                cold_iterations = None if int(cold_iterations) == int(iterations) else int(cold_iterations)
             check_number("enks", "relaxation", relaxation, strict=False)
             if not 0.0 <= relaxation <= 1.0:
                 raise ValueError(f"enks: relaxation must be in [0, 1], got {relaxation!r}")
+            check_number("enks", "draw_correlation", draw_correlation, strict=False)
+            if not 0.0 <= draw_correlation < 1.0:
+                raise ValueError(f"enks: draw_correlation must be in [0, 1), got {draw_correlation!r}")
             if localisation not in LOCALISATIONS:
                 raise ValueError(f"enks: localisation must be one of {', '.join(map(repr, LOCALISATIONS))}, "
                                  f"got {localisation!r}")
@@ -159,23 +201,29 @@ class EnKS:
         self.init_spread, self.bound_barrier = float(init_spread), check_flag("enks", "bound_barrier", bound_barrier)
         self.passes, self.dtype = int(passes), dtype
         self.scheme, self.iterations = scheme, None if iterations is None else int(iterations)
+        self.cold_iterations = cold_iterations
         self.relaxation, self.localisation = float(relaxation), localisation
+        self.draw_correlation = float(draw_correlation)
         self.return_covariance = check_flag("enks", "return_covariance", return_covariance)
         self.fixed_draws = check_flag("enks", "fixed_draws", fixed_draws)
         self.name = stable_name("enks", EnKS, ("ensemble",), ensemble=self.ensemble, alpha=self.alpha, beta=self.beta,
                                 r_eta=self.r_eta, init_spread=self.init_spread, bound_barrier=self.bound_barrier,
                                 passes=self.passes, fixed_draws=self.fixed_draws, scheme=self.scheme,
-                                iterations=self.iterations, relaxation=self.relaxation,
-                                localisation=self.localisation, dtype=self.dtype)
+                                iterations=self.iterations, cold_iterations=self.cold_iterations,
+                                relaxation=self.relaxation,
+                                localisation=self.localisation, draw_correlation=self.draw_correlation,
+                                dtype=self.dtype)
         self._models = {}
         self.reset(0)
 
     @staticmethod
     def key_options(options: dict) -> dict:
         """One spelling for a results key: the iterative scheme's default iterations spelled
-        out or left as None run the same."""
+        out or left as None run the same, and so do cold_iterations equal to them or None."""
         if options.get("scheme") == "iterative" and options.get("iterations") is None:
             options["iterations"] = ITERATIONS
+        if options.get("cold_iterations") is not None and options.get("cold_iterations") == options.get("iterations"):
+            options["cold_iterations"] = None
         return options
 
     def reset(self, seed: int) -> None:
@@ -244,7 +292,8 @@ class EnKS:
 
         The anomalies S_0 (n x N, n = (H+1) nu, columns summing to zero, scaled by
         1/sqrt(N-1)) are N draws from the control prior N(0, Q^{-1}) of eq. (8), times
-        `init_spread`; S_0 = W diag(s) V' (SVD, rank r <= min(n, N - 1)), and every iterate
+        `init_spread` (with `draw_correlation` rho, each control's draws correlated rho^|t-s|
+        across steps of the horizon, the marginals unchanged); S_0 = W diag(s) V' (SVD, rank r <= min(n, N - 1)), and every iterate
         stays in U_0 + range(W), the span of the draws. The anomalies of iteration k are
         S_k = W C_k V' (C_0 = diag(s)). Iteration k rolls out the mean U_k and its N members
         U_k + sqrt(N-1) S_k e_j; with Y_k their residual anomalies (M x N, /sqrt(N-1)),
@@ -292,7 +341,7 @@ class EnKS:
         def q_times(X):  # (n, r) -> blockdiag(Q) X
             return np.einsum("ij,tjr->tir", Q, X.reshape(H + 1, nu, -1)).reshape(n, -1)
 
-        draws = (self._normal((N, H + 1, nu)) @ vs.control_chol.T) * self.init_spread
+        draws = (_correlated(self._normal((N, H + 1, nu)), self.draw_correlation) @ vs.control_chol.T) * self.init_spread
         draws -= draws.mean(axis=0)
         W, s, Vt = np.linalg.svd(draws.reshape(N, n).T / root, full_matrices=False)  # S_0 = W diag(s) V'
         keep = s > SUBSPACE_RCOND * s[0]
@@ -308,11 +357,13 @@ class EnKS:
             basis = W
         QB = q_times(basis)
         P = basis.T @ QB  # the exact prior's precision in the step's coordinates
+        P_floor = np.linalg.eigvalsh(P)[0]
         C, S = C0, S0
         U = np.zeros((H + 1, nu)) if problem.warm_start is None else problem.warm_start.astype(np.float64)
+        iterations = self.cold_iterations if problem.warm_start is None and self.cold_iterations else self.iterations
         buffers, history, lam, steps, nonfinite = {}, [], LM_START, 0, 0
         with np.errstate(all="ignore"):
-            for k in range(self.iterations):
+            for k in range(iterations):
                 members = np.concatenate(
                     [U[:, None, :], U[:, None, :] + root * S.reshape(H + 1, nu, N).transpose(0, 2, 1)], axis=1)
                 J, E = self._objective(problem, vs, model, members, buffers)
@@ -341,8 +392,7 @@ class EnKS:
                     history.append(float(J_trials[i]))
                 else:
                     lam = dampings[-1] * LM_FACTOR
-                lam_post, vec = np.linalg.eigh(P + GtG)
-                post_root = (vec / np.sqrt(lam_post)) @ vec.T  # (P + G'G)^{-1/2}
+                post_root = _inverse_root(P + GtG, P_floor)  # (P + G'G)^{-1/2}
                 if local:  # the whitened draws coloured by the posterior
                     S = (1.0 - self.relaxation) * (post_root @ whitened) + self.relaxation * S0
                 else:
@@ -356,7 +406,7 @@ class EnKS:
                                      "(the model or a constraint returned NaN or inf)")
         self._previous = None
         spread = np.sqrt((S ** 2).sum(axis=1)).reshape(H + 1, nu)  # the members' std of every control
-        return _plan_from_mean(problem, raw, measurements=vs.size, iterations=self.iterations, steps_taken=steps,
+        return _plan_from_mean(problem, raw, measurements=vs.size, iterations=iterations, steps_taken=steps,
                                nonfinite_members=nonfinite, objective=history[-1], objective_start=history[0],
                                damping=lam, u0_spread=spread[0], control_spread=spread)
 

@@ -208,3 +208,101 @@ def test_a_member_the_model_cannot_take_stops_the_iterations_and_says_so():
     plan = _plan(q, 0, ensemble=20, iterations=3)
     assert plan.info["nonfinite_members"] > 0 and plan.info["steps_taken"] == 0
     np.testing.assert_array_equal(plan.controls, np.zeros_like(plan.controls))  # the start, untouched
+
+
+def test_correlated_draws_keep_the_prior_marginals_and_correlate_as_an_ar1():
+    from solvers.enks import _correlated
+
+    white = np.random.default_rng(0).standard_normal((40000, 30, 2))
+    assert _correlated(white, 0.0) is white
+    z = _correlated(white, 0.8)
+    np.testing.assert_allclose(z.var(axis=0), 1.0, atol=0.03)  # every step, every input
+    for lag in (1, 4):
+        r = np.mean([np.corrcoef(z[:, t, i], z[:, t + lag, i])[0, 1] for t in (0, 10, 25) for i in (0, 1)])
+        assert abs(r - 0.8 ** lag) < 0.02, (lag, r)
+    assert abs(np.corrcoef(z[:, 5, 0], z[:, 5, 1])[0, 1]) < 0.02  # the inputs stay independent
+
+
+def test_correlated_draws_change_the_subspace_not_the_answer():
+    """draw_correlation only changes which subspace the draws span: with N - 1 >= n the
+    iterates reach the exact optimum and the exact posterior spread all the same; with
+    N - 1 < n on a problem whose optimum is smooth (a tracking error decaying over the
+    horizon), correlated draws come closer to it than independent ones at every N, and
+    closer as N grows (8 seeds each)."""
+    p = tracking_problem(H=15)
+    u_qp = qp_optimum(p)
+    scale = np.sqrt(np.mean(u_qp ** 2))
+    n = p.horizon + 1
+    plan = _plan(p, 0, ensemble=n + 1, iterations=6, draw_correlation=0.9)
+    np.testing.assert_allclose(plan.controls, u_qp, atol=1e-6 * scale)
+    exact = np.sqrt(np.diag(_posterior_covariance(p)))
+    np.testing.assert_allclose(plan.info["control_spread"][:, 0], exact, rtol=1e-8)
+
+    def error(N, rho):
+        return np.mean([np.sqrt(np.mean((_plan(p, s, ensemble=N, iterations=6, draw_correlation=rho).controls
+                                         - u_qp) ** 2)) for s in range(8)]) / scale
+
+    white = [error(N, 0.0) for N in (3, 6, 11)]
+    smooth = [error(N, 0.9) for N in (3, 6, 11)]
+    assert all(c < 0.9 * w for c, w in zip(smooth, white)), (smooth, white)
+    assert smooth[0] > smooth[1] > smooth[2] > 1e-3, smooth
+
+
+def test_draw_correlation_is_the_iterative_schemes_and_named():
+    planner = solvers.make("enks", ensemble=50, scheme="iterative", draw_correlation=0.9)
+    assert planner.name == "enks[ensemble=50,draw_correlation=0.9,iterations=3,scheme=iterative]"
+    assert solvers.make("enks", ensemble=50, scheme="iterative", draw_correlation=0.0).name == \
+        "enks[ensemble=50,iterations=3,scheme=iterative]"
+    with pytest.raises(ValueError, match="draw_correlation"):
+        solvers.make("enks", draw_correlation=0.5)  # Algorithm 1's draws are its prior: not this option
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="draw_correlation"):
+            solvers.make("enks", scheme="iterative", draw_correlation=bad)
+
+
+def test_cold_iterations_apply_to_a_plan_without_a_warm_start():
+    """The first plan (no warm start: zero controls, far from the optimum) takes
+    cold_iterations, a warm-started one `iterations`; on the linear problem the cold plan with
+    more iterations comes closer to the optimum; cold_iterations equal to iterations is the
+    default planner, one name and one key."""
+    p = tracking_problem(H=15)
+    u_qp = qp_optimum(p)
+    n = p.horizon + 1
+    cold = _plan(p, 0, ensemble=n + 1, iterations=1, cold_iterations=6)
+    plain = _plan(p, 0, ensemble=n + 1, iterations=1)
+    assert cold.info["iterations"] == 6 and plain.info["iterations"] == 1
+    assert np.abs(cold.controls - u_qp).max() < 1e-3 * np.abs(plain.controls - u_qp).max()
+    warm = _plan(dataclasses.replace(p, warm_start=np.zeros((n, 1))), 0, ensemble=n + 1, iterations=1,
+                 cold_iterations=6)
+    assert warm.info["iterations"] == 1
+    np.testing.assert_array_equal(warm.controls, plain.controls)  # the same start, the same one iteration
+    same = solvers.make("enks", scheme="iterative", cold_iterations=3)
+    assert same.name == solvers.make("enks", scheme="iterative").name and same.cold_iterations is None
+    assert solvers.key_options("enks", solvers.options_of("enks", scheme="iterative", cold_iterations=3)) == \
+        solvers.key_options("enks", solvers.options_of("enks", scheme="iterative"))
+    with pytest.raises(ValueError, match="cold_iterations"):
+        solvers.make("enks", cold_iterations=5)
+    with pytest.raises(ValueError, match="cold_iterations"):
+        solvers.make("enks", scheme="iterative", cold_iterations=0)
+
+
+def test_the_posterior_root_survives_a_stiff_barriers_round_off():
+    """(P + G'G)^{-1/2} with G'G of 1e18 and rank one (a stiff barrier's sensitivities): the
+    eigenvalues of P + G'G below P's smallest are round-off, and the root raises them to it,
+    so it stays finite and no wider than P's own inverse root; on a well-conditioned matrix
+    it is the exact inverse root."""
+    from solvers.enks import _inverse_root
+
+    rng = np.random.default_rng(0)
+    n = 40
+    P = np.diag(rng.uniform(1.0, 2.0, n))
+    g = rng.standard_normal((1, n)) * 1e9
+    M = P + g.T @ g
+    assert np.linalg.eigvalsh(M)[0] < 0.5  # round-off below P's floor of 1 (some below zero)
+    root = _inverse_root(M, np.linalg.eigvalsh(P)[0])
+    assert np.all(np.isfinite(root))
+    assert np.linalg.norm(root, 2) <= 1.0 / np.sqrt(np.linalg.eigvalsh(P)[0]) * (1 + 1e-12)  # no spread above P's
+    A = rng.standard_normal((n, n))
+    well = P + A.T @ A
+    r = _inverse_root(well, np.linalg.eigvalsh(P)[0])
+    np.testing.assert_allclose(r @ well @ r, np.eye(n), atol=1e-10)

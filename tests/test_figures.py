@@ -198,3 +198,14 @@ def test_stored_table_names_the_iterative_scheme_apart(store, tmp_path):
     assert "| EnKS (N = 20) |" in text and "| IES-LM, K = 3 (N = 20) | 2 |" in text
     iterative = next(line for line in text.splitlines() if "IES-LM" in line).split("|")
     assert iterative[5].strip() != "---"  # paired with Ipopt's run
+
+
+def test_the_label_names_the_iterative_schemes_options():
+    from paper_figures.common import label
+
+    def row(**options):
+        return {"config": {"planner": "enks", "planner_options": dict(scheme="iterative", **options)}, "ensemble": 50}
+
+    assert label(row()) == "IES-LM, K = 3 (N = 50)"
+    assert label(row(draw_correlation=0.9, iterations=6)) == "IES-LM, K = 6, draws correlated 0.9 (N = 50)"
+    assert label(row(draw_correlation=0.0)) == "IES-LM, K = 3 (N = 50)"
