@@ -69,6 +69,14 @@ def label(record: dict) -> str:
             extras.append(f"{options['localisation']} localisation")
         if options.get("draw_correlation"):
             extras.append(f"draws correlated {options['draw_correlation']:g}")
+        if options.get("cold_iterations"):
+            extras.append(f"{options['cold_iterations']} cold")
+        import solvers
+
+        defaults = solvers.options_of("enks", scheme="iterative")  # its own: Algorithm 1's record is not
+        # the barrier and the draws' scale, where they are not the scheme's defaults
+        extras += [f"{key} {options[key]:g}" for key in ("init_spread", "beta", "r_eta", "alpha")
+                   if key in options and options[key] != defaults.get(key)]
         name = "IES-LM, " + ", ".join(extras)
     return name if N is None else f"{name} (N = {N})"
 

@@ -209,3 +209,7 @@ def test_the_label_names_the_iterative_schemes_options():
     assert label(row()) == "IES-LM, K = 3 (N = 50)"
     assert label(row(draw_correlation=0.9, iterations=6)) == "IES-LM, K = 6, draws correlated 0.9 (N = 50)"
     assert label(row(draw_correlation=0.0)) == "IES-LM, K = 3 (N = 50)"
+    # the barrier and the draws' scale where they are not the scheme's own defaults (Algorithm
+    # 1's tuned record is not the iterative scheme's: beta 20 is its default, so unnamed)
+    assert label(row(init_spread=0.25, r_eta=0.001, beta=20.0, cold_iterations=20)) == \
+        "IES-LM, K = 3, 20 cold, init_spread 0.25, r_eta 0.001 (N = 50)"
