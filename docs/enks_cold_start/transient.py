@@ -3,7 +3,7 @@ Ipopt's, per seed, for a few iterative-scheme settings.
 
     TABLE1_DB=<Table I's store> python docs/enks_cold_start/transient.py 200 12,13,15,18
 
-(transient_reta.py is the same with the r_eta variants.) Output: transient.txt."""
+Output: transient.txt (run as two calls, the r_eta rows second; the same code)."""
 import os
 import sys
 
@@ -21,7 +21,9 @@ with ResultsStore(os.environ.get("TABLE1_DB", "table1.db")) as s:  # Table I's s
     ref = float(np.sum(np.asarray(s.series(ip["key"])["stage_cost"])[:STEPS]))
 sc = scenarios.load("overtake")
 variants = {"K3": {}, "sp0.5": {"init_spread": 0.5}, "sp0.5+cold20": {"init_spread": 0.5, "cold_iterations": 20},
-            "cold20": {"cold_iterations": 20}}
+            "cold20": {"cold_iterations": 20},
+            "r_eta0.003": {"r_eta": 0.003}, "r_eta0.001": {"r_eta": 0.001},
+            "r_eta0.001+sp0.25": {"r_eta": 0.001, "init_spread": 0.25}}
 seeds = [int(x) for x in sys.argv[2].split(",")] if len(sys.argv) > 2 else [12, 13, 15, 18]
 print(f"Ipopt's first {STEPS} steps: {ref:.1f}; N = {N}")
 for name, opts in variants.items():
