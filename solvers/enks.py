@@ -189,6 +189,10 @@ class EnKS:
             if localisation not in LOCALISATIONS:
                 raise ValueError(f"enks: localisation must be one of {', '.join(map(repr, LOCALISATIONS))}, "
                                  f"got {localisation!r}")
+            if localisation == "causal" and draw_correlation != 0.0:
+                # the causal step whitens the draws by the prior as if they were independent
+                raise ValueError(f"enks: draw_correlation={draw_correlation!r} is for localisation='none'; "
+                                 "the causal localisation takes independent draws")
             for key, value, default in (("passes", passes, 1), ("return_covariance", return_covariance, False)):
                 if value != default:
                     raise ValueError(f"enks: {key}={value!r} is the sequential scheme's; scheme='iterative' "

@@ -258,6 +258,8 @@ def test_draw_correlation_is_the_iterative_schemes_and_named():
     for bad in (1.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="draw_correlation"):
             solvers.make("enks", scheme="iterative", draw_correlation=bad)
+    with pytest.raises(ValueError, match="draw_correlation"):  # its whitening assumes independent draws
+        solvers.make("enks", scheme="iterative", localisation="causal", draw_correlation=0.5)
 
 
 def test_cold_iterations_apply_to_a_plan_without_a_warm_start():
@@ -302,6 +304,13 @@ def test_the_posterior_root_survives_a_stiff_barriers_round_off():
     root = _inverse_root(M, np.linalg.eigvalsh(P)[0])
     assert np.all(np.isfinite(root))
     assert np.linalg.norm(root, 2) <= 1.0 / np.sqrt(np.linalg.eigvalsh(P)[0]) * (1 + 1e-12)  # no spread above P's
+    # the floor itself: an eigenvalue below it (here 1e-3 and -1e-3 where P's smallest is 1) is
+    # raised to it, one above it is left alone
+    vec = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    for low in (1e-3, -1e-3):
+        lam = np.array([low, 4.0, 9.0])
+        np.testing.assert_allclose(_inverse_root((vec * lam) @ vec.T, 1.0), (vec / np.sqrt([1.0, 4.0, 9.0])) @ vec.T,
+                                   atol=1e-12)
     A = rng.standard_normal((n, n))
     well = P + A.T @ A
     r = _inverse_root(well, np.linalg.eigvalsh(P)[0])
