@@ -202,6 +202,8 @@ def cmd_compare(args) -> int:
     import solvers
 
     if args.suite:  # enkmp compare --suite: the scenario suite (enkmp_cli/suite.py)
+        if args.time_every_seed:
+            raise UsageError("--time-every-seed is Table I's; the suite times its runs with --untimed or not")
         return suite.cmd_compare_suite(args)
 
     if args.planners is None:  # the table's order: the reference (ipopt) on top
@@ -216,7 +218,7 @@ def cmd_compare(args) -> int:
     figure_grid = dict(horizons=grid["horizons"], ensembles=grid["ensembles"], horizon=grid["horizons"][0])
     # every stochastic planner over seeds 0..S-1 (the deterministic ones once); the times shown
     # are seed 0's, timed alone
-    written = _figures(args, ["table1"], seeds=tuple(range(args.seeds)), **grid)
+    written = _figures(args, ["table1"], seeds=tuple(range(args.seeds)), time_every_seed=args.time_every_seed, **grid)
     print(Path(written[0]).read_text())
     if "ipopt" in args.planners and "enks" in args.planners:
         written += _figures(args, ["fig1_trajectories", "fig2_controls", "fig3_cost", "uncertainty"],
@@ -281,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--out", default="out/compare", help="folder for the table and figures (default: out/compare)")
     cmp.add_argument("--workers", type=positive_int, default=1,
                      help="local processes for missing runs (default 1: parallel runs share cores and skew the times)")
+    cmp.add_argument("--time-every-seed", action="store_true",
+                     help="Table I: time every seed's run alone (rerun alone where it was not), so that the mean "
+                          "step reads mean [95 %% interval] over the seeds; default: the first seed's runs only")
     cmp.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_threads(cmp)
     cmp.set_defaults(func=cmd_compare)

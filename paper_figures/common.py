@@ -108,7 +108,8 @@ def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
     else:
         timing = f"times from runs timed alone (one worker, load average <= {LOAD_ALONE:g})"
     if timed is not records:
-        timing += f", seed {one((r['seed'] for r in timed), 'seeds')}"
+        timed_seeds = {int(r["seed"]) for r in timed}
+        timing += f", seed {timed_seeds.pop()}" if len(timed_seeds) == 1 else f", seeds {_seeds(timed)}"
     walls = [r.get("wall_time_s") for r in records]
     # what the table cost to make: every run's own wall time, summed (not the sweep's elapsed
     # time, which depends on the workers and on what was reused from the store)
@@ -121,7 +122,9 @@ def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
 
 
 def _duration(seconds: float) -> str:
-    """'2 h 05 min', '13 min', '42 s'."""
+    """'2 h 05 min', '13 min', '42 s', '3.2 s'."""
+    if seconds < 10:
+        return f"{seconds:.1f} s"
     if seconds < 60:
         return f"{seconds:.0f} s"
     minutes = int(round(seconds / 60))

@@ -53,12 +53,16 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
     that seed, or its one run where it ran once, being deterministic on a scenario without
     random disturbances) and of the rejected plans
     (failures); collisions and margin violations summed over the seeds. Times come from
-    `timed` (the seed-0 runs, timed alone; default: every record's first seed): the mean step
-    (the paper's figure), the median and 95th percentile of the warm steps and the cold step."""
+    `timed` (the runs timed alone: the first seed's, or every seed's; default: every record's
+    first seed): the mean step (the paper's figure; with several timed seeds in a cell, their
+    mean and 95 % bootstrap interval), the median and 95th percentile of the warm steps and the
+    cold step (means over the cell's timed runs)."""
     groups: dict = {}
     for r in records:
         groups.setdefault((r["horizon"], r["planner"]), []).append(r)
-    timing = {(r["horizon"], r["planner"]): r for r in (timed if timed is not None else [])}
+    timing: dict = {}
+    for r in (timed if timed is not None else []):
+        timing.setdefault((r["horizon"], r["planner"]), []).append(r)
     base = {H: sorted(rs, key=lambda r: r["seed"]) for (H, planner), rs in groups.items()
             if rs[0]["config"]["planner"] == "ipopt"}
     table, made = [], conditions(records, timed) if records else ""
@@ -66,8 +70,8 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
         rs = sorted(rs, key=lambda r: r["seed"])
         refs = base.get(H)
         ref = None if refs is None else refs[0]
-        t = timing.get((H, planner), rs[0])
-        t_ref = None if ref is None else timing.get((H, ref["planner"]), ref)
+        t = _times(timing.get((H, planner), [rs[0]]))
+        t_ref = None if ref is None else _times(timing.get((H, ref["planner"]), [ref]))
         is_ref = ref is not None and planner == ref["planner"]
         change = None
         if ref is not None and not is_ref:
@@ -81,7 +85,8 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
             "total_cost": _interval([r["total_cost"] for r in rs]), "cost_change": change,
             "failures": _interval([r["failures"] for r in rs]),
             "collisions": sum(r["collisions"] for r in rs), "margin_violations": sum(r["margin_violations"] for r in rs),
-            "time_s": t["mean_solve_time_s"], "warm_median_s": t.get("warm_median_solve_time_s"),
+            "time_s": t["mean_solve_time_s"], "time_interval": t["interval"],
+            "warm_median_s": t.get("warm_median_solve_time_s"),
             "warm_p95_s": t.get("warm_p95_solve_time_s"), "cold_s": t.get("cold_solve_time_s"),
             "time_change": None if t_ref is None or is_ref else 100 * (t["mean_solve_time_s"] / t_ref["mean_solve_time_s"] - 1),
             "du_a": float(np.mean([r["mean_abs_du_0"] for r in rs])),
@@ -89,6 +94,17 @@ def rows(records: list[dict], timed: list[dict] | None = None) -> list[dict]:
             "conditions": made,
         })
     return table
+
+
+def _times(runs: list[dict]) -> dict:
+    """A cell's times from its timed runs: the mean step's mean and 95 % bootstrap interval
+    over them (a point for one run), the other figures their means (None where a run has none)."""
+    out = {"interval": _interval([r["mean_solve_time_s"] for r in runs])}
+    out["mean_solve_time_s"] = out["interval"][0]
+    for key in ("warm_median_solve_time_s", "warm_p95_solve_time_s", "cold_solve_time_s"):
+        values = [r.get(key) for r in runs]
+        out[key] = None if any(v is None for v in values) else float(np.mean(values))
+    return out
 
 
 def _pct(value):
@@ -119,7 +135,7 @@ def markdown(table: list[dict]) -> str:
         seeds = str(r["seeds"]) if r["stochastic"] else "1 (deterministic)"
         lines.append(f"| {r['horizon']} | {r['method']} | {seeds} | {_cell(r['total_cost'])} | "
                      f"{_cell(r['cost_change'], '.1f', signed=True)} | {_cell(r['failures'], '.1f')} | "
-                     f"{r['collisions']} | {r['margin_violations']} | {r['time_s']:.4f} | {_pct(r['time_change'])} | "
+                     f"{r['collisions']} | {r['margin_violations']} | {_cell(r['time_interval'], '.4f')} | {_pct(r['time_change'])} | "
                      f"{_ms(r['warm_median_s'])} / {_ms(r['warm_p95_s'])} | {_ms(r['cold_s'])} | "
                      f"{r['du_a']:.3f} / {r['du_delta']:.4f} |")
     if table:
@@ -143,11 +159,13 @@ def latex(table: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, seeds=(0,), **grid) -> list[Path]:
-    """Run what is missing (every seed with `workers`; the seed-0 runs, whose times the table
-    shows, rerun alone where they were not timed alone) and write table1.md and table1.tex."""
+def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, seeds=(0,),
+         time_every_seed: bool = False, **grid) -> list[Path]:
+    """Run what is missing (every seed with `workers`; the runs whose times the table shows,
+    the first seed's or with `time_every_seed` every seed's, rerun alone where they were not
+    timed alone) and write table1.md and table1.tex."""
     every = specs(steps, seeds=tuple(seeds), **grid)
-    timed = [s for s in every if s.seed == seeds[0]]
+    timed = list(every) if time_every_seed else [s for s in every if s.seed == seeds[0]]
     records = ensure(store, every, workers, progress, timed=timed)
     by_key = {r["key"]: r for r in records}
     table = rows(records, [by_key[s.key] for s in timed])

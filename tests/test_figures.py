@@ -61,6 +61,43 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
     assert "seeds 0, 1" in text and "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
+def test_table1_times_every_seed_when_asked(store, tmp_path):
+    """time_every_seed: every seed's run is timed, the mean step reads the mean and 95 %
+    bootstrap interval over the seeds (four: with fewer a percentile interval is the min and
+    max), the warm and cold columns the means, and the footer names the timed seeds; a
+    deterministic planner's one run stays a point."""
+    import numpy as np
+
+    from enkmp.suite import bootstrap_interval
+
+    paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1, 2, 3),
+                        time_every_seed=True, **GRID)
+    text = paths[0].read_text()
+    enks = sorted((r for r in store.runs(steps=5, horizon=10) if r["planner"] == "enks[ensemble=20]"),
+                  key=lambda r: r["seed"])
+    times = [r["mean_solve_time_s"] for r in enks]
+    assert len(times) == 4
+    lo, hi = bootstrap_interval(times, np.mean)
+    row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
+    assert row[9].strip() == f"{np.mean(times):.4f} [{lo:.4f}, {hi:.4f}]"
+    ipopt_run = next(r for r in store.runs(steps=5, horizon=10) if r["planner"] == "ipopt")
+    assert row[10].strip() == f"{100 * (np.mean(times) / ipopt_run['mean_solve_time_s'] - 1):+.1f}"  # of the means
+    warm = np.mean([r["warm_median_solve_time_s"] for r in enks])
+    assert row[11].strip().startswith(f"{1e3 * warm:.1f} / ")
+    ipopt = next(line for line in text.splitlines() if "| Optimization (Ipopt)" in line).split("|")
+    assert "[" not in ipopt[9] and ", seeds 0-3; machine" in text  # the timed seeds, in the footer
+    default = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1, 2, 3),
+                          **GRID)[0].read_text()
+    row = next(line for line in default.splitlines() if "| EnKS (N = 20)" in line).split("|")
+    assert row[9].strip() == f"{enks[0]['mean_solve_time_s']:.4f}" and ", seed 0; machine" in default
+
+
+def test_time_every_seed_is_table_is_not_the_suites(tmp_path):
+    from enkmp_cli import main
+
+    assert main(["compare", "--suite", "--time-every-seed", "--db", str(tmp_path / "r.db")]) == 2
+
+
 def test_pareto_points_are_table1s_rows(store):
     """Over four seeds (with two or three a 95 % percentile interval of the mean is the min and
     max, so a min-max range would pass) the cost point is the
