@@ -217,7 +217,7 @@ def cmd_compare(args) -> int:
     grid = dict(horizons=tuple(args.horizons), ensembles=tuple(args.ensembles), planners=tuple(args.planners))
     figure_grid = dict(horizons=grid["horizons"], ensembles=grid["ensembles"], horizon=grid["horizons"][0])
     # every stochastic planner over seeds 0..S-1 (the deterministic ones once); the times shown
-    # are seed 0's, timed alone
+    # are seed 0's, timed alone, or with --time-every-seed every seed's, each timed alone
     written = _figures(args, ["table1"], seeds=tuple(range(args.seeds)), time_every_seed=args.time_every_seed, **grid)
     print(Path(written[0]).read_text())
     if "ipopt" in args.planners and "enks" in args.planners:

@@ -3,7 +3,8 @@ ensemble size, one panel per horizon: which planner wins at which compute budget
 
 Not in the paper. The points are Table I's rows: the cost is the mean over the seeds with its
 95 % bootstrap interval as an error bar (one run, no bar, for a deterministic planner), the
-time is the first seed's run, timed alone, as in the table. A planner's points are joined in
+time is the first seed's run, timed alone (the table's default; `compare --time-every-seed`
+gives the table means over seeds, this figure still the first seed's). A planner's points are joined in
 order of N.
 """
 from __future__ import annotations

@@ -61,41 +61,69 @@ def test_table1_numbers_are_the_stores(store, tmp_path):
     assert "seeds 0, 1" in text and "Optimization (Ipopt)" in text and "\\toprule" in paths[1].read_text()
 
 
-def test_table1_times_every_seed_when_asked(store, tmp_path):
-    """time_every_seed: every seed's run is timed, the mean step reads the mean and 95 %
-    bootstrap interval over the seeds (four: with fewer a percentile interval is the min and
-    max), the warm and cold columns the means, and the footer names the timed seeds; a
-    deterministic planner's one run stays a point."""
+def test_table1_times_every_seed_when_asked(tmp_path, monkeypatch):
+    """time_every_seed, from runs made two at a time: every seed's run is re-timed alone, the
+    mean step reads the mean and 95 % bootstrap interval over the seeds (four: with fewer a
+    percentile interval is the min and max), the time change is that of the means, and the
+    footer names the timed seeds; a deterministic planner's one run stays a point. Without it,
+    seed 0's time alone (the load is pinned low, so nothing else is re-timed)."""
+    import os
+
     import numpy as np
 
+    from enkmp.store import timed_alone
     from enkmp.suite import bootstrap_interval
+    from enkmp.sweep import run_sweep
 
-    paths = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1, 2, 3),
-                        time_every_seed=True, **GRID)
-    text = paths[0].read_text()
-    enks = sorted((r for r in store.runs(steps=5, horizon=10) if r["planner"] == "enks[ensemble=20]"),
-                  key=lambda r: r["seed"])
-    times = [r["mean_solve_time_s"] for r in enks]
-    assert len(times) == 4
-    lo, hi = bootstrap_interval(times, np.mean)
-    row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
-    assert row[9].strip() == f"{np.mean(times):.4f} [{lo:.4f}, {hi:.4f}]"
-    ipopt_run = next(r for r in store.runs(steps=5, horizon=10) if r["planner"] == "ipopt")
-    assert row[10].strip() == f"{100 * (np.mean(times) / ipopt_run['mean_solve_time_s'] - 1):+.1f}"  # of the means
-    warm = np.mean([r["warm_median_solve_time_s"] for r in enks])
-    assert row[11].strip().startswith(f"{1e3 * warm:.1f} / ")
-    ipopt = next(line for line in text.splitlines() if "| Optimization (Ipopt)" in line).split("|")
-    assert "[" not in ipopt[9] and ", seeds 0-3; machine" in text  # the timed seeds, in the footer
-    default = table1.make(store, tmp_path, steps=5, progress=False, planners=("ipopt", "enks"), seeds=(0, 1, 2, 3),
-                          **GRID)[0].read_text()
-    row = next(line for line in default.splitlines() if "| EnKS (N = 20)" in line).split("|")
-    assert row[9].strip() == f"{enks[0]['mean_solve_time_s']:.4f}" and ", seed 0; machine" in default
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.5, 0.5, 0.5))
+    grid = dict(planners=("ipopt", "enks"), seeds=(0, 1, 2, 3), **GRID)
+    with ResultsStore(tmp_path / "t.db") as store:
+        run_sweep(table1.specs(5, **grid), store, workers=2, progress=False)
+        assert any(not timed_alone(r) for r in store.runs())  # two at a time: not alone
+        text = table1.make(store, tmp_path, steps=5, progress=False, time_every_seed=True, **grid)[0].read_text()
+        runs = store.runs(steps=5, horizon=10)
+        assert len(runs) == 5 and all(timed_alone(r) for r in runs)
+        enks = sorted((r for r in runs if r["planner"] == "enks[ensemble=20]"), key=lambda r: r["seed"])
+        ipopt = next(r for r in runs if r["planner"] == "ipopt")
+        times = [r["mean_solve_time_s"] for r in enks]
+        lo, hi = bootstrap_interval(times, np.mean)
+        row = next(line for line in text.splitlines() if "| EnKS (N = 20)" in line).split("|")
+        assert row[9].strip() == f"{np.mean(times):.4f} [{lo:.4f}, {hi:.4f}]"
+        assert row[10].strip() == f"{100 * (np.mean(times) / ipopt['mean_solve_time_s'] - 1):+.1f}"
+        warm = np.mean([r["warm_median_solve_time_s"] for r in enks])
+        cold = np.mean([r["cold_solve_time_s"] for r in enks])
+        assert row[11].strip().startswith(f"{1e3 * warm:.1f} / ") and row[12].strip() == f"{1e3 * cold:.1f}"
+        line = next(line for line in text.splitlines() if "| Optimization (Ipopt)" in line).split("|")
+        assert "[" not in line[9] and ", seeds 0-3; machine" in text
+        default = table1.make(store, tmp_path, steps=5, progress=False, **grid)[0].read_text()
+        seed0 = next(r for r in store.runs(steps=5, horizon=10) if r["planner"] == "enks[ensemble=20]" and r["seed"] == 0)
+        row = next(line for line in default.splitlines() if "| EnKS (N = 20)" in line).split("|")
+        assert row[9].strip() == f"{seed0['mean_solve_time_s']:.4f}" and ", seed 0; machine" in default
 
 
 def test_time_every_seed_is_table_is_not_the_suites(tmp_path):
     from enkmp_cli import main
 
     assert main(["compare", "--suite", "--time-every-seed", "--db", str(tmp_path / "r.db")]) == 2
+
+
+@pytest.mark.parametrize("flag", [True, False])
+def test_compare_passes_time_every_seed_to_the_table(flag, tmp_path, monkeypatch):
+    from enkmp_cli import main
+
+    seen = []
+
+    def make(store, out, steps=500, workers=1, progress=True, seeds=(0,), time_every_seed=False, **grid):
+        seen.append(time_every_seed)
+        path = tmp_path / "table1.md"
+        path.write_text("table\n")
+        return [path]
+
+    monkeypatch.setattr(table1, "make", make)
+    monkeypatch.setattr("paper_figures.pareto.make", lambda *a, **k: [])
+    args = ["compare", "--steps", "3", "--horizons", "10", "--ensembles", "20", "--planners", "ieks,mppi",
+            "--db", str(tmp_path / "r.db"), "--out", str(tmp_path), "--quiet"] + (["--time-every-seed"] if flag else [])
+    assert main(args) == 0 and seen == [flag]
 
 
 def test_pareto_points_are_table1s_rows(store):
