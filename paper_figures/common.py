@@ -108,8 +108,8 @@ def conditions(records: list[dict], timed: list[dict] | None = None) -> str:
     else:
         timing = f"times from runs timed alone (one worker, load average <= {LOAD_ALONE:g})"
     if timed is not records:
-        timed_seeds = {int(r["seed"]) for r in timed}
-        timing += f", seed {timed_seeds.pop()}" if len(timed_seeds) == 1 else f", seeds {_seeds(timed)}"
+        several = len({int(r["seed"]) for r in timed}) > 1
+        timing += f", seed{'s' if several else ''} {_seeds(timed)}"
     walls = [r.get("wall_time_s") for r in records]
     # what the table cost to make: every run's own wall time, summed (not the sweep's elapsed
     # time, which depends on the workers and on what was reused from the store)
@@ -133,7 +133,12 @@ def _duration(seconds: float) -> str:
 
 def _seeds(records: list[dict]) -> str:
     """The seeds behind a table: "0" or "0-9" (a range) or "0, 3, 7"."""
-    seeds = sorted({int(r["seed"]) for r in records})
+    return seed_list(int(r["seed"]) for r in records)
+
+
+def seed_list(seeds) -> str:
+    """Seeds as a table or a title names them: "0" or "0-9" (a range) or "0, 3, 7"."""
+    seeds = sorted(set(seeds))
     if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
         return f"{seeds[0]}-{seeds[-1]}"
     return ", ".join(map(str, seeds))

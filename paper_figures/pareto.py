@@ -10,7 +10,7 @@ order of N.
 from __future__ import annotations
 
 from enkmp.store import timed_alone
-from paper_figures.common import PAPER_HORIZONS, ensure, pyplot, save, run_main
+from paper_figures.common import PAPER_HORIZONS, ensure, pyplot, save, seed_list, run_main
 from paper_figures.table1 import rows, specs
 
 
@@ -58,8 +58,7 @@ def make(store, out, steps: int = 500, workers: int = 1, progress: bool = True, 
         ax.set_title(f"H = {H} (labels: N)")
         ax.legend(fontsize=8)
     seeds = tuple(seeds)
-    named = f"{seeds[0]}-{seeds[-1]}" if seeds == tuple(range(seeds[0], seeds[0] + len(seeds))) else ", ".join(map(str, seeds))
-    over = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean [95 % interval] over seeds {named}"
+    over = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean [95 % interval] over seeds {seed_list(seeds)}"
     alone = "timed alone" if not data["not_alone"] else f"{data['not_alone']} TIMES NOT TIMED ALONE"
     fig.suptitle(f"Cost against compute: lower left is better\n(cost: {over}; time: seed {seeds[0]}, {alone})",
                  fontsize=10)
